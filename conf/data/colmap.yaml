@@ -1,0 +1,28 @@
+# Photos with a COLMAP model (sparse/0 or sparse/, binary or text), or unposed photos in images/ (SfM runs).
+defaults:
+  - colmap_schema
+
+kind: colmap
+path: ???
+downscale: 1
+undistort: true
+masks: true
+roi: null
+roi_camera_fraction: 0.5
+views:
+  mode: all
+  n: null
+  every: 1
+  seed: 0
+sfm:
+  run: true                  # reconstruct when neither transforms.json nor a model exists
+  matcher: exhaustive        # exhaustive | sequential
+  sequential_overlap: 10
+  camera_model: SIMPLE_RADIAL
+  single_camera: true
+  intrinsics: null           # [fx, fy, cx, cy] in pixels: fixed PINHOLE intrinsics
+  max_image_size: 1600
+  max_num_features: 8192
+  min_registered_fraction: 0.8
+  seed: 0
+  num_threads: -1

@@ -1,0 +1,16 @@
+# A dataset in the FruitNeRF / nerfstudio layout: transforms.json, images/, semantics/ (optional).
+defaults:
+  - folder_schema
+
+kind: folder
+path: ???            # the dataset folder (required)
+downscale: 1         # use images_<d>/ when present, else resize on load (area average)
+undistort: true      # false: refuse cameras with lens distortion
+masks: true          # false: ignore semantics/ (masks come from a segmenter)
+roi: null            # [xmin, ymin, zmin, xmax, ymax, zmax]; null: scene.json, sparse points or cameras
+roi_camera_fraction: 0.5
+views:
+  mode: all          # all | first | every | random
+  n: null
+  every: 1
+  seed: 0

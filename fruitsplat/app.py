@@ -1,0 +1,83 @@
+"""Hydra entry point: composed config -> the pipeline's stages; `fruitsplat` and `python -m fruitsplat`."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import MissingMandatoryValue
+
+from fruitsplat.capture import Capture
+from fruitsplat.config import register_configs
+from fruitsplat.errors import FruitsplatError
+
+
+def conf_dir() -> Path:
+    """conf/ of a source checkout (editable install) or the copy shipped inside the wheel."""
+    here = Path(__file__).resolve().parent
+    for candidate in (here.parent / "conf", here / "conf"):
+        if (candidate / "config.yaml").is_file():
+            return candidate
+    raise FileNotFoundError(f"fruitsplat: no conf/config.yaml next to {here}; reinstall the package")
+
+
+def summarize(capture: Capture) -> str:
+    """A few lines a user reads to check the data loaded as intended."""
+    lo, hi = capture.roi.lo, capture.roi.hi
+    coverage = capture.mask_coverage()
+    lines = [
+        f"dataset      {capture.source.get('path')} ({capture.source.get('format')})",
+        f"views        {len(capture)} at {capture.width}x{capture.height} px",
+        f"focal        {capture.cameras.fx.mean():.1f} px (mean fx)",
+        "masks        " + ("none" if coverage is None else f"{100 * coverage:.2f}% fruit pixels (mean over views)"),
+        f"roi          [{lo[0]:.3g}, {lo[1]:.3g}, {lo[2]:.3g}] .. [{hi[0]:.3g}, {hi[1]:.3g}, {hi[2]:.3g}]"
+        f" (from {capture.source.get('roi', 'estimate')})",
+    ]
+    if capture.points is not None:
+        lines.append(f"sparse pts   {len(capture.points)}")
+    if capture.fruit is not None:
+        lines.append(f"fruit        {capture.fruit.name} ({capture.fruit.shape}, radius {capture.fruit.radius})")
+    if capture.truth is not None:
+        t = capture.truth
+        lines.append(f"truth        {int((t.on_tree & t.in_roi).sum())} fruit on the tree in the ROI, {len(t.ids)} in all")
+    return "\n".join(lines)
+
+
+def run(cfg: DictConfig) -> dict:
+    """Run the configured stages; returns what the run produced (more stages land in later versions)."""
+    import torch
+
+    from fruitsplat.io import load_capture
+
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    capture = load_capture(OmegaConf.to_object(cfg.data))
+    print(summarize(capture))
+    return {"capture": capture}
+
+
+register_configs()
+
+
+@hydra.main(version_base=None, config_path=str(conf_dir()), config_name="config")
+def _hydra_main(cfg: DictConfig) -> None:
+    try:
+        run(cfg)
+    except MissingMandatoryValue as e:
+        _fail(f"config key '{e.full_key}' is required; set it on the command line, e.g. {e.full_key}=...")
+    except FruitsplatError as e:
+        _fail(str(e))
+
+
+def _fail(message: str) -> None:
+    """One clear line on stderr (and in the run's log file) instead of a traceback, exit status 2."""
+    logging.getLogger("fruitsplat").debug("error: %s", message)
+    print(f"fruitsplat: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def main() -> None:
+    _hydra_main()

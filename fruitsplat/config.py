@@ -1,0 +1,59 @@
+"""Structured configs: typed dataclasses behind conf/*.yaml, so a bad key or type fails when Hydra starts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+from fruitsplat.capture import ViewSelection
+from fruitsplat.io.nerfstudio import LoadOptions
+from fruitsplat.io.sfm import SfMOptions
+
+
+@dataclass
+class ViewsConfig:
+    """Which views of the dataset to use."""
+
+    mode: ViewSelection = ViewSelection.all
+    n: Optional[int] = None  # for first / random
+    every: int = 1  # for every
+    seed: int = 0  # for random
+
+
+@dataclass
+class DataConfig(LoadOptions):
+    """A dataset folder; `kind` picks the reader."""
+
+    kind: str = MISSING  # folder | colmap
+    path: str = MISSING
+    views: ViewsConfig = field(default_factory=ViewsConfig)
+
+
+@dataclass
+class SfMConfig(SfMOptions):
+    run: bool = True  # run SfM when the folder has neither transforms.json nor a COLMAP model
+
+
+@dataclass
+class ColmapDataConfig(DataConfig):
+    kind: str = "colmap"
+    sfm: SfMConfig = field(default_factory=SfMConfig)
+
+
+@dataclass
+class FruitsplatConfig:
+    data: DataConfig = MISSING
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    threads: int = 0  # torch CPU threads; 0 keeps torch's default
+    seed: int = 0
+
+
+def register_configs() -> None:
+    """Schemas that the yaml files in conf/ extend (see their `defaults` lists)."""
+    cs = ConfigStore.instance()
+    cs.store(name="fruitsplat_schema", node=FruitsplatConfig)
+    cs.store(group="data", name="folder_schema", node=DataConfig)
+    cs.store(group="data", name="colmap_schema", node=ColmapDataConfig)

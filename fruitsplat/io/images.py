@@ -1,0 +1,135 @@
+"""Image and mask files -> float arrays (and back), lens undistortion, atomic writes.
+
+Mask rules (FruitNeRF layout): PNG masks may be 0/255 or 0/1 (anything > 1 is read as /255, 16-bit
+as /65535); JPG masks are binarised at > 125 because compression smears their edges; RGB masks use
+the first channel.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from fruitsplat.errors import DatasetError
+
+JPEG_SUFFIXES = {".jpg", ".jpeg"}
+JPEG_MASK_THRESHOLD = 125
+
+
+def _imread(path: Path, flags: int) -> np.ndarray:
+    if not path.is_file():
+        raise DatasetError(f"{path}: file not found")
+    data = np.fromfile(str(path), dtype=np.uint8)
+    image = cv2.imdecode(data, flags) if data.size else None
+    if image is None:
+        raise DatasetError(f"{path}: not a readable image (corrupt or unsupported format)")
+    return image
+
+
+def read_image(path: Path) -> np.ndarray:
+    """RGB image file -> float32 (H, W, 3) in [0, 1]; grey images are expanded, alpha is dropped."""
+    image = _imread(path, cv2.IMREAD_UNCHANGED)
+    scale = 65535.0 if image.dtype == np.uint16 else 255.0
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    elif image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    else:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return image.astype(np.float32) / scale
+
+
+def read_mask(path: Path) -> np.ndarray:
+    """Mask file -> float32 (H, W) in [0, 1] following the module's mask rules."""
+    mask = _imread(path, cv2.IMREAD_UNCHANGED)
+    if mask.ndim == 3:
+        # cv2 loads BGR(A); "first channel" of an RGB mask is R.
+        mask = mask[:, :, 2] if mask.shape[2] >= 3 else mask[:, :, 0]
+    if path.suffix.lower() in JPEG_SUFFIXES:
+        return (mask > JPEG_MASK_THRESHOLD).astype(np.float32)
+    peak = float(mask.max()) if mask.size else 0.0
+    if peak <= 1.0:
+        return mask.astype(np.float32)
+    scale = 65535.0 if mask.dtype == np.uint16 and peak > 255 else 255.0
+    return np.clip(mask.astype(np.float32) / scale, 0.0, 1.0)
+
+
+def match_mask_size(mask: np.ndarray, shape_hw: tuple[int, int], path: Path) -> tuple[np.ndarray, str | None]:
+    """Bring a mask to its image's size.
+
+    Policy: a mask with the image's aspect ratio but another resolution (masks saved at a different
+    scale) is resized with nearest-neighbour and a warning message is returned; a mask with another
+    aspect ratio cannot belong to the image and is refused.
+    """
+    h, w = shape_hw
+    mh, mw = mask.shape
+    if (mh, mw) == (h, w):
+        return mask, None
+    if abs(mw / mh - w / h) > 0.01 * (w / h):
+        raise DatasetError(f"{path}: mask is {mw}x{mh} but its image is {w}x{h} (different aspect ratio)")
+    resized = cv2.resize(mask, (w, h), interpolation=cv2.INTER_NEAREST)
+    return resized, f"{path}: mask is {mw}x{mh}, image is {w}x{h}; resized the mask (nearest-neighbour)"
+
+
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(np.asarray(image) * 255.0), 0, 255).astype(np.uint8)
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_image(path: Path, image: np.ndarray) -> None:
+    """float (H, W, 3) RGB in [0, 1] -> 8-bit PNG/JPG, written atomically."""
+    bgr = cv2.cvtColor(to_uint8(image), cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(path.suffix or ".png", bgr)
+    if not ok:
+        raise DatasetError(f"{path}: could not encode image")
+    _atomic_bytes(path, buf.tobytes())
+
+
+def write_mask(path: Path, mask: np.ndarray) -> None:
+    """float (H, W) in [0, 1] -> single-channel 8-bit PNG with fruit = 255, written atomically."""
+    ok, buf = cv2.imencode(".png", to_uint8(mask))
+    if not ok:
+        raise DatasetError(f"{path}: could not encode mask")
+    _atomic_bytes(path, buf.tobytes())
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """JSON written atomically (temp file + rename), so a crash never leaves half a file."""
+    _atomic_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+
+
+def undistort(image: np.ndarray, K: np.ndarray, dist: dict[str, float], model: str,
+              interpolation: int) -> tuple[np.ndarray, np.ndarray]:
+    """Remove lens distortion; returns the undistorted image and its pinhole K (same image size).
+
+    model: OPENCV (k1, k2, p1, p2, k3, k4, ...) or OPENCV_FISHEYE (k1..k4). The new K keeps every
+    output pixel valid (alpha = 0) so no black borders leak into training.
+    """
+    h, w = image.shape[:2]
+    if model == "OPENCV_FISHEYE":
+        coeffs = np.array([dist.get(k, 0.0) for k in ("k1", "k2", "k3", "k4")])
+        new_k = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(K, coeffs, (w, h), np.eye(3), balance=0.0)
+        map1, map2 = cv2.fisheye.initUndistortRectifyMap(K, coeffs, np.eye(3), new_k, (w, h), cv2.CV_32FC1)
+    else:
+        coeffs = np.array([dist.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")])
+        new_k, _ = cv2.getOptimalNewCameraMatrix(K, coeffs, (w, h), 0.0, (w, h))
+        map1, map2 = cv2.initUndistortRectifyMap(K, coeffs, None, new_k, (w, h), cv2.CV_32FC1)
+    out = cv2.remap(image, map1, map2, interpolation, borderMode=cv2.BORDER_REPLICATE)
+    return out, new_k

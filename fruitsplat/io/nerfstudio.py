@@ -1,0 +1,337 @@
+"""FruitNeRF / nerfstudio dataset folder (transforms.json, images/, semantics/, images_2/, ...) <-> Capture.
+
+World frame: the frame of the poses in transforms.json, as written. nerfstudio's `applied_transform`
+(3x4, from the original COLMAP frame to this one) and `applied_scale` are kept in `Capture.source`
+and written back unchanged; `source_frame()` gives the similarity that maps our world frame back to
+that original frame. transforms.json is written last, so a folder without it is an unfinished write.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, List, Optional, Sequence
+
+import cv2
+import numpy as np
+
+from fruitsplat.capture import ROI, Cameras, Capture, FruitSpec, Truth, estimate_roi
+from fruitsplat.errors import DatasetError
+from fruitsplat.frames import Similarity, check_rigid, opencv_to_opengl_c2w, opengl_to_opencv_c2w
+from fruitsplat.io.images import (
+    match_mask_size,
+    read_image,
+    read_mask,
+    undistort,
+    write_image,
+    write_json,
+    write_mask,
+)
+
+TRANSFORMS = "transforms.json"
+FRUITS = "fruits.json"
+SCENE = "scene.json"
+PINHOLE_MODELS = {"PINHOLE", "SIMPLE_PINHOLE"}
+DISTORTED_MODELS = {"OPENCV", "OPENCV_FISHEYE"}
+DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
+
+
+@dataclass
+class LoadOptions:
+    """How to turn a dataset folder into a Capture (mirrors `conf/data/*.yaml`)."""
+
+    downscale: int = 1  # use images_<d>/ when present, else resize on load
+    undistort: bool = True  # False: refuse distorted cameras instead of undistorting them
+    masks: bool = True  # False: ignore semantics/ even when present
+    roi: Optional[List[float]] = None  # [xmin, ymin, zmin, xmax, ymax, zmax] overrides everything
+    roi_camera_fraction: float = 0.5  # see capture.estimate_roi
+
+
+def _load_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise DatasetError(f"{path}: file not found; expected a nerfstudio/FruitNeRF {path.name}")
+    text = path.read_text()
+    if not text.strip():
+        raise DatasetError(f"{path}: file is empty; expected a JSON object with 'frames'")
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict):
+        raise DatasetError(f"{path}: expected a JSON object at the top level, got {type(data).__name__}")
+    return data
+
+
+def _intrinsic(frame: dict, meta: dict, key: str, where: str, fallback: str | None = None) -> float:
+    for source in (frame, meta):
+        if key in source:
+            return float(source[key])
+        if fallback and fallback in source:
+            return float(source[fallback])
+    raise DatasetError(f"{where}: missing intrinsic '{key}' (neither in the frame nor at the top level)")
+
+
+def _downscaled_folder(root: Path, rel: str, factor: int) -> Path:
+    """images/x.png -> images_<factor>/x.png (nerfstudio's convention for pre-downscaled copies)."""
+    parts = Path(rel).parts
+    if factor == 1 or len(parts) < 2:
+        return root / rel
+    return root / Path(f"{parts[0]}_{factor}", *parts[1:])
+
+
+def _default_semantic_path(file_path: str) -> str:
+    parts = Path(file_path).parts
+    return str(Path("semantics", *parts[1:]).with_suffix(".png")) if len(parts) > 1 else ""
+
+
+def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta: dict | None = None,
+                    points: np.ndarray | None = None) -> Capture:
+    """Load a dataset folder in the FruitNeRF/nerfstudio layout.
+
+    `meta` stands in for transforms.json and `points` for its sparse point cloud (the COLMAP reader
+    builds both in memory); paths in `meta` are relative to `folder`.
+    """
+    opts = options or LoadOptions()
+    root = Path(folder)
+    if root.is_file() and root.name.endswith(".json"):
+        root, tf_path = root.parent, root
+    else:
+        tf_path = root / TRANSFORMS
+    if meta is None:
+        meta = _load_json(tf_path)
+    else:
+        tf_path = root / "(COLMAP model)"
+    frames = meta.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise DatasetError(f"{tf_path}: 'frames' must be a non-empty list")
+
+    use_masks = opts.masks
+    has_semantic_key = any("semantic_path" in f for f in frames)
+    if use_masks and not has_semantic_key and not (root / "semantics").is_dir():
+        use_masks = False
+
+    images, masks, c2ws, intr, names, notes = [], [], [], [], [], []
+    missing_masks = []
+    for idx, frame in enumerate(frames):
+        where = f"{tf_path} frame {idx}"
+        if "file_path" not in frame:
+            raise DatasetError(f"{where}: missing 'file_path'")
+        if "transform_matrix" not in frame:
+            raise DatasetError(f"{where} ({frame['file_path']}): missing 'transform_matrix'")
+        where = f"{tf_path} frame {idx} ({frame['file_path']})"
+        rel = str(frame["file_path"])
+        try:
+            c2w_gl = check_rigid(np.asarray(frame["transform_matrix"], dtype=np.float64), f"{where} transform_matrix")
+        except ValueError as e:
+            raise DatasetError(str(e)) from None
+        image_path = _downscaled_folder(root, rel, opts.downscale)
+        loaded_downscaled = image_path.is_file() and opts.downscale > 1
+        if not loaded_downscaled:
+            image_path = root / rel
+        image = read_image(image_path)
+
+        model = str(frame.get("camera_model", meta.get("camera_model", "OPENCV"))).upper()
+        if model not in PINHOLE_MODELS | DISTORTED_MODELS:
+            raise DatasetError(
+                f"{where}: unknown camera_model '{model}'; supported: {sorted(PINHOLE_MODELS | DISTORTED_MODELS)}"
+            )
+        w_full = _intrinsic(frame, meta, "w", where)
+        h_full = _intrinsic(frame, meta, "h", where)
+        fx = _intrinsic(frame, meta, "fl_x", where)
+        fy = _intrinsic(frame, meta, "fl_y", where, fallback="fl_x")
+        cx = _intrinsic(frame, meta, "cx", where)
+        cy = _intrinsic(frame, meta, "cy", where)
+        h, w = image.shape[:2]
+        sx, sy = w / w_full, h / h_full
+        if not loaded_downscaled and (abs(sx - 1) > 1e-6 or abs(sy - 1) > 1e-6):
+            raise DatasetError(f"{image_path}: image is {w}x{h} but transforms.json says {int(w_full)}x{int(h_full)}")
+        K = np.array([[fx * sx, 0, cx * sx], [0, fy * sy, cy * sy], [0, 0, 1.0]])
+
+        mask = None
+        if use_masks:
+            sem_rel = frame.get("semantic_path") or _default_semantic_path(rel)
+            sem_path = _downscaled_folder(root, sem_rel, opts.downscale) if loaded_downscaled else root / sem_rel
+            if not sem_path.is_file():
+                missing_masks.append(str(sem_path))
+            else:
+                mask, note = match_mask_size(read_mask(sem_path), (h, w), sem_path)
+                if note:
+                    notes.append(note)
+
+        dist = {k: float(frame.get(k, meta.get(k, 0.0))) for k in DISTORTION_KEYS}
+        if model in DISTORTED_MODELS and any(v != 0.0 for v in dist.values()):
+            if not opts.undistort:
+                raise DatasetError(
+                    f"{where}: camera has lens distortion {dist} and data.undistort is false; "
+                    "set data.undistort=true to undistort with OpenCV"
+                )
+            image, new_k = undistort(image, K, dist, model, cv2.INTER_AREA)
+            if mask is not None:
+                mask, _ = undistort(mask, K, dist, model, cv2.INTER_LINEAR)
+            K = new_k
+        images.append(image)
+        masks.append(mask)
+        c2ws.append(opengl_to_opencv_c2w(c2w_gl))
+        intr.append((K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        names.append(str(Path(*Path(rel).parts[1:])) if len(Path(rel).parts) > 1 else rel)
+
+    if missing_masks:
+        shown = ", ".join(missing_masks[:5]) + (f" and {len(missing_masks) - 5} more" if len(missing_masks) > 5 else "")
+        raise DatasetError(f"{root}: {len(missing_masks)} of {len(frames)} frames have no mask file: {shown}")
+    for note in notes[:3]:
+        warnings.warn(note, stacklevel=2)
+    if len(notes) > 3:
+        warnings.warn(f"... {len(notes) - 3} more masks were resized", stacklevel=2)
+
+    sizes = {im.shape[:2] for im in images}
+    if len(sizes) > 1:
+        raise DatasetError(f"{tf_path}: images have different sizes {sorted(sizes)}; expected one size for all")
+    intr_arr = np.asarray(intr)
+    cams = Cameras(np.stack(c2ws), *intr_arr.T, width=images[0].shape[1], height=images[0].shape[0])
+    capture = Capture(
+        images=np.stack(images).astype(np.float32),
+        cameras=cams,
+        names=names,
+        roi=ROI((0, 0, 0), (1, 1, 1)),  # placeholder, set below once points and scene files are read
+        masks=np.stack(masks).astype(np.float32) if use_masks else None,
+        points=points if points is not None else _read_points(root, meta),
+        source={
+            "path": str(root),
+            "format": "nerfstudio",
+            "applied_transform": meta.get("applied_transform"),
+            "applied_scale": meta.get("applied_scale"),
+        },
+    )
+    _attach_scene_files(capture, root)
+    if not loaded_downscaled and opts.downscale > 1:
+        capture = capture.downscaled(opts.downscale)
+    if opts.roi is not None:
+        capture.roi = ROI.from_list(list(opts.roi))
+    elif "roi" not in capture.source:
+        capture.roi = estimate_roi(capture.cameras, capture.points, camera_fraction=opts.roi_camera_fraction)
+    return capture
+
+
+def _read_points(root: Path, meta: dict) -> np.ndarray | None:
+    """Sparse points from nerfstudio's `ply_file_path`, if the dataset has them."""
+    rel = meta.get("ply_file_path")
+    if not rel:
+        return None
+    path = root / rel
+    if not path.is_file():
+        warnings.warn(f"{path}: ply_file_path given in transforms.json but the file is missing; ignoring it", stacklevel=3)
+        return None
+    import open3d as o3d
+
+    points = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
+    return points if len(points) else None
+
+
+def _attach_scene_files(capture: Capture, root: Path) -> None:
+    """Ground truth, fruit spec and ROI of synthetic scenes (scene.json, fruits.json), when present."""
+    scene_path, fruits_path = root / SCENE, root / FRUITS
+    if scene_path.is_file():
+        scene = _load_json(scene_path)
+        if "roi" in scene:
+            try:
+                capture.roi = ROI.from_list(scene["roi"])
+            except ValueError as e:
+                raise DatasetError(f"{scene_path}: key 'roi': {e}") from None
+            capture.source["roi"] = "scene.json"
+        if "fruit" in scene:
+            f = scene["fruit"]
+            capture.fruit = FruitSpec(f.get("name", "fruit"), f.get("shape", "sphere"), f.get("radius"),
+                                      tuple(f.get("axes", (1.0, 1.0, 1.0))))
+        capture.source["scene"] = scene
+    if fruits_path.is_file():
+        records = _load_json(fruits_path).get("fruits")
+        if not isinstance(records, list):
+            raise DatasetError(f"{fruits_path}: expected an object with a list under 'fruits'")
+        try:
+            capture.truth = Truth(
+                ids=np.array([r["id"] for r in records], dtype=np.int64),
+                centres=np.array([r["centre"] for r in records], dtype=np.float64).reshape(-1, 3),
+                radii=np.array([r["radii"] for r in records], dtype=np.float64).reshape(-1, 3),
+                on_tree=np.array([r["on_tree"] for r in records], dtype=bool),
+                in_roi=np.array([r["in_roi"] for r in records], dtype=bool),
+                n_views=np.array([r.get("n_views", 0) for r in records], dtype=np.int64),
+            )
+        except KeyError as e:
+            raise DatasetError(f"{fruits_path}: a fruit record lacks key {e}") from None
+
+
+def source_frame(capture: Capture) -> Similarity:
+    """Similarity from the capture's input world frame back to the frame before nerfstudio's
+    `applied_transform` / `applied_scale` (e.g. the original COLMAP world)."""
+    applied = capture.source.get("applied_transform")
+    forward = Similarity() if applied is None else Similarity.from_matrix(np.vstack([np.asarray(applied), [0, 0, 0, 1]])[:4])
+    scale = capture.source.get("applied_scale")
+    if scale is not None:
+        forward = Similarity(float(scale)).compose(forward)
+    return forward.inverse()
+
+
+def write_nerfstudio(capture: Capture, folder: str | Path, downscales: Sequence[int] = (),
+                     extra: dict[str, Any] | None = None) -> Path:
+    """Write a capture in the FruitNeRF layout (in its input world frame); returns transforms.json's path.
+
+    PNG images and 0/255 masks, optional images_<d>/ and semantics_<d>/ copies, and fruits.json /
+    scene.json when the capture has truth, a fruit spec or a stored ROI. `extra` adds top-level keys.
+    """
+    root = Path(folder)
+    cap = capture if capture.to_input.is_identity() else capture.transformed(capture.to_input)
+    cams = cap.cameras
+    stems = [str(Path(n).with_suffix("")) for n in cap.names]
+    if len(set(stems)) != len(stems):
+        raise DatasetError(f"{root}: image names must be unique without their suffix; got duplicates")
+
+    for factor in (1, *downscales):
+        small = cap.downscaled(factor)
+        suffix = "" if factor == 1 else f"_{factor}"
+        for i, stem in enumerate(stems):
+            write_image(root / f"images{suffix}" / f"{stem}.png", small.images[i])
+            if small.masks is not None:
+                write_mask(root / f"semantics{suffix}" / f"{stem}.png", small.masks[i])
+
+    shared = {k: getattr(cams, k) for k in ("fx", "fy", "cx", "cy")}
+    is_shared = all(np.all(v == v[0]) for v in shared.values())
+    meta: dict[str, Any] = {"camera_model": "PINHOLE", "w": cams.width, "h": cams.height}
+    if is_shared:
+        meta.update(fl_x=float(cams.fx[0]), fl_y=float(cams.fy[0]), cx=float(cams.cx[0]), cy=float(cams.cy[0]))
+    for key in ("applied_transform", "applied_scale"):
+        if cap.source.get(key) is not None:
+            meta[key] = cap.source[key]
+    frames = []
+    for i, stem in enumerate(stems):
+        frame: dict[str, Any] = {
+            "file_path": f"images/{stem}.png",
+            "transform_matrix": opencv_to_opengl_c2w(cams.c2w[i]).tolist(),
+        }
+        if cap.masks is not None:
+            frame["semantic_path"] = f"semantics/{stem}.png"
+        if not is_shared:
+            frame.update(fl_x=float(cams.fx[i]), fl_y=float(cams.fy[i]), cx=float(cams.cx[i]), cy=float(cams.cy[i]))
+        frames.append(frame)
+    meta["frames"] = frames
+    meta.update(extra or {})
+
+    if cap.truth is not None:
+        t = cap.truth
+        write_json(root / FRUITS, {"fruits": [
+            {"id": int(t.ids[k]), "centre": t.centres[k].tolist(), "radii": t.radii[k].tolist(),
+             "on_tree": bool(t.on_tree[k]), "in_roi": bool(t.in_roi[k]), "n_views": int(t.n_views[k])}
+            for k in range(len(t.ids))
+        ]})
+    scene = dict(cap.source.get("scene") or {})
+    if cap.source.get("roi") or scene:
+        scene["roi"] = cap.roi.to_list()
+    if cap.fruit is not None:
+        f = cap.fruit
+        scene["fruit"] = {"name": f.name, "shape": f.shape, "radius": f.radius, "axes": list(f.axes)}
+    if scene:
+        write_json(root / SCENE, scene)
+    tf_path = root / TRANSFORMS
+    write_json(tf_path, meta)
+    return tf_path

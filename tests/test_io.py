@@ -1,0 +1,249 @@
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from fruitsplat.capture import Capture
+from fruitsplat.errors import DatasetError
+from fruitsplat.frames import opencv_to_opengl_c2w
+from fruitsplat.io import LoadOptions, read_colmap, read_nerfstudio, write_nerfstudio
+from fruitsplat.io.colmap import write_colmap
+from fruitsplat.io.images import read_mask
+from fruitsplat.io.nerfstudio import source_frame
+from scenes import small_capture
+
+
+def quantised(cap: Capture) -> Capture:
+    """What an 8-bit PNG round trip can preserve."""
+    cap.images = np.round(cap.images * 255) / 255
+    return cap
+
+
+@pytest.fixture
+def dataset(tmp_path) -> tuple[Capture, Path]:
+    cap = quantised(small_capture(n_views=5))
+    write_nerfstudio(cap, tmp_path / "ds")
+    return cap, tmp_path / "ds"
+
+
+def test_round_trip_is_lossless(dataset):
+    cap, root = dataset
+    back = read_nerfstudio(root)
+    assert back.names == cap.names
+    np.testing.assert_allclose(back.cameras.c2w, cap.cameras.c2w, atol=1e-12)
+    for key in ("fx", "fy", "cx", "cy"):
+        np.testing.assert_allclose(getattr(back.cameras, key), getattr(cap.cameras, key))
+    np.testing.assert_allclose(back.images, cap.images, atol=1e-6)
+    np.testing.assert_array_equal(back.masks, cap.masks)
+    assert back.fruit == cap.fruit
+
+
+def test_round_trip_per_frame_intrinsics_and_applied_transform(tmp_path):
+    cap = quantised(small_capture(n_views=4))
+    cap.cameras.fx = cap.cameras.fx * np.array([1.0, 1.1, 0.9, 1.05])
+    applied = [[0.0, 1.0, 0.0, 0.5], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, -2.0]]
+    cap.source["applied_transform"] = applied
+    cap.source["applied_scale"] = 0.5
+    write_nerfstudio(cap, tmp_path / "ds")
+    meta = json.loads((tmp_path / "ds" / "transforms.json").read_text())
+    assert "fl_x" in meta["frames"][0] and "fl_x" not in meta
+    assert meta["applied_transform"] == applied and meta["applied_scale"] == 0.5
+    back = read_nerfstudio(tmp_path / "ds")
+    np.testing.assert_allclose(back.cameras.fx, cap.cameras.fx)
+    # source_frame undoes applied_scale * applied_transform
+    p = np.array([[1.0, 2.0, 3.0]])
+    fwd = 0.5 * (p @ np.array(applied)[:, :3].T + np.array(applied)[:, 3])
+    np.testing.assert_allclose(source_frame(back).apply_points(fwd), p, atol=1e-12)
+
+
+def test_downscaled_folders_are_used_with_scaled_intrinsics(tmp_path):
+    cap = quantised(small_capture(n_views=3, width=64, height=48))
+    write_nerfstudio(cap, tmp_path / "ds", downscales=(2,))
+    assert (tmp_path / "ds" / "images_2").is_dir() and (tmp_path / "ds" / "semantics_2").is_dir()
+    small = read_nerfstudio(tmp_path / "ds", LoadOptions(downscale=2))
+    expected = cap.downscaled(2)
+    assert small.images.shape == (3, 24, 32, 3)
+    np.testing.assert_allclose(small.cameras.fx, cap.cameras.fx / 2)
+    np.testing.assert_allclose(small.cameras.cx, cap.cameras.cx / 2)
+    np.testing.assert_allclose(small.images, expected.images, atol=1 / 255 + 1e-6)
+    # without images_4 the reader downscales itself
+    tiny = read_nerfstudio(tmp_path / "ds", LoadOptions(downscale=4))
+    assert tiny.images.shape == (3, 12, 16, 3)
+
+
+def test_mask_encodings(tmp_path):
+    m = np.zeros((6, 8), np.uint8)
+    m[2:4, 3:6] = 1
+    cv2.imwrite(str(tmp_path / "zero_one.png"), m)
+    cv2.imwrite(str(tmp_path / "zero_255.png"), m * 255)
+    rgb = np.zeros((6, 8, 3), np.uint8)
+    rgb[..., 2] = m * 255  # cv2 writes BGR: channel 2 is the file's first (red) channel
+    rgb[..., 0] = 255  # blue full everywhere must be ignored
+    cv2.imwrite(str(tmp_path / "rgb.png"), rgb)
+    big = cv2.resize(m * 255, (80, 60), interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(tmp_path / "mask.jpg"), big, [cv2.IMWRITE_JPEG_QUALITY, 60])
+    for name in ("zero_one.png", "zero_255.png", "rgb.png"):
+        np.testing.assert_array_equal(read_mask(tmp_path / name), m.astype(np.float32), err_msg=name)
+    jpg = read_mask(tmp_path / "mask.jpg")
+    assert set(np.unique(jpg).tolist()) <= {0.0, 1.0}
+    expected = cv2.resize(m, (80, 60), interpolation=cv2.INTER_NEAREST)
+    assert (jpg != expected).mean() < 0.02
+
+
+def _edit_transforms(root: Path, edit) -> None:
+    path = root / "transforms.json"
+    meta = json.loads(path.read_text())
+    edit(meta)
+    path.write_text(json.dumps(meta))
+
+
+def test_missing_and_empty_transforms(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="transforms.json: file not found"):
+        read_nerfstudio(tmp_path / "empty")
+    (tmp_path / "empty" / "transforms.json").write_text("")
+    with pytest.raises(DatasetError, match="empty"):
+        read_nerfstudio(tmp_path / "empty")
+    (tmp_path / "empty" / "transforms.json").write_text('{"frames": []}')
+    with pytest.raises(DatasetError, match="non-empty list"):
+        read_nerfstudio(tmp_path / "empty")
+
+
+def test_missing_image_and_mask_files_are_named(dataset):
+    _, root = dataset
+    (root / "semantics" / "view_002.png").unlink()
+    (root / "semantics" / "view_004.png").unlink()
+    with pytest.raises(DatasetError, match=r"2 of 5 frames have no mask file: .*view_002.png.*view_004.png"):
+        read_nerfstudio(root)
+    assert read_nerfstudio(root, LoadOptions(masks=False)).masks is None
+    (root / "images" / "view_001.png").unlink()
+    with pytest.raises(DatasetError, match=r"view_001.png: file not found"):
+        read_nerfstudio(root, LoadOptions(masks=False))
+
+
+def test_mask_size_mismatch_resized_with_warning_or_refused(dataset):
+    cap, root = dataset
+    path = root / "semantics" / "view_000.png"
+    cv2.imwrite(str(path), cv2.resize((cap.masks[0] * 255).astype(np.uint8), (128, 96), interpolation=cv2.INTER_NEAREST))
+    with pytest.warns(UserWarning, match="view_000.png: mask is 128x96, image is 64x48"):
+        back = read_nerfstudio(root)
+    np.testing.assert_array_equal(back.masks[0], cap.masks[0])
+    cv2.imwrite(str(path), np.zeros((40, 40), np.uint8))
+    with pytest.raises(DatasetError, match="different aspect ratio"):
+        read_nerfstudio(root)
+
+
+def test_corrupt_image(dataset):
+    _, root = dataset
+    (root / "images" / "view_003.png").write_bytes(b"\x89PNG not really")
+    with pytest.raises(DatasetError, match="view_003.png: not a readable image"):
+        read_nerfstudio(root)
+
+
+def test_unknown_camera_model(dataset):
+    _, root = dataset
+    _edit_transforms(root, lambda m: m.update(camera_model="EQUIRECTANGULAR"))
+    with pytest.raises(DatasetError, match="unknown camera_model 'EQUIRECTANGULAR'"):
+        read_nerfstudio(root)
+
+
+def test_non_invertible_transform(dataset):
+    _, root = dataset
+
+    def break_frame(meta):
+        meta["frames"][2]["transform_matrix"][0][:3] = [0, 0, 0]
+
+    _edit_transforms(root, break_frame)
+    with pytest.raises(DatasetError, match=r"frame 2 .*view_002.png.*not invertible"):
+        read_nerfstudio(root)
+
+
+def test_distortion_is_undistorted_or_refused(dataset):
+    cap, root = dataset
+    _edit_transforms(root, lambda m: m.update(camera_model="OPENCV", k1=-0.2, k2=0.05))
+    with pytest.raises(DatasetError, match="lens distortion"):
+        read_nerfstudio(root, LoadOptions(undistort=False))
+    und = read_nerfstudio(root)
+    assert und.images.shape == cap.images.shape
+    assert np.abs(und.images - cap.images).mean() > 1e-3  # pixels moved
+    assert not np.allclose(und.cameras.fx, cap.cameras.fx)  # the new pinhole K is returned
+    assert und.masks.min() >= 0 and und.masks.max() <= 1
+
+
+def test_opencv_opengl_and_colmap_projections_agree(tmp_path):
+    import pycolmap
+
+    cap = small_capture(n_views=4)
+    point = np.array([0.15, -0.05, 0.75])
+    root = tmp_path / "ds"
+    write_nerfstudio(cap, root)
+    meta = json.loads((root / "transforms.json").read_text())
+    write_colmap(cap, tmp_path / "colmap_bin")
+    write_colmap(cap, tmp_path / "colmap_txt", text=True)
+    rec = pycolmap.Reconstruction(str(tmp_path / "colmap_bin"))
+    for i in range(len(cap)):
+        uv_cv = cap.cameras.project(i, point[None])[0][0]
+        # OpenGL: camera looks down -z, y up
+        c2w_gl = np.asarray(meta["frames"][i]["transform_matrix"])
+        x, y, z = (np.linalg.inv(c2w_gl) @ np.append(point, 1))[:3]
+        uv_gl = [meta["fl_x"] * x / -z + meta["cx"], meta["cy"] - meta["fl_y"] * y / -z]
+        image = rec.find_image_with_name(cap.names[i])
+        uv_colmap = rec.camera(image.camera_id).img_from_cam(image.cam_from_world() * point)
+        np.testing.assert_allclose(uv_gl, uv_cv, atol=1e-9)
+        np.testing.assert_allclose(uv_colmap, uv_cv, atol=1e-6)
+
+
+@pytest.mark.parametrize("model", ["colmap_bin", "colmap_txt"])
+def test_read_colmap_model(tmp_path, model):
+    cap = quantised(small_capture(n_views=4))
+    write_nerfstudio(cap, tmp_path / "ds")
+    write_colmap(cap, tmp_path / "ds" / "sparse" / "0", text=model == "colmap_txt")
+    (tmp_path / "ds" / "transforms.json").unlink()
+    back = read_colmap(tmp_path / "ds")
+    assert back.names == cap.names
+    np.testing.assert_allclose(back.cameras.c2w, cap.cameras.c2w, atol=1e-9)
+    np.testing.assert_allclose(back.cameras.fx, cap.cameras.fx)
+    np.testing.assert_array_equal(back.masks, cap.masks)
+
+
+def test_colmap_folder_without_model(tmp_path):
+    (tmp_path / "images").mkdir()
+    with pytest.raises(DatasetError, match="no COLMAP model found"):
+        read_colmap(tmp_path)
+    (tmp_path / "sparse" / "0").mkdir(parents=True)
+    (tmp_path / "sparse" / "0" / "cameras.bin").write_bytes(b"junk")
+    with pytest.raises(DatasetError, match="could not read the COLMAP model"):
+        read_colmap(tmp_path)
+
+
+def test_writes_leave_no_temp_files(dataset):
+    _, root = dataset
+    assert not list(root.rglob("*.tmp"))
+
+
+def test_pycolmap_import_order_guard():
+    """Importing fruitsplat (any module) brings numpy and cv2 in before anything can import pycolmap."""
+    code = """
+import sys
+order = []
+class Spy:
+    def find_spec(self, name, path=None, target=None):
+        if name in ("numpy", "cv2", "pycolmap"):
+            order.append(name)
+        return None
+sys.meta_path.insert(0, Spy())
+import fruitsplat
+assert {"numpy", "cv2"} <= set(order), f"the package __init__ must import numpy and cv2 first: {order}"
+import fruitsplat.io.colmap, fruitsplat.io.sfm, fruitsplat.app
+import pycolmap
+assert order.index("numpy") < order.index("pycolmap") and order.index("cv2") < order.index("pycolmap"), order
+print("ok", order)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("ok")

@@ -1,0 +1,19 @@
+import pytest
+
+tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_every_subpackage_is_listed_in_pyproject():
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "fruitsplat").rglob("__init__.py")}
+    assert found | {"fruitsplat.conf"} == listed
+
+
+def test_conf_dir_is_found():
+    from fruitsplat.app import conf_dir
+
+    assert (conf_dir() / "config.yaml").is_file()
+    assert (conf_dir() / "data" / "folder.yaml").is_file()

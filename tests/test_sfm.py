@@ -1,0 +1,55 @@
+import numpy as np
+import pytest
+
+from fruitsplat.errors import SfMError
+from fruitsplat.io import SfMOptions, read_nerfstudio, run_sfm
+from fruitsplat.io.images import write_image
+from scenes import render_scene, ring_cameras
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising |s R src + t - dst|."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    u, sig, vt = np.linalg.svd(b.T @ a / len(src))
+    d = np.diag([1, 1, np.sign(np.linalg.det(u @ vt))])
+    rot = u @ d @ vt
+    scale = np.trace(np.diag(sig) @ d) / a.var(0).sum()
+    return scale, rot, mu_d - scale * rot @ mu_s
+
+
+@pytest.fixture(scope="module")
+def unposed(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sfm")
+    cams = ring_cameras(20, 3.2, 1.8, (0, 0, 0.4), 400, 300)
+    images, _ = render_scene(cams, np.array([[0.0, 0.0, 0.8]]), 0.12)
+    for i, im in enumerate(images):
+        write_image(root / "images" / f"view_{i:03d}.png", im)
+    return root, cams
+
+
+def test_sfm_registers_views_and_recovers_centres(unposed):
+    root, cams = unposed
+    report = run_sfm(root, SfMOptions(matcher="exhaustive", max_num_features=4000))
+    assert report.n_registered >= 0.9 * report.n_images
+    assert (root / "transforms.json").is_file() and (root / "sparse" / "0").is_dir()
+    cap = read_nerfstudio(root)  # the next run skips SfM: the layout is complete
+    assert len(cap) == report.n_registered and cap.points is not None
+    truth = np.stack([cams.centres[int(n[5:8])] for n in cap.names])
+    s, rot, t = umeyama(cap.cameras.centres, truth)
+    aligned = s * cap.cameras.centres @ rot.T + t
+    rms = np.sqrt(((aligned - truth) ** 2).sum(1).mean())
+    assert rms < 0.02 * 3.2, f"camera centres off by {rms:.3f} after similarity alignment"
+    # the recovered orientations agree too: forward axes after rotation
+    fwd = cap.cameras.forward @ rot.T
+    truth_fwd = np.stack([cams.forward[int(n[5:8])] for n in cap.names])
+    assert np.degrees(np.arccos(np.clip((fwd * truth_fwd).sum(1), -1, 1))).max() < 2.0
+
+
+def test_sfm_fails_loudly_when_too_few_images_register(tmp_path):
+    rng = np.random.default_rng(0)
+    for i in range(4):  # unrelated noise images share no geometry
+        write_image(tmp_path / "images" / f"noise_{i}.png", rng.random((120, 160, 3)))
+    with pytest.raises(SfMError, match=r"registered \d+ of 4 images"):
+        run_sfm(tmp_path, SfMOptions(max_num_features=500))
+    assert not (tmp_path / "transforms.json").exists()
