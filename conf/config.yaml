@@ -1,7 +1,11 @@
-# Root config. Select a dataset with data=folder|colmap and data.path=...
+# Root config of `fruitsplat`. The default data is the synthetic apple tree; real data:
+# data=folder data.path=DIR (FruitNeRF/nerfstudio layout) or data=colmap data.path=DIR.
 defaults:
   - fruitsplat_schema
-  - data: folder
+  - data: synthetic
+  - scene: apple
+  - cameras: hemisphere
+  - render: default
   - _self_
 
 device: auto

@@ -54,7 +54,8 @@ def run(cfg: DictConfig) -> dict:
 
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
-    capture = load_capture(OmegaConf.to_object(cfg.data))
+    conf = OmegaConf.to_object(cfg)
+    capture = load_capture(conf.data, conf.scene, conf.cameras, conf.render)
     print(summarize(capture))
     return {"capture": capture}
 
@@ -81,3 +82,26 @@ def _fail(message: str) -> None:
 
 def main() -> None:
     _hydra_main()
+
+
+@hydra.main(version_base=None, config_path=str(conf_dir()), config_name="synth")
+def _hydra_synth(cfg: DictConfig) -> None:
+    from fruitsplat.synth.dataset import generate
+
+    try:
+        conf = OmegaConf.to_object(cfg)
+        report = generate(conf.scene, conf.cameras, conf.render, Path(conf.out), overwrite=conf.overwrite)
+    except MissingMandatoryValue as e:
+        _fail(f"config key '{e.full_key}' is required; set it on the command line, e.g. {e.full_key}=...")
+    except (FruitsplatError, FileExistsError, ValueError) as e:
+        _fail(str(e))
+    print(
+        f"wrote {report.path}: {report.n_fruit_truth} fruit on the tree in the ROI, {report.n_distractors} distractors; "
+        f"{100 * report.visible_3plus:.1f}% seen in >= 3 views, {report.mean_fruit_px:.1f} px per seen fruit; "
+        f"{report.render_seconds:.1f} s"
+    )
+
+
+def synth_main() -> None:
+    """`fruitsplat-synth`: generate one synthetic dataset (see conf/synth.yaml)."""
+    _hydra_synth()

@@ -11,6 +11,7 @@ from omegaconf import MISSING
 from fruitsplat.capture import ViewSelection
 from fruitsplat.io.nerfstudio import LoadOptions
 from fruitsplat.io.sfm import SfMOptions
+from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
 
 
 @dataclass
@@ -27,7 +28,7 @@ class ViewsConfig:
 class DataConfig(LoadOptions):
     """A dataset folder; `kind` picks the reader."""
 
-    kind: str = MISSING  # folder | colmap
+    kind: str = MISSING  # folder | colmap | synthetic
     path: str = MISSING
     views: ViewsConfig = field(default_factory=ViewsConfig)
 
@@ -44,11 +45,34 @@ class ColmapDataConfig(DataConfig):
 
 
 @dataclass
+class SyntheticDataConfig(DataConfig):
+    """The generated dataset of the root config's `scene`, `cameras` and `render`; `path` is set from the cache."""
+
+    kind: str = "synthetic"
+    path: str = ""
+    cache_dir: str = "~/.cache/fruitsplat/synthetic"
+
+
+@dataclass
 class FruitsplatConfig:
     data: DataConfig = MISSING
+    scene: SceneParams = MISSING  # synthetic scene preset (used by data=synthetic)
+    cameras: CameraParams = MISSING
+    render: RenderParams = MISSING
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     threads: int = 0  # torch CPU threads; 0 keeps torch's default
     seed: int = 0
+
+
+@dataclass
+class SynthConfig:
+    """`fruitsplat-synth`: generate one synthetic dataset into `out`."""
+
+    scene: SceneParams = MISSING
+    cameras: CameraParams = MISSING
+    render: RenderParams = MISSING
+    out: str = MISSING
+    overwrite: bool = False
 
 
 def register_configs() -> None:
@@ -57,3 +81,8 @@ def register_configs() -> None:
     cs.store(name="fruitsplat_schema", node=FruitsplatConfig)
     cs.store(group="data", name="folder_schema", node=DataConfig)
     cs.store(group="data", name="colmap_schema", node=ColmapDataConfig)
+    cs.store(group="data", name="synthetic_schema", node=SyntheticDataConfig)
+    cs.store(group="scene", name="scene_schema", node=SceneParams)
+    cs.store(group="cameras", name="cameras_schema", node=CameraParams)
+    cs.store(group="render", name="render_schema", node=RenderParams)
+    cs.store(name="synth_schema", node=SynthConfig)

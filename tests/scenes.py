@@ -7,6 +7,7 @@ import open3d as o3d
 
 from fruitsplat.capture import ROI, Cameras, Capture, FruitSpec
 from fruitsplat.frames import look_at_c2w
+from fruitsplat.synth.texture import fractal_noise
 
 
 def ring_cameras(n: int, radius: float, height: float, target, width: int, height_px: int,
@@ -32,28 +33,6 @@ def _sphere(centre, r) -> o3d.t.geometry.TriangleMesh:
     return o3d.t.geometry.TriangleMesh.from_legacy(mesh)
 
 
-def _lattice(idx: np.ndarray, seed: int) -> np.ndarray:
-    h = (idx[..., 0] * 73856093) ^ (idx[..., 1] * 19349663) ^ (idx[..., 2] * 83492791) ^ seed
-    return (h[..., None] * np.array([2654435761, 40503, 1013904223])) % 1000 / 1000.0
-
-
-def _texture(points: np.ndarray, seed: int) -> np.ndarray:
-    """Smooth colour value noise at two scales (trilinear over hashed lattice values): blobs for SIFT."""
-    out = np.zeros((len(points), 3))
-    for cell, weight in ((0.3, 0.6), (0.08, 0.4)):
-        q = points / cell
-        base = np.floor(q).astype(np.int64)
-        f = q - base
-        f = f * f * (3 - 2 * f)  # smoothstep: no creases at cell borders
-        acc = np.zeros_like(out)
-        for corner in np.ndindex(2, 2, 2):
-            c = np.asarray(corner)
-            w = np.prod(np.where(c, f, 1 - f), axis=1)
-            acc += w[:, None] * _lattice(base + c, seed)
-        out += weight * acc
-    return out
-
-
 def render_scene(cameras: Cameras, fruit_centres: np.ndarray, fruit_radius: float, seed: int = 0):
     """RGB (N, H, W, 3) and fruit masks (N, H, W) of a textured ground, three boxes and red spheres."""
     scene = o3d.t.geometry.RaycastingScene()
@@ -69,9 +48,9 @@ def render_scene(cameras: Cameras, fruit_centres: np.ndarray, fruit_radius: floa
         gid = hits["geometry_ids"].numpy()
         hit = np.isfinite(t)
         p = o + d * np.where(hit, t, 0)[:, None]
-        rgb = np.where(hit[:, None], _texture(p, seed), [0.55, 0.7, 0.95])
+        rgb = np.where(hit[:, None], fractal_noise(p, (0.3, 0.08), (0.6, 0.4), seed), [0.55, 0.7, 0.95])
         is_fruit = np.isin(gid, list(fruit_ids)) & hit
-        rgb[is_fruit] = [0.8, 0.1, 0.1] * (0.7 + 0.3 * _texture(p[is_fruit], seed + 1))
+        rgb[is_fruit] = [0.8, 0.1, 0.1] * (0.7 + 0.3 * fractal_noise(p[is_fruit], (0.3, 0.08), (0.6, 0.4), seed + 1))
         images.append(rgb.reshape(cameras.height, cameras.width, 3).astype(np.float32))
         masks.append(is_fruit.reshape(cameras.height, cameras.width).astype(np.float32))
     return np.stack(images), np.stack(masks)

@@ -16,12 +16,23 @@ __all__ = ["LoadOptions", "SfMOptions", "load_capture", "read_colmap", "read_ner
 log = logging.getLogger(__name__)
 
 
-def load_capture(data) -> Capture:
-    """Load the dataset a `data` config (conf/data/*.yaml, or `fruitsplat.config.DataConfig`) points at."""
-    root = Path(data.path).expanduser()
+def load_capture(data, scene=None, cameras=None, render=None) -> Capture:
+    """Load the dataset a `data` config (conf/data/*.yaml, or `fruitsplat.config.DataConfig`) points at.
+
+    data.kind=synthetic generates (or reuses from `data.cache_dir`) the dataset of the `scene`,
+    `cameras` and `render` params (fruitsplat.synth.config) and then reads it like any folder.
+    """
+    if data.kind == "synthetic":
+        from fruitsplat.synth.dataset import cached
+
+        if scene is None or cameras is None or render is None:
+            raise DatasetError("data.kind=synthetic needs the scene, cameras and render configs")
+        root = cached(scene, cameras, render, data.cache_dir)
+    else:
+        root = Path(data.path).expanduser()
     if not root.exists():
         raise DatasetError(f"data.path={root}: folder not found")
-    if data.kind == "folder":
+    if data.kind in ("folder", "synthetic"):
         capture = read_nerfstudio(root, data)
     elif data.kind == "colmap":
         if (root / TRANSFORMS).is_file():
@@ -37,7 +48,9 @@ def load_capture(data) -> Capture:
         else:
             raise DatasetError(f"{root}: no transforms.json and no COLMAP model, and data.sfm.run is false")
     else:
-        raise DatasetError(f"data.kind must be 'folder' or 'colmap' here, got {data.kind!r}")
+        raise DatasetError(f"data.kind must be 'folder', 'colmap' or 'synthetic', got {data.kind!r}")
+    if data.kind == "synthetic":
+        capture.source["format"] = "synthetic"
     views = data.views
     idx = select_views(len(capture), views.mode, views.n, views.every, views.seed)
     return capture if len(idx) == len(capture) else capture.subset(idx)

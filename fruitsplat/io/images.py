@@ -81,7 +81,7 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(np.asarray(image) * 255.0), 0, 255).astype(np.uint8)
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
+def write_bytes_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -99,7 +99,7 @@ def write_image(path: Path, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(path.suffix or ".png", bgr)
     if not ok:
         raise DatasetError(f"{path}: could not encode image")
-    _atomic_bytes(path, buf.tobytes())
+    write_bytes_atomic(path, buf.tobytes())
 
 
 def write_mask(path: Path, mask: np.ndarray) -> None:
@@ -107,12 +107,12 @@ def write_mask(path: Path, mask: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", to_uint8(mask))
     if not ok:
         raise DatasetError(f"{path}: could not encode mask")
-    _atomic_bytes(path, buf.tobytes())
+    write_bytes_atomic(path, buf.tobytes())
 
 
 def write_json(path: Path, obj: Any) -> None:
     """JSON written atomically (temp file + rename), so a crash never leaves half a file."""
-    _atomic_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+    write_bytes_atomic(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
 def undistort(image: np.ndarray, K: np.ndarray, dist: dict[str, float], model: str,

@@ -274,11 +274,12 @@ def source_frame(capture: Capture) -> Similarity:
 
 
 def write_nerfstudio(capture: Capture, folder: str | Path, downscales: Sequence[int] = (),
-                     extra: dict[str, Any] | None = None) -> Path:
+                     extra: dict[str, Any] | None = None, frame_extras: Sequence[dict] | None = None) -> Path:
     """Write a capture in the FruitNeRF layout (in its input world frame); returns transforms.json's path.
 
     PNG images and 0/255 masks, optional images_<d>/ and semantics_<d>/ copies, and fruits.json /
-    scene.json when the capture has truth, a fruit spec or a stored ROI. `extra` adds top-level keys.
+    scene.json when the capture has truth, a fruit spec or a stored ROI. `extra` adds top-level keys,
+    `frame_extras` one dict of keys per frame (e.g. nerfstudio's depth_file_path).
     """
     root = Path(folder)
     cap = capture if capture.to_input.is_identity() else capture.transformed(capture.to_input)
@@ -311,6 +312,8 @@ def write_nerfstudio(capture: Capture, folder: str | Path, downscales: Sequence[
         }
         if cap.masks is not None:
             frame["semantic_path"] = f"semantics/{stem}.png"
+        if frame_extras is not None:
+            frame.update(frame_extras[i])
         if not is_shared:
             frame.update(fl_x=float(cams.fx[i]), fl_y=float(cams.fy[i]), cx=float(cams.cx[i]), cy=float(cams.cy[i]))
         frames.append(frame)

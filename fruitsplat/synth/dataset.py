@@ -1,0 +1,164 @@
+"""Scene, camera and render params -> a dataset folder in the FruitNeRF layout with ground truth, cached by config.
+
+Besides the foundation's layout (transforms.json, images/, semantics/) it writes instances/ (16-bit
+PNG, fruit id + 1, 0 elsewhere), depths/ (16-bit PNG, millimetres along the optical axis, the
+nerfstudio depth convention), fruits.json, scene.json and contact_sheet.png. Generation happens in
+a temporary folder renamed into place at the end, so a dataset folder is always complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from enum import Enum
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from fruitsplat.capture import Capture, FruitSpec
+from fruitsplat.io.images import write_bytes_atomic, to_uint8, write_json
+from fruitsplat.io.nerfstudio import FRUITS, SCENE, TRANSFORMS, write_nerfstudio
+from fruitsplat.synth.cameras import place_cameras
+from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
+from fruitsplat.synth.render import Renderer
+from fruitsplat.synth.scene import MAIN_TREE, Scene, build_scene
+
+GENERATOR_VERSION = 1  # bump when the generator's output changes for the same config
+DEPTH_SCALE = 1e-3  # metres per depth-PNG unit
+CONTACT_SHEET = "contact_sheet.png"
+
+
+def _jsonable(obj):
+    if isinstance(obj, Enum):
+        return obj.value
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+def params_dict(scene: SceneParams, cameras: CameraParams, render: RenderParams) -> dict:
+    return _jsonable({"version": GENERATOR_VERSION, "scene": asdict(scene), "cameras": asdict(cameras),
+                      "render": asdict(render)})
+
+
+def cache_key(scene: SceneParams, cameras: CameraParams, render: RenderParams) -> str:
+    blob = json.dumps(params_dict(scene, cameras, render), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]
+
+
+@dataclass
+class SynthReport:
+    path: Path
+    n_fruit_truth: int  # on the tree and in the ROI
+    n_distractors: int  # fallen or on the neighbour tree
+    visible_3plus: float  # share of truth fruit seen (>= min_visible_pixels) in at least 3 views
+    mean_fruit_px: float  # mean visible pixels per seen truth fruit and view
+    render_seconds: float
+    reused: bool = False
+
+
+def _write_png16(path: Path, image: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", image.astype(np.uint16))
+    if not ok:
+        raise OSError(f"{path}: could not encode PNG")
+    write_bytes_atomic(path, buf.tobytes())
+
+
+def contact_sheet(images: np.ndarray, masks: np.ndarray, n: int) -> np.ndarray:
+    """Top row: n views; bottom row: the same views with the fruit mask tinted. (2H, nW, 3) float."""
+    idx = np.linspace(0, len(images) - 1, min(n, len(images))).round().astype(int)
+    top = np.concatenate(list(images[idx]), axis=1)
+    tint = images[idx] * 0.35 + masks[idx, ..., None] * np.array([1.0, 0.9, 0.0]) * 0.65
+    return np.concatenate([top, np.concatenate(list(tint), axis=1)], axis=0)
+
+
+def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParams, out: str | Path,
+             overwrite: bool = False, progress: bool = True) -> SynthReport:
+    """Generate the dataset into `out` (refuses to replace an existing one unless `overwrite`)."""
+    out = Path(out)
+    if (out / TRANSFORMS).exists() and not overwrite:
+        raise FileExistsError(f"{out}: a dataset exists already; pass overwrite=True to replace it")
+    start = time.perf_counter()
+    scene = build_scene(scene_p)
+    cams = place_cameras(camera_p, scene.crown_centre, scene.crown_radii)
+    renderer = Renderer(scene, render_p)
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    n = len(cams)
+    images = np.empty((n, cams.height, cams.width, 3), np.float32)
+    masks = np.empty((n, cams.height, cams.width), np.float32)
+    pixels = np.zeros((n, len(scene.fruit)), np.int64)  # visible pixels per view and fruit
+    names = [f"view_{i:04d}.png" for i in range(n)]
+    for i in tqdm(range(n), desc=f"render {scene_p.fruit.name}", unit="view", disable=not progress):
+        view = renderer.render(cams, i)
+        images[i], masks[i] = view.rgb, view.mask
+        ids = view.instance[view.instance >= 0]
+        pixels[i] = np.bincount(ids, minlength=len(scene.fruit))
+        _write_png16(tmp / "instances" / names[i], view.instance + 1)
+        _write_png16(tmp / "depths" / names[i], np.clip(np.rint(view.depth / DEPTH_SCALE), 0, 65535))
+    render_seconds = time.perf_counter() - start
+
+    fr = scene.fruit
+    in_roi = scene.roi.contains(fr.centres)
+    n_views = (pixels >= render_p.min_visible_pixels).sum(0)
+    f = scene_p.fruit
+    capture = Capture(images=images, cameras=cams, names=names, roi=scene.roi, masks=masks,
+                      fruit=FruitSpec(f.name, f.shape.value if isinstance(f.shape, Enum) else f.shape,
+                                      f.radius, tuple(f.axes)))
+    frame_extras = [{"depth_file_path": f"depths/{nm}", "instance_path": f"instances/{nm}"} for nm in names]
+    write_nerfstudio(capture, tmp, extra={"depth_unit_scale_factor": DEPTH_SCALE}, frame_extras=frame_extras)
+    write_json(tmp / FRUITS, {"fruits": [
+        {"id": k, "centre": fr.centres[k].round(6).tolist(), "radii": fr.radii[k].round(6).tolist(),
+         "rotation": fr.rotations[k].round(6).tolist(), "type": f.name, "on_tree": bool(fr.on_tree[k]),
+         "tree": "main" if fr.tree[k] == MAIN_TREE else "neighbour", "in_roi": bool(in_roi[k]),
+         "n_views": int(n_views[k])}
+        for k in range(len(fr))
+    ]})
+    write_json(tmp / SCENE, {
+        "generator": "fruitsplat.synth", **params_dict(scene_p, camera_p, render_p),
+        "seed": scene_p.seed, "roi": scene.roi.to_list(),
+        "fruit": {"name": f.name, "shape": capture.fruit.shape, "radius": f.radius, "axes": list(f.axes)},
+    })
+    sheet = contact_sheet(images, masks, render_p.contact_sheet_views)
+    write_bytes_atomic(tmp / CONTACT_SHEET, cv2.imencode(".png", cv2.cvtColor(to_uint8(sheet), cv2.COLOR_RGB2BGR))[1].tobytes())
+    if out.exists() and overwrite:
+        shutil.rmtree(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.replace(tmp, out)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return _report(scene, in_roi, n_views, pixels, out, render_seconds)
+
+
+def _report(scene: Scene, in_roi, n_views, pixels, path: Path, seconds: float, reused=False) -> SynthReport:
+    truth = scene.fruit.on_tree & in_roi
+    seen = pixels[:, truth]
+    seen_px = seen[seen > 0]
+    return SynthReport(path, int(truth.sum()), int((~truth).sum()), float((n_views[truth] >= 3).mean()),
+                       float(seen_px.mean()) if seen_px.size else 0.0, seconds, reused)
+
+
+def cached(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParams, cache_dir: str | Path,
+           progress: bool = True) -> Path:
+    """The dataset for this config under `cache_dir`, generated on first use and reused afterwards."""
+    key = cache_key(scene_p, camera_p, render_p)
+    out = Path(cache_dir).expanduser() / f"{scene_p.fruit.name}-seed{scene_p.seed}-{key}"
+    if (out / TRANSFORMS).is_file():
+        return out
+    try:
+        generate(scene_p, camera_p, render_p, out, overwrite=False, progress=progress)
+    except OSError:
+        # a concurrent run (e.g. a parallel sweep) finished the same dataset first
+        if not (out / TRANSFORMS).is_file():
+            raise
+    return out

@@ -1,0 +1,102 @@
+"""Scene + Cameras -> per view RGB, exact fruit mask, fruit instance ids and depth, by ray casting with open3d (Embree).
+
+Shading: Lambert + ambient with shadow rays toward the sun; albedo from per-triangle colours, the
+ground from world-space noise; a sky gradient behind. RGB may be supersampled; mask, instance ids and
+depth come from the ray through each pixel centre, so they are exact for that ray.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fruitsplat.capture import Cameras
+from fruitsplat.synth.config import RenderParams
+from fruitsplat.synth.scene import FRUIT, GROUND, Scene, hsv_to_rgb
+from fruitsplat.synth.texture import fractal_noise
+
+SHADOW_EPS = 1e-3  # metres: shadow rays start this far off the surface
+GROUND_CELLS = (0.5, 0.12, 0.03)  # metres: soil/grass patches down to tufts
+GROUND_WEIGHTS = (0.4, 0.35, 0.25)
+GROUND_CONTRAST = 3.0  # gain on the noise that mixes dark and light ground: SfM needs strong texture
+
+
+@dataclass
+class View:
+    rgb: np.ndarray  # (H, W, 3) float32 in [0, 1]
+    mask: np.ndarray  # (H, W) float32, 1 on fruit
+    instance: np.ndarray  # (H, W) int32 fruit id, -1 elsewhere
+    depth: np.ndarray  # (H, W) float32 metres along the optical axis, 0 for sky
+
+
+class Renderer:
+    """Holds the ray-casting structure of one scene; `render(cameras, i)` gives one View."""
+
+    def __init__(self, scene: Scene, params: RenderParams):
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.scene, self.p = scene, params
+        mesh = o3d.t.geometry.TriangleMesh()
+        mesh.vertex.positions = o3d.core.Tensor(scene.mesh.vertices.astype(np.float32))
+        mesh.triangle.indices = o3d.core.Tensor(scene.mesh.triangles.astype(np.int32))
+        self.rc = o3d.t.geometry.RaycastingScene()
+        self.rc.add_triangles(mesh)
+        az, el = np.radians(params.sun_azimuth_deg), np.radians(params.sun_elevation_deg)
+        self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        dark, light = hsv_to_rgb(np.array([[0.2, 0.55, 0.28], [0.14, 0.45, 0.55]]))
+        self.ground_dark, self.ground_light = dark, light
+
+    def _cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
+        rays = self._o3d.core.Tensor(np.hstack([origins, dirs]).astype(np.float32))
+        hits = self.rc.cast_rays(rays)
+        return {k: hits[k].numpy() for k in ("t_hit", "primitive_ids", "primitive_normals")}
+
+    def _shade(self, origins: np.ndarray, dirs: np.ndarray, hits: dict) -> np.ndarray:
+        t = hits["t_hit"]
+        hit = np.isfinite(t)
+        rgb = np.empty((len(t), 3), np.float32)
+        up = np.clip(dirs[~hit, 2], 0, 1)[:, None] ** 0.5
+        rgb[~hit] = (1 - up) * np.asarray(self.p.sky_horizon) + up * np.asarray(self.p.sky_zenith)
+        prim = hits["primitive_ids"][hit].astype(np.int64)
+        points = origins[hit] + dirs[hit] * t[hit, None]
+        normals = hits["primitive_normals"][hit].astype(np.float64)
+        facing = np.sum(normals * dirs[hit], axis=1) > 0
+        normals[facing] *= -1  # leaves are two-sided: shade the side the camera sees
+        albedo = self.scene.mesh.albedo[prim].astype(np.float64)
+        on_ground = self.scene.mesh.label[prim] == GROUND
+        if on_ground.any():
+            noise = fractal_noise(points[on_ground, :2], GROUND_CELLS, GROUND_WEIGHTS, seed=self.scene.params.seed)
+            mix = np.clip((noise[:, :1] - 0.5) * GROUND_CONTRAST + 0.5, 0, 1)
+            albedo[on_ground] = (1 - mix) * self.ground_dark + mix * self.ground_light + 0.15 * (noise - 0.5)
+        lambert = np.clip(normals @ self.sun, 0, None)
+        if self.p.shadows:
+            lit_idx = np.flatnonzero(lambert > 0)
+            start = points[lit_idx] + normals[lit_idx] * SHADOW_EPS
+            rays = self._o3d.core.Tensor(np.hstack([start, np.broadcast_to(self.sun, start.shape)]).astype(np.float32))
+            occluded = self.rc.test_occlusions(rays).numpy().astype(bool)
+            lambert[lit_idx[occluded]] = 0.0
+        light = self.p.ambient + self.p.diffuse * lambert
+        rgb[hit] = np.clip(albedo * light[:, None], 0, 1)
+        return rgb
+
+    def render(self, cameras: Cameras, i: int) -> View:
+        h, w = cameras.height, cameras.width
+        origins, dirs = cameras.rays(i)
+        centre_hits = self._cast(origins, dirs)
+        s = max(1, int(self.p.supersample))
+        if s == 1:
+            rgb = self._shade(origins, dirs, centre_hits).reshape(h, w, 3)
+        else:
+            v, u = np.mgrid[0 : h * s, 0 : w * s]
+            o_ss, d_ss = cameras.rays_at(i, (u.ravel() + 0.5) / s, (v.ravel() + 0.5) / s)
+            rgb = self._shade(o_ss, d_ss, self._cast(o_ss, d_ss)).reshape(h, s, w, s, 3).mean((1, 3))
+        t = centre_hits["t_hit"]
+        hit = np.isfinite(t)
+        prim = np.where(hit, centre_hits["primitive_ids"], 0).astype(np.int64)
+        is_fruit = hit & (self.scene.mesh.label[prim] == FRUIT)
+        instance = np.where(is_fruit, self.scene.mesh.instance[prim], -1).astype(np.int32)
+        depth = np.where(hit, t * (dirs @ cameras.forward[i]), 0.0).astype(np.float32)
+        return View(rgb.astype(np.float32), is_fruit.reshape(h, w).astype(np.float32),
+                    instance.reshape(h, w), depth.reshape(h, w))

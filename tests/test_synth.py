@@ -1,0 +1,147 @@
+import hashlib
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from fruitsplat.app import conf_dir
+from fruitsplat.config import register_configs
+from fruitsplat.io import LoadOptions, SfMOptions, read_nerfstudio, run_sfm
+from fruitsplat.io.images import write_image
+from fruitsplat.synth.dataset import cached, generate
+from fruitsplat.synth.scene import MAIN_TREE, build_scene, _point_segment_distance
+
+PAPER_COUNTS = {"apple": 283, "pear": 250, "plum": 781, "lemon": 326, "peach": 152, "mango": 1150}
+SMALL = ["scene.fruit.count=40", "scene.leaves.count=2500", "scene.tree.crown_radii=[0.8,0.8,0.6]",
+         "scene.tree.crown_centre_height=1.4", "scene.tree.trunk_height=0.7",
+         "cameras.n_views=12", "cameras.resolution=96"]
+
+
+def configs(*overrides: str, preset: str = "apple"):
+    register_configs()
+    with initialize_config_dir(str(conf_dir()), version_base=None):
+        cfg = compose("synth", overrides=[f"scene={preset}", "out=unused", *overrides])
+    conf = OmegaConf.to_object(cfg)
+    return conf.scene, conf.cameras, conf.render
+
+
+def digest(root) -> dict:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth") / "apple"
+    scene_p, cam_p, render_p = configs(*SMALL)
+    report = generate(scene_p, cam_p, render_p, root, progress=False)
+    return root, report, (scene_p, cam_p, render_p)
+
+
+def test_same_seed_same_bytes_other_seed_other_scene(small, tmp_path):
+    root, _, (scene_p, cam_p, render_p) = small
+    generate(scene_p, cam_p, render_p, tmp_path / "again", progress=False)
+    assert digest(root) == digest(tmp_path / "again")
+    scene_p.seed = 1
+    generate(scene_p, cam_p, render_p, tmp_path / "other", progress=False)
+    other = digest(tmp_path / "other")
+    assert other["fruits.json"] != digest(root)["fruits.json"]
+    assert other["images/view_0000.png"] != digest(root)["images/view_0000.png"]
+
+
+def test_dataset_loads_with_all_views_masks_and_truth(small):
+    root, report, (_, cam_p, _) = small
+    cap = read_nerfstudio(root)
+    assert len(cap) == cam_p.n_views and cap.masks is not None and cap.masks.max() == 1.0
+    assert cap.images.shape[1:] == (96, 96, 3)
+    assert cap.truth is not None and int((cap.truth.on_tree & cap.truth.in_roi).sum()) == 40 == report.n_fruit_truth
+    assert cap.fruit.name == "apple" and cap.fruit.radius == pytest.approx(0.04)
+    assert cap.source["roi"] == "scene.json"
+    assert (root / "contact_sheet.png").is_file()
+    assert not list(root.parent.glob(".apple.tmp-*"))
+
+
+def test_masks_agree_with_instances_and_centres_project_into_masks(small):
+    import cv2
+
+    root, _, _ = small
+    cap = read_nerfstudio(root)
+    inst = np.stack([cv2.imread(str(root / "instances" / n), cv2.IMREAD_UNCHANGED).astype(np.int64) - 1
+                     for n in cap.names])
+    np.testing.assert_array_equal(cap.masks == 1, inst >= 0)
+    t = cap.truth
+    for k in np.flatnonzero(t.on_tree & (t.n_views > 0)):
+        hit = False
+        for i in range(len(cap)):
+            if not (inst[i] == t.ids[k]).any():
+                continue
+            (u, v), = cap.cameras.project(i, t.centres[k][None])[0]
+            r0, c0 = int(v), int(u)
+            window = inst[i, max(r0 - 1, 0): r0 + 2, max(c0 - 1, 0): c0 + 2]
+            hit |= bool((window == t.ids[k]).any() and cap.masks[i, min(max(r0, 0), 95), min(max(c0, 0), 95)] >= 0)
+        assert hit, f"fruit {k} is marked visible but its centre projects onto none of its pixels"
+
+
+def test_no_fruit_overlaps_another_or_the_wood():
+    scene_p, _, _ = configs(*SMALL)
+    scene = build_scene(scene_p)
+    fr = scene.fruit
+    bound = fr.radii.max(1)
+    d = np.linalg.norm(fr.centres[:, None] - fr.centres[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    assert np.all(d >= bound[:, None] + bound[None] - 1e-6)
+    main = (fr.tree == MAIN_TREE) & fr.on_tree
+    dist = _point_segment_distance(fr.centres[main], scene.wood_segments)
+    assert np.all(dist >= bound[main, None] + scene.wood_radii[None] - 1e-6)
+    touching = (d <= bound[:, None] + bound[None] + 1e-6).any(1)
+    assert touching.sum() >= 4, "clusters of touching fruit should exist"
+
+
+def test_distractors_lie_outside_the_roi():
+    scene_p, _, _ = configs(*SMALL)
+    scene = build_scene(scene_p)
+    fr = scene.fruit
+    inside = scene.roi.contains(fr.centres)
+    main_on_tree = (fr.tree == MAIN_TREE) & fr.on_tree
+    assert inside[main_on_tree].all()
+    assert (~fr.on_tree).sum() >= 1 and (fr.tree != MAIN_TREE).sum() >= 1
+    assert not inside[~main_on_tree].any()
+
+
+@pytest.mark.parametrize("preset", list(PAPER_COUNTS))
+def test_presets_compose_and_build_with_paper_counts(preset):
+    scene_p, _, _ = configs(preset=preset)
+    assert scene_p.fruit.name == preset and scene_p.fruit.count == PAPER_COUNTS[preset]
+    scene = build_scene(scene_p)
+    truth = scene.fruit.on_tree & (scene.fruit.tree == MAIN_TREE)
+    assert truth.sum() == PAPER_COUNTS[preset]
+
+
+def test_leaf_count_dials_occlusion(tmp_path):
+    light = generate(*configs(*SMALL, "scene.leaves.count=500"), tmp_path / "light", progress=False)
+    heavy = generate(*configs(*SMALL, "scene.leaves.count=8000"), tmp_path / "heavy", progress=False)
+    assert heavy.mean_fruit_px < 0.8 * light.mean_fruit_px
+
+
+def test_synthetic_cache_is_reused(tmp_path):
+    args = configs(*SMALL, "cameras.n_views=3")
+    first = cached(*args, tmp_path, progress=False)
+    stamp = (first / "transforms.json").stat().st_mtime_ns
+    second = cached(*args, tmp_path, progress=False)
+    assert second == first and (second / "transforms.json").stat().st_mtime_ns == stamp
+    other = cached(*configs(*SMALL, "cameras.n_views=3", "scene.seed=5"), tmp_path, progress=False)
+    assert other != first
+
+
+def test_sfm_registers_views_of_a_small_preset(tmp_path):
+    # one ring, 12 degrees between neighbours: how a person walks around a tree
+    scene_p, cam_p, render_p = configs(*SMALL, "cameras.n_views=30", "cameras.resolution=320",
+                                       "cameras.placement=rings", "cameras.rings=1", "cameras.min_elevation_deg=20")
+    ds = generate(scene_p, cam_p, render_p, tmp_path / "ds", progress=False).path
+    cap = read_nerfstudio(ds, LoadOptions(masks=False))
+    unposed = tmp_path / "unposed"
+    for name, im in zip(cap.names, cap.images):
+        write_image(unposed / "images" / name, im)
+    report = run_sfm(unposed, SfMOptions(max_num_features=4000))
+    assert report.n_registered >= 0.9 * 30
