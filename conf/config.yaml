@@ -6,6 +6,9 @@ defaults:
   - scene: apple
   - cameras: hemisphere
   - render: default
+  - fruit: ${scene}
+  - count: default
+  - export: default
   - _self_
 
 device: auto

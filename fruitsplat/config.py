@@ -9,6 +9,8 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
 from fruitsplat.capture import ViewSelection
+from fruitsplat.count.config import CountConfig, FruitConfig
+from fruitsplat.export import ExportConfig
 from fruitsplat.io.nerfstudio import LoadOptions
 from fruitsplat.io.sfm import SfMOptions
 from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
@@ -59,6 +61,9 @@ class FruitsplatConfig:
     scene: SceneParams = MISSING  # synthetic scene preset (used by data=synthetic)
     cameras: CameraParams = MISSING
     render: RenderParams = MISSING
+    fruit: FruitConfig = MISSING  # counting template and size (null radius: from data or estimated)
+    count: CountConfig = MISSING
+    export: ExportConfig = MISSING
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     threads: int = 0  # torch CPU threads; 0 keeps torch's default
     seed: int = 0
@@ -86,3 +91,6 @@ def register_configs() -> None:
     cs.store(group="cameras", name="cameras_schema", node=CameraParams)
     cs.store(group="render", name="render_schema", node=RenderParams)
     cs.store(name="synth_schema", node=SynthConfig)
+    cs.store(group="fruit", name="fruit_schema", node=FruitConfig)
+    cs.store(group="count", name="count_schema", node=CountConfig)
+    cs.store(group="export", name="export_schema", node=ExportConfig)

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from fruitsplat.capture import ROI
+from fruitsplat.shapes import pear_width
 from fruitsplat.synth.config import FruitShape, SceneParams
 
 GROUND, WOOD, LEAF, FRUIT = 0, 1, 2, 3
@@ -118,8 +119,7 @@ def fruit_surface(shape: FruitShape, n_lat: int = FRUIT_LAT, n_lon: int = FRUIT_
     z = -np.cos(theta)
     width = np.sin(theta)
     if shape == FruitShape.pear:
-        neck = np.clip((z + 0.1) / 1.0, 0, 1)
-        width = width * (1.0 - 0.45 * neck * neck * (3 - 2 * neck))
+        width = width * pear_width(z)
     ring = np.stack([np.cos(phi), np.sin(phi)], 1)
     verts = [np.array([[0.0, 0.0, -1.0]])]
     for w, zz in zip(width, z):

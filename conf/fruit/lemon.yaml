@@ -1,0 +1,12 @@
+# lemon: shape and proportions of the counting template. radius null: taken from the
+# dataset (synthetic scenes store it) or estimated from the fruit cloud (real data has arbitrary scale).
+defaults:
+  - fruit_schema
+
+name: lemon
+shape: ellipsoid
+radius: null
+axes: [0.75, 0.75, 1.0]
+size_spread: 0.2
+template_ply: null
+fill: surface

@@ -1,0 +1,370 @@
+"""FruitCloud + fruit size -> CountResult: the cascaded counter (paper §III-E) with every length derived from r and v.
+
+1. radius outlier removal; 2. DBSCAN; 3. merge fragments of one fruit; 4. volume and extent test
+against the template; 5. split multi-fruit clusters by agglomerative (ward) clustering for k = 1..N,
+k chosen by the smallest robust symmetric Hausdorff distance between the cluster and k templates;
+6. prune tiny clusters.
+
+Real exports are partial surfaces (one side of a fruit, cut by leaves). So the split compares like
+with like: each sub-fruit's template is the cap of the template that faces the same way as the
+points it explains, centred where a sphere fit to those points puts the fruit's centre; and k is
+only allowed where the sub-fruit centres are as far apart as non-overlapping fruit must be.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError, cKDTree
+
+from fruitsplat.count.config import CountConfig, Fill, FruitConfig, VolumeMeasure
+from fruitsplat.count.templates import Template, make_template
+from fruitsplat.export import FruitCloud
+
+SINGLE, MULTI, MERGED, PRUNED = "single", "multi", "merged", "pruned"
+WARD_SAMPLE = 1500  # points of a cluster the ward tree is built on
+REFINE_STEPS = 3  # sphere k-means iterations after the ward split
+HAUSDORFF_SAMPLE = 4000  # query points per direction of the robust Hausdorff distance
+
+
+@dataclass
+class Cluster:
+    kind: str  # single | multi | merged | pruned
+    k: int  # fruit counted in this cluster
+    n_points: int
+    volume: float  # world units³, measured like the template's
+    extent: float  # principal extent (robust), world units
+    score: float  # Hausdorff score of the chosen k (nan where no split was tried)
+    centres: np.ndarray  # (k, 3)
+
+
+@dataclass
+class CountParams:
+    """Every parameter the cascade actually used, in world units."""
+
+    radius: float
+    radius_estimated: bool
+    voxel: float
+    outlier_radius: float
+    outlier_min_neighbours: int
+    dbscan_eps: float
+    dbscan_min_samples: int
+    merge_distance: float
+    template_volume: float
+    volume_voxel: float
+
+
+@dataclass
+class CountResult:
+    count: int
+    centres: np.ndarray  # (count, 3) world units
+    clusters: list[Cluster] = field(default_factory=list)
+    params: CountParams | None = None
+    n_input: int = 0
+    n_after_outliers: int = 0
+    labels: np.ndarray | None = None  # (M,) index into `clusters` per input point, -1 for outliers and noise
+
+    def kinds(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for c in self.clusters:
+            out[c.kind] = out.get(c.kind, 0) + 1
+        return out
+
+
+def volume_of(points: np.ndarray, measure: VolumeMeasure, voxel: float) -> float:
+    """Volume of a point set: occupied voxels of edge `voxel`, or the convex hull."""
+    if len(points) == 0:
+        return 0.0
+    if measure == VolumeMeasure.hull:
+        try:
+            return float(ConvexHull(points).volume)
+        except (QhullError, ValueError):
+            return 0.0
+    return float(len(np.unique(np.floor(points / voxel).astype(np.int64), axis=0))) * voxel**3
+
+
+def principal_extent(points: np.ndarray) -> float:
+    """Robust length (2nd to 98th percentile) of the point set along its main axis."""
+    if len(points) < 3:
+        return 0.0
+    centred = points - points.mean(0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    along = centred @ vt[0]
+    lo, hi = np.percentile(along, [2, 98])
+    return float(hi - lo)
+
+
+def fit_sphere_centre(points: np.ndarray, r_lo: float, r_hi: float) -> np.ndarray:
+    """Centre of the sphere that best fits the points, with its radius kept in [r_lo, r_hi].
+
+    An algebraic fit gives the centre of curvature even for a cap; where its radius leaves the
+    allowed range (a flat or noisy cap), the centre is refitted with the radius clamped.
+    """
+    centroid = points.mean(0)
+    if len(points) < 4:
+        return centroid
+    local = points - centroid  # centred coordinates keep the linear system well conditioned at any scale
+    a = np.column_stack([2 * local, np.ones(len(points))])
+    b = (local**2).sum(1)
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    r2 = sol[3] + sol[:3] @ sol[:3]
+    centre = sol[:3] + centroid
+    r = math.sqrt(r2) if r2 > 0 else 0.0
+    if r_lo <= r <= r_hi and np.linalg.norm(centre - centroid) <= r_hi:
+        return centre
+    r_fix = float(np.clip(r, r_lo, r_hi))
+    # start inside the fruit: from the centroid, away from the points' best plane, toward the algebraic centre
+    _, _, vt = np.linalg.svd(points - centroid, full_matrices=False)
+    normal = vt[2]
+    if np.dot(centre - centroid, normal) < 0:
+        normal = -normal
+    c = centroid + normal * 0.5 * r_fix
+    for _ in range(15):  # Gauss-Newton on sum (|p - c| - r)^2
+        d = points - c
+        dist = np.linalg.norm(d, axis=1) + 1e-12
+        jac = -d / dist[:, None]
+        res = dist - r_fix
+        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+        c = c + step
+        if np.linalg.norm(step) < 1e-6 * r_fix:
+            break
+    return c
+
+
+def _cap_template(template_pts: np.ndarray, centre: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """The part of the template (moved to `centre`) that faces the way `group`'s points face from there."""
+    rel = group - centre
+    dirs = rel / (np.linalg.norm(rel, axis=1, keepdims=True) + 1e-12)
+    mean_dir = dirs.mean(0)
+    if np.linalg.norm(mean_dir) < 1e-6:
+        return template_pts + centre
+    mean_dir /= np.linalg.norm(mean_dir)
+    cos_cap = np.percentile(dirs @ mean_dir, 2)  # the cap covers 98% of the points' directions
+    t_dirs = template_pts / (np.linalg.norm(template_pts, axis=1, keepdims=True) + 1e-12)
+    keep = t_dirs @ mean_dir >= cos_cap
+    return template_pts[keep] + centre if keep.any() else template_pts + centre
+
+
+def _hausdorff(a: np.ndarray, b: np.ndarray, percentile: float) -> float:
+    """Robust symmetric Hausdorff: the larger of the two directed distances' percentiles.
+
+    Percentiles of a random subsample of the query side are as good as of all points, and cheaper."""
+    rng = np.random.default_rng(0)
+    a_q = a if len(a) <= HAUSDORFF_SAMPLE else a[rng.choice(len(a), HAUSDORFF_SAMPLE, replace=False)]
+    b_q = b if len(b) <= HAUSDORFF_SAMPLE else b[rng.choice(len(b), HAUSDORFF_SAMPLE, replace=False)]
+    d_ab = cKDTree(b).query(a_q)[0]
+    d_ba = cKDTree(a).query(b_q)[0]
+    return float(max(np.percentile(d_ab, percentile), np.percentile(d_ba, percentile)))
+
+
+def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, fruit: FruitConfig, voxel: float,
+                  max_k: int) -> tuple[int, np.ndarray, float, list[float]]:
+    """Best k in 1..max_k: (k, centres (k, 3), score, scores per k with nan for invalid k)."""
+    from scipy.cluster.hierarchy import fcluster, ward
+
+    r_lo = template.semi_axes.min() * (1 - fruit.size_spread)
+    r_hi = template.semi_axes.max() * (1 + fruit.size_spread)
+    min_sep = cfg.min_separation_radii * template.semi_axes.min() * (1 - fruit.size_spread)
+    min_group = max(cfg.min_points, 3)
+    # one ward tree on a subsample serves every k (cut at k clusters); the O(n^2) linkage stays cheap
+    # and the other points join their nearest sub-cluster centroid
+    rng = np.random.default_rng(0)
+    sample = points if len(points) <= WARD_SAMPLE else points[rng.choice(len(points), WARD_SAMPLE, replace=False)]
+    tree = ward(sample) if max_k > 1 and len(sample) >= 2 else None
+    scores, best = [], (1, fit_sphere_centre(points, r_lo, r_hi)[None], math.inf)
+    for k in range(1, max_k + 1):
+        if k > 1 and len(sample) < k * min_group:
+            scores.append(math.nan)
+            continue
+        if k == 1:
+            labels = np.zeros(len(points), int)
+        else:
+            sub = fcluster(tree, k, criterion="maxclust") - 1
+            if sub.max() + 1 < k:  # ties in the tree: fewer than k clusters exist
+                scores.append(math.nan)
+                continue
+            means = np.stack([sample[sub == j].mean(0) for j in range(k)])
+            labels = cKDTree(means).query(points)[1]
+        groups = [points[labels == j] for j in range(k)]
+        if any(len(g) < min_group for g in groups):
+            scores.append(math.nan)
+            continue
+        centres = np.stack([fit_sphere_centre(g, r_lo, r_hi) for g in groups])
+        for _ in range(REFINE_STEPS if k > 1 else 0):
+            # k-means for spheres: each point goes to the surface it lies nearest to, then refit
+            near = np.abs(np.linalg.norm(points[:, None] - centres[None], axis=-1) - template.mean_radius).argmin(1)
+            groups = [points[near == j] for j in range(k)]
+            if any(len(g) < min_group for g in groups):
+                break
+            centres = np.stack([fit_sphere_centre(g, r_lo, r_hi) for g in groups])
+        if any(len(g) < min_group for g in groups):
+            scores.append(math.nan)
+            continue
+        if k > 1:
+            sep = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+            np.fill_diagonal(sep, np.inf)
+            if sep.min() < min_sep:
+                scores.append(math.nan)
+                continue
+        union = np.concatenate([_cap_template(template.points, c, g) for c, g in zip(centres, groups)])
+        score = _hausdorff(points, union, cfg.hausdorff_percentile)
+        scores.append(score)
+        if score < best[2] - cfg.tie_voxels * voxel:
+            best = (k, centres, score)
+    return best[0], best[1], best[2], scores
+
+
+def _merge_fragments(points: np.ndarray, labels: np.ndarray, n: int, merge_distance: float,
+                     max_extent: float, single_extent: float, r_lo: float, r_hi: float) -> tuple[np.ndarray, set]:
+    """Union clusters whose centres are within merge_distance when each is smaller than one fruit
+    and the union still fits in `max_extent`. Returns new labels and the ids that absorbed others.
+
+    A cluster's centre is where a sphere fit puts the fruit's centre, not the centroid of its points:
+    fragments of one fruit share that centre wherever the leaf cut them, while the centroids of two
+    caps can be a radius apart."""
+    if n < 2:
+        return labels, set()
+    centroids = np.stack([fit_sphere_centre(points[labels == j], r_lo, r_hi) for j in range(n)])
+    extents = np.array([principal_extent(points[labels == j]) for j in range(n)])
+    owner = np.arange(n)  # cluster id -> the id it was merged into
+    members = {j: [j] for j in range(n)}
+    pairs = cKDTree(centroids).query_pairs(merge_distance, output_type="ndarray")
+    order = np.argsort(np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1))
+    merged = set()
+    for a, b in pairs[order]:
+        ra, rb = owner[a], owner[b]
+        if ra == rb or extents[ra] > single_extent or extents[rb] > single_extent:
+            continue
+        ext = principal_extent(points[np.isin(labels, members[ra] + members[rb])])
+        if ext <= max_extent:
+            for j in members[rb]:
+                owner[j] = ra
+            members[ra] += members.pop(rb)
+            extents[ra] = ext
+            merged.add(ra)
+            merged.discard(rb)
+    return np.where(labels >= 0, owner[np.maximum(labels, 0)], -1), merged
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """One point (the mean) per occupied voxel: points (P, 3) and, per input point, its output index (M,)."""
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(0)
+    span = keys.max(0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, inverse = np.unique(flat, return_inverse=True)
+    counts = np.bincount(inverse)
+    means = np.stack([np.bincount(inverse, weights=points[:, d]) for d in range(3)], 1) / counts[:, None]
+    return means, inverse
+
+
+def estimate_radius(cloud: FruitCloud, cfg: CountConfig) -> float:
+    """Fruit radius from the cloud itself: the median sphere-fit radius of the clusters that look like one fruit.
+
+    A first pass clusters with lengths derived from the voxel size only; clusters are mostly single
+    fruit, so the median of their fitted radii is robust to the pairs and fragments among them.
+    """
+    from sklearn.cluster import DBSCAN
+
+    v = cloud.voxel_size
+    pts = cloud.points
+    if len(pts) < cfg.estimate_min_points:
+        raise ValueError(f"count: {len(pts)} points are too few to estimate the fruit size; set fruit.radius")
+    labels = DBSCAN(eps=cfg.dbscan_eps_voxels * v, min_samples=cfg.dbscan_min_samples).fit_predict(pts)
+    radii, extents = [], []
+    for j in range(labels.max() + 1):
+        p = pts[labels == j]
+        if len(p) < cfg.estimate_min_points:
+            continue
+        c = fit_sphere_centre(p, 0.0, np.inf)
+        radii.append(np.median(np.linalg.norm(p - c, axis=1)))
+        extents.append(principal_extent(p) / 2)
+    if not radii:
+        raise ValueError("count: no cluster is large enough to estimate the fruit size; set fruit.radius")
+    radii, extents = np.asarray(radii), np.asarray(extents)
+    # a sphere fit to a flat fragment can blow up: trust fits that agree with the cluster's own extent
+    ok = radii <= 2.0 * extents
+    return float(np.median(radii[ok] if ok.any() else extents))
+
+
+def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius: float | None = None) -> CountResult:
+    """Run the cascade on a fruit cloud. `radius` (world units) overrides fruit.radius; with neither it is estimated."""
+    from sklearn.cluster import DBSCAN
+
+    v = cloud.voxel_size
+    estimated = False
+    r = radius if radius else fruit.radius
+    if not r:
+        r = estimate_radius(cloud, cfg)
+        estimated = True
+    pts_in = cloud.points
+    if r / v > cfg.max_voxels_per_radius:
+        # a finer export than the counter needs: thin it to the coarsest voxel that keeps the shapes,
+        # so the cascade's cost does not grow with the export resolution
+        v = r / cfg.max_voxels_per_radius
+        pts, to_coarse = voxel_downsample(pts_in, v)
+    else:
+        pts, to_coarse = pts_in, np.arange(len(pts_in))
+    template = make_template(fruit, r, v)
+    vol_voxel = cfg.volume_voxel_radii * r
+    template_volume = volume_of(template.points, cfg.volume, vol_voxel)
+
+    outlier_radius = cfg.outlier_radius or cfg.outlier_radius_voxels * v
+    per_neighbourhood = (math.pi * (outlier_radius / v) ** 2 if fruit.fill == Fill.surface
+                         else 4 / 3 * math.pi * (outlier_radius / v) ** 3)
+    min_nb = cfg.outlier_min_neighbours or max(1, int(round(cfg.outlier_fill * per_neighbourhood)))
+    eps = cfg.dbscan_eps or cfg.dbscan_eps_voxels * v
+    merge_distance = cfg.merge_distance or cfg.merge_radii * r
+    params = CountParams(r, estimated, v, outlier_radius, min_nb, eps, cfg.dbscan_min_samples, merge_distance,
+                         template_volume, vol_voxel)
+    result = CountResult(0, np.empty((0, 3)), [], params, len(pts_in), 0, np.full(len(pts_in), -1))
+    if len(pts) == 0:
+        return result
+
+    # 1. radius outlier removal (count includes the point itself)
+    n_nb = cKDTree(pts).query_ball_point(pts, outlier_radius, return_length=True) - 1
+    keep = np.flatnonzero(n_nb >= min_nb)
+    result.n_after_outliers = len(keep)
+    if len(keep) == 0:
+        return result
+    kept = pts[keep]
+    # 2. DBSCAN
+    labels = DBSCAN(eps=eps, min_samples=cfg.dbscan_min_samples).fit_predict(kept)
+    n = int(labels.max()) + 1
+    # 3. merge fragments of one fruit
+    single_extent = 2 * template.semi_axes.max() * (1 + fruit.size_spread)
+    r_lo = template.semi_axes.min() * (1 - fruit.size_spread)
+    r_hi = template.semi_axes.max() * (1 + fruit.size_spread)
+    labels, merged = _merge_fragments(kept, labels, n, merge_distance,
+                                      cfg.merge_max_extent_radii * template.semi_axes.max(), single_extent, r_lo, r_hi)
+    # 4-6. per cluster: volume and extent test, split, prune
+    centres, clusters = [], []
+    out_labels = np.full(len(pts), -1)  # per counted point: index into clusters
+    for j in np.unique(labels[labels >= 0]):
+        idx = np.flatnonzero(labels == j)
+        p = kept[idx]
+        vol = volume_of(p, cfg.volume, vol_voxel)
+        ext = principal_extent(p)
+        ratio = vol / template_volume if template_volume > 0 else 0.0
+        if len(p) < cfg.min_points or ratio < cfg.prune_volume_ratio:
+            clusters.append(Cluster(PRUNED, 0, len(p), vol, ext, math.nan, np.empty((0, 3))))
+            out_labels[keep[idx]] = len(clusters) - 1
+            continue
+        if ratio > cfg.multi_volume_ratio or ext > cfg.multi_extent_radii * template.semi_axes.max():
+            # upper bound on k from both measures keeps the search short
+            k_cap = int(min(cfg.max_k, max(2, math.ceil(max(ratio, ext / single_extent) * 1.5) + 1)))
+            k, c, score, _ = split_cluster(p, template, cfg, fruit, v, k_cap)
+            kind = MULTI if k > 1 else (MERGED if j in merged else SINGLE)
+        else:
+            k, c, score = 1, fit_sphere_centre(p, r_lo, r_hi)[None], math.nan
+            kind = MERGED if j in merged else SINGLE
+        clusters.append(Cluster(kind, k, len(p), vol, ext, score, c))
+        centres.append(c)
+        out_labels[keep[idx]] = len(clusters) - 1
+    result.centres = np.concatenate(centres) if centres else np.empty((0, 3))
+    result.count = len(result.centres)
+    result.clusters = clusters
+    result.labels = out_labels[to_coarse]  # per input point
+    return result

@@ -1,0 +1,68 @@
+"""Typed configs of the counter (conf/count/*.yaml) and of the fruit's size and template (conf/fruit/*.yaml).
+
+Every length of the cascade is a multiple of the fruit radius r or of the export voxel size v, so one
+physical number sets them all; each can be pinned to an absolute value (world units) instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import List, Optional
+
+
+class Fill(str, Enum):
+    surface = "surface"  # the exporter keeps a shell (splats, sharp NeRF surfaces)
+    solid = "solid"  # the exporter keeps the inside too
+
+
+class VolumeMeasure(str, Enum):
+    voxels = "voxels"  # occupied voxels of edge volume_voxel_radii * r
+    hull = "hull"  # convex hull volume
+
+
+@dataclass
+class FruitConfig:
+    """The fruit being counted. radius null: taken from the dataset (synthetic scenes) or estimated from the cloud."""
+
+    name: str = "apple"
+    shape: str = "sphere"  # sphere | ellipsoid | pear
+    radius: Optional[float] = None  # long semi-axis, world units
+    axes: List[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])  # semi-axes relative to radius
+    size_spread: float = 0.2  # expected relative size variation between fruit
+    template_ply: Optional[str] = None  # a fruit scan (PLY, any scale: normalised to `radius`) instead of `shape`
+    fill: Fill = Fill.surface  # how the exporter samples fruit: the template is sampled the same way
+
+
+@dataclass
+class CountConfig:
+    """The cascade: outliers -> DBSCAN -> merge fragments -> volume test -> split multi-fruit -> prune."""
+
+    max_voxels_per_radius: float = 8.0  # finer clouds are voxel-downsampled to radius / this first
+    # 1. radius outlier removal
+    outlier_radius_voxels: float = 2.0  # neighbourhood radius, in voxels
+    outlier_radius: float = 0.0  # absolute override (0: derived)
+    outlier_fill: float = 0.25  # keep points with at least this share of the neighbours a surface has
+    outlier_min_neighbours: int = 0  # absolute override (0: derived)
+    # 2. DBSCAN
+    dbscan_eps_voxels: float = 1.8  # joins face and edge neighbours of the export grid
+    dbscan_eps: float = 0.0
+    dbscan_min_samples: int = 4
+    # 3. merge fragments (one fruit cut by a leaf)
+    merge_radii: float = 1.0  # centres closer than this many radii may be one fruit
+    merge_distance: float = 0.0
+    merge_max_extent_radii: float = 2.6  # ... if the union still fits in one fruit's extent
+    # 4. volume and extent test
+    volume: VolumeMeasure = VolumeMeasure.voxels
+    volume_voxel_radii: float = 0.34  # edge of the volume voxels, in radii
+    multi_volume_ratio: float = 1.11  # volume above 1/0.9 of the template's: may be several fruit (paper)
+    multi_extent_radii: float = 2.7  # principal extent above this: may be several fruit
+    prune_volume_ratio: float = 0.12  # below this share of the template's volume: noise, pruned
+    min_points: int = 8  # clusters with fewer points are pruned
+    # 5. split by agglomerative clustering, k chosen by symmetric Hausdorff to k templates
+    max_k: int = 6
+    min_separation_radii: float = 1.5  # two fruit centres are at least this far apart (non-overlap)
+    hausdorff_percentile: float = 95.0  # robust Hausdorff: this percentile of the distances, not the max
+    tie_voxels: float = 0.5  # a larger k must beat a smaller one by this many voxels
+    # size estimation when the fruit radius is unknown
+    estimate_min_points: int = 30  # clusters used for the estimate need this many points

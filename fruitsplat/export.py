@@ -1,0 +1,199 @@
+"""Field + region of interest -> FruitCloud: the field sampled on a uniform grid, kept where dense and fruit.
+
+One exporter serves every backend. The grid is walked in chunks of `chunk_points`, so peak memory is
+set by config, not by the grid size. Points are sampled in the field's training frame and mapped back
+to the input world frame with the capture's `to_input` similarity.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import warnings
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from fruitsplat.backends.base import Field
+from fruitsplat.capture import ROI
+from fruitsplat.errors import ConfigError
+from fruitsplat.frames import Similarity
+
+
+class DensityMode(str, Enum):
+    alpha = "alpha"  # threshold on 1 - exp(-σ · voxel): the opacity of one voxel step, scale-free
+    raw = "raw"  # threshold on σ itself (FruitNeRF's σ ≥ 70; changes meaning with scene scale)
+
+
+@dataclass
+class ExportConfig:
+    """conf/export/*.yaml. Lengths in the input world frame's units."""
+
+    voxel_size: float = 0.0  # 0: fruit radius / voxels_per_radius
+    voxels_per_radius: float = 8.0
+    density_mode: DensityMode = DensityMode.alpha
+    density_threshold: float = 0.5
+    fruit_threshold: float = 0.9  # FruitNeRF's sigmoid(logit) > 0.9
+    chunk_points: int = 262144  # grid points per field query: bounds peak memory
+    max_grid_points: int = 1_000_000_000  # refuse grids larger than this (a voxel size far too small)
+    progress: bool = True
+
+
+@dataclass
+class FruitCloud:
+    """Fruit-only points in the input world frame."""
+
+    points: np.ndarray  # (M, 3) float64
+    colors: np.ndarray  # (M, 3) float32 in [0, 1]
+    fruit_prob: np.ndarray  # (M,) float32
+    voxel_size: float  # grid spacing the points were sampled at (world units)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def transformed(self, sim: Similarity) -> "FruitCloud":
+        return FruitCloud(sim.apply_points(self.points), self.colors, self.fruit_prob, self.voxel_size * sim.scale)
+
+
+@dataclass
+class ExportStats:
+    """What the thresholds did: the first thing to read when a count is 0."""
+
+    grid_shape: tuple[int, int, int]
+    n_grid: int
+    n_dense: int  # passed the density threshold
+    n_kept: int  # passed both thresholds
+    density_quantiles: dict  # of the thresholded density quantity (alpha or σ) over the grid
+    fruit_quantiles_dense: dict  # of fruit_prob among dense points
+
+
+def grid_axes(roi: ROI, voxel: float) -> list[np.ndarray]:
+    """Voxel-centre coordinates along x, y, z covering the ROI."""
+    axes = []
+    for lo, hi in zip(roi.lo, roi.hi):
+        n = max(1, int(math.ceil((hi - lo) / voxel)))
+        centre = (lo + hi) / 2
+        axes.append(centre + (np.arange(n) - (n - 1) / 2) * voxel)
+    return axes
+
+
+def _quantiles(values: np.ndarray) -> dict:
+    if values.size == 0:
+        return {}
+    qs = (0.5, 0.9, 0.99, 0.999, 1.0)
+    return {f"q{q:g}": float(v) for q, v in zip(qs, np.quantile(values, qs))}
+
+
+@torch.no_grad()
+def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: float | None = None,
+                       to_world: Similarity | None = None, device: str | torch.device = "cpu") -> tuple[FruitCloud, ExportStats]:
+    """Sample `field` on a grid over `roi` (both in the field's frame) and keep dense fruit points.
+
+    The voxel size is cfg.voxel_size, else fruit_radius / cfg.voxels_per_radius (both in world units;
+    converted into the field's frame with `to_world`). Returns the cloud in the world frame.
+    """
+    to_world = to_world or Similarity()
+    if cfg.voxel_size > 0:
+        voxel_world = cfg.voxel_size
+    elif fruit_radius:
+        voxel_world = fruit_radius / cfg.voxels_per_radius
+    else:
+        raise ConfigError("export.voxel_size is 0 and the fruit radius is unknown; set export.voxel_size or fruit.radius")
+    voxel = voxel_world / to_world.scale  # in the field's frame
+    axes = grid_axes(roi, voxel)
+    shape = tuple(len(a) for a in axes)
+    n_grid = int(np.prod(shape))
+    if n_grid > cfg.max_grid_points:
+        raise ConfigError(f"export grid {shape} has {n_grid:.3g} points > export.max_grid_points={cfg.max_grid_points:.3g}; "
+                          "raise export.voxel_size or lower export.voxels_per_radius")
+    ax = [torch.as_tensor(a, dtype=torch.float32) for a in axes]
+    keep_pts, keep_rgb, keep_prob = [], [], []
+    n_dense = 0
+    # a bounded reservoir of values for the diagnostics, so they do not grow with the grid
+    rng = np.random.default_rng(0)
+    dens_sample, prob_sample = [], []
+    per_chunk_sample = max(1, 200_000 // max(1, math.ceil(n_grid / cfg.chunk_points)))
+    bar = tqdm(total=n_grid, desc="export", unit="pt", unit_scale=True, disable=not cfg.progress)
+    for start in range(0, n_grid, cfg.chunk_points):
+        idx = torch.arange(start, min(start + cfg.chunk_points, n_grid))
+        ix, rem = idx // (shape[1] * shape[2]), idx % (shape[1] * shape[2])
+        iy, iz = rem // shape[2], rem % shape[2]
+        pts = torch.stack([ax[0][ix], ax[1][iy], ax[2][iz]], 1)
+        density, fruit_prob, rgb = field.query(pts.to(device))
+        density, fruit_prob, rgb = density.float().cpu(), fruit_prob.float().cpu(), rgb.float().cpu()
+        measure = 1 - torch.exp(-density * voxel) if cfg.density_mode == DensityMode.alpha else density
+        dense = measure >= cfg.density_threshold
+        kept = dense & (fruit_prob >= cfg.fruit_threshold)
+        n_dense += int(dense.sum())
+        keep_pts.append(pts[kept])
+        keep_rgb.append(rgb[kept])
+        keep_prob.append(fruit_prob[kept])
+        pick = rng.choice(len(idx), size=min(per_chunk_sample, len(idx)), replace=False)
+        dens_sample.append(measure.numpy()[pick])
+        if dense.any():
+            d = fruit_prob[dense].numpy()
+            prob_sample.append(d[rng.choice(len(d), size=min(per_chunk_sample, len(d)), replace=False)])
+        bar.update(len(idx))
+    bar.close()
+    points = torch.cat(keep_pts).double().numpy()
+    cloud = FruitCloud(to_world.apply_points(points), torch.cat(keep_rgb).numpy(), torch.cat(keep_prob).numpy(),
+                       voxel_world)
+    stats = ExportStats(shape, n_grid, n_dense, len(points), _quantiles(np.concatenate(dens_sample)),
+                        _quantiles(np.concatenate(prob_sample)) if prob_sample else {})
+    warn_if_sparse(stats, cfg)
+    return cloud, stats
+
+
+def warn_if_sparse(stats: ExportStats, cfg: ExportConfig, min_points: int = 100) -> None:
+    """Say which threshold removed (nearly) everything, with the value distribution to pick a better one."""
+    if stats.n_kept >= min_points:
+        return
+    name = "alpha (1-exp(-σ·voxel))" if cfg.density_mode == DensityMode.alpha else "σ"
+    if stats.n_dense < min_points:
+        why = (f"the density threshold removed nearly everything: only {stats.n_dense} of {stats.n_grid} grid points "
+               f"have {name} >= export.density_threshold={cfg.density_threshold}; {name} quantiles over the grid: "
+               f"{stats.density_quantiles}")
+    else:
+        why = (f"the fruit threshold removed nearly everything: {stats.n_dense} points are dense but only "
+               f"{stats.n_kept} have fruit_prob >= export.fruit_threshold={cfg.fruit_threshold}; fruit_prob quantiles "
+               f"among dense points: {stats.fruit_quantiles_dense}")
+    warnings.warn(f"export: the fruit cloud has only {stats.n_kept} points; {why}", stacklevel=3)
+
+
+def save_cloud(cloud: FruitCloud, path: str | Path) -> Path:
+    """PLY with colours and a `fruit_prob` attribute, written atomically."""
+    import open3d as o3d
+
+    path = Path(path)
+    pc = o3d.t.geometry.PointCloud()
+    pc.point.positions = o3d.core.Tensor(cloud.points.astype(np.float64))
+    pc.point.colors = o3d.core.Tensor(cloud.colors.astype(np.float32).reshape(-1, 3))
+    pc.point.fruit_prob = o3d.core.Tensor(cloud.fruit_prob.astype(np.float32).reshape(-1, 1))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".ply")
+    os.close(fd)
+    try:
+        if not o3d.t.io.write_point_cloud(tmp, pc):
+            raise OSError(f"{path}: could not write PLY")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_cloud(path: str | Path, voxel_size: float) -> FruitCloud:
+    import open3d as o3d
+
+    pc = o3d.t.io.read_point_cloud(str(path))
+    pts = pc.point.positions.numpy().astype(np.float64)
+    colors = pc.point.colors.numpy().astype(np.float32) if "colors" in pc.point else np.zeros((len(pts), 3), np.float32)
+    if colors.max(initial=0) > 1:
+        colors = colors / 255.0
+    prob = pc.point.fruit_prob.numpy().ravel() if "fruit_prob" in pc.point else np.ones(len(pts), np.float32)
+    return FruitCloud(pts, colors, prob.astype(np.float32), voxel_size)

@@ -1,0 +1,164 @@
+import numpy as np
+import pytest
+import torch
+
+from fruitsplat.capture import ROI
+from fruitsplat.count import CountConfig, Fill, FruitConfig, count_fruit, estimate_radius
+from fruitsplat.evaluate import match_hungarian
+from fruitsplat.export import ExportConfig, FruitCloud, export_fruit_cloud, load_cloud, save_cloud
+from fruitsplat.frames import Similarity
+from fruitsplat.synth.clouds import cloud_from_fruit, uniform_outliers, with_points
+from fruit_layouts import layout
+
+R = 0.04
+V = R / 8
+
+
+def check(result, centres, tol_radii=0.35):
+    m = match_hungarian(result.centres, centres, gate=tol_radii * R)
+    assert result.count == len(centres), f"counted {result.count}, truth {len(centres)}; kinds {result.kinds()}"
+    assert m.tp == len(centres), f"only {m.tp}/{len(centres)} centres within {tol_radii} r"
+
+
+class SpheresField:
+    """Analytic field: density 50/unit inside any sphere, fruit_prob 1 there, 0 elsewhere."""
+
+    def __init__(self, centres, radii):
+        self.c = torch.as_tensor(centres, dtype=torch.float32)
+        self.r = torch.as_tensor(radii, dtype=torch.float32)
+
+    def query(self, points):
+        inside = (torch.cdist(points, self.c) <= self.r[None]).any(1).float()
+        return inside * 5000.0, inside, torch.stack([inside, 0 * inside, 0 * inside], 1)
+
+    def bounds(self):
+        return ROI(tuple((self.c - self.r[:, None]).min(0).values.tolist()), tuple((self.c + self.r[:, None]).max(0).values.tolist()))
+
+
+def test_analytic_field_through_exporter_and_counter():
+    rng = np.random.default_rng(0)
+    centres, semi = layout([1, 1, 1, 2, 2, 3, 3], R, 0.0, rng)
+    field = SpheresField(centres, semi[:, 0])
+    b = field.bounds()
+    roi = ROI(tuple(np.array(b.lo) - R), tuple(np.array(b.hi) + R))
+    cloud, stats = export_fruit_cloud(field, roi, ExportConfig(progress=False, chunk_points=50_000), fruit_radius=R)
+    assert stats.n_kept == len(cloud) > 0
+    result = count_fruit(cloud, FruitConfig(radius=R, fill=Fill.solid), CountConfig())
+    check(result, centres)
+
+
+def test_export_maps_back_to_world_and_chunks_do_not_matter():
+    centres = np.array([[0.1, 0.2, 0.3]])
+    sim = Similarity(2.0, np.eye(3), np.array([1.0, -1.0, 0.5]))  # world -> field frame
+    field = SpheresField(sim.apply_points(centres), [2 * R])
+    roi = ROI(tuple(sim.apply_points(centres)[0] - 3 * R), tuple(sim.apply_points(centres)[0] + 3 * R))
+    a, _ = export_fruit_cloud(field, roi, ExportConfig(progress=False, chunk_points=997), R, to_world=sim.inverse())
+    b, _ = export_fruit_cloud(field, roi, ExportConfig(progress=False, chunk_points=10**6), R, to_world=sim.inverse())
+    np.testing.assert_array_equal(a.points, b.points)
+    assert a.voxel_size == pytest.approx(R / 8)
+    np.testing.assert_allclose(a.points.mean(0), centres[0], atol=0.2 * R)  # back in the world frame
+    assert np.linalg.norm(a.points - centres[0], axis=1).max() <= R + a.voxel_size
+
+
+def test_empty_export_warns_with_the_threshold_and_distribution():
+    field = SpheresField(np.zeros((1, 3)), [R])
+    roi = ROI((-2 * R,) * 3, (2 * R,) * 3)
+    with pytest.warns(UserWarning, match=r"density threshold removed nearly everything.*quantiles"):
+        cloud, _ = export_fruit_cloud(field, roi, ExportConfig(progress=False, density_mode="raw",
+                                                               density_threshold=1e9), R)
+    assert len(cloud) == 0
+    assert count_fruit(cloud, FruitConfig(radius=R), CountConfig()).count == 0
+
+
+def test_isolated_fruit():
+    centres, semi = layout([1] * 12, R, 0.0, np.random.default_rng(1))
+    check(count_fruit(cloud_from_fruit(centres, semi, V), FruitConfig(radius=R), CountConfig()), centres)
+
+
+@pytest.mark.parametrize("k", [2, 3, 4, 5, 6])
+def test_touching_clusters(k):
+    centres, semi = layout([k, k, k], R, 0.0, np.random.default_rng(k))
+    result = count_fruit(cloud_from_fruit(centres, semi, V), FruitConfig(radius=R), CountConfig())
+    check(result, centres)
+
+
+def test_partially_seen_fruit_caps_only():
+    rng = np.random.default_rng(2)
+    centres, semi = layout([1, 1, 1, 2, 2, 3, 4], R, 0.0, rng)
+    view = np.tile([0.3, -1.0, 0.2], (len(centres), 1))
+    cloud = cloud_from_fruit(centres, semi, V, view_dirs=view / np.linalg.norm(view[0]), cap_cos=0.0)
+    check(count_fruit(cloud, FruitConfig(radius=R), CountConfig()), centres)
+
+
+def test_size_spread_20_percent_with_outliers():
+    rng = np.random.default_rng(3)
+    centres, semi = layout([1, 1, 1, 1, 2, 2, 3, 3, 4], R, 0.2, rng)
+    cloud = uniform_outliers(cloud_from_fruit(centres, semi, V), 0.10, rng)
+    check(count_fruit(cloud, FruitConfig(radius=R), CountConfig()), centres)
+
+
+def test_fragments_of_one_fruit_merge():
+    centres, semi = layout([1, 1, 1, 1], R, 0.0, np.random.default_rng(4))
+    cloud = cloud_from_fruit(centres, semi, V)
+    # a leaf in front of each fruit: a slab through its middle removes a band of points
+    rel = cloud.points - centres[np.argmin(np.linalg.norm(cloud.points[:, None] - centres[None], axis=-1), 1)]
+    keep = np.abs(rel[:, 0]) > 0.25 * R
+    cut = FruitCloud(cloud.points[keep], cloud.colors[keep], cloud.fruit_prob[keep], V)
+    result = count_fruit(cut, FruitConfig(radius=R), CountConfig())
+    check(result, centres)
+    assert result.kinds().get("merged", 0) == 4
+
+
+def test_noise_blobs_are_pruned():
+    rng = np.random.default_rng(5)
+    centres, semi = layout([1, 1, 2], R, 0.0, rng)
+    cloud = cloud_from_fruit(centres, semi, V)
+    blobs = [np.array([1.0, 1.0, 1.0]) + rng.normal(0, 0.12 * R, (25, 3)) + i * np.array([0.3, 0, 0]) for i in range(3)]
+    noisy = with_points(cloud, np.concatenate(blobs))
+    result = count_fruit(noisy, FruitConfig(radius=R), CountConfig())
+    check(result, centres)
+
+
+@pytest.mark.parametrize("given_radius", [True, False])
+def test_count_is_scale_invariant(given_radius):
+    rng = np.random.default_rng(6)
+    centres, semi = layout([1, 1, 1, 1, 1, 1, 2, 2, 3], R, 0.15, rng)
+    view = np.tile([0.0, -1.0, 0.0], (len(centres), 1))
+    cloud = uniform_outliers(cloud_from_fruit(centres, semi, V, view_dirs=view, cap_cos=-0.2), 0.05, rng)
+    counts = []
+    for s in (0.1, 1.0, 10.0):
+        scaled = cloud.transformed(Similarity(s))
+        fruit = FruitConfig(radius=R * s if given_radius else None)
+        result = count_fruit(scaled, fruit, CountConfig())
+        counts.append(result.count)
+        if not given_radius:
+            assert result.params.radius_estimated and result.params.radius == pytest.approx(R * s, rel=0.2)
+        unscaled = count_fruit(cloud, FruitConfig(radius=result.params.radius / s), CountConfig()).centres
+        same = match_hungarian(result.centres / s, unscaled, gate=0.1 * R)
+        assert same.tp == len(unscaled) == result.count, "scaled centres must map back onto the unscaled ones"
+    assert counts[0] == counts[1] == counts[2] == len(centres)
+
+
+def test_radius_estimate_from_mostly_single_fruit():
+    centres, semi = layout([1] * 10 + [2, 3], R, 0.1, np.random.default_rng(7))
+    est = estimate_radius(cloud_from_fruit(centres, semi, V), CountConfig())
+    assert est == pytest.approx(R, rel=0.1)
+
+
+def test_ellipsoid_and_pear_templates():
+    rng = np.random.default_rng(8)
+    for shape, axes in (("ellipsoid", [0.75, 0.75, 1.0]), ("pear", [0.62, 0.62, 1.0])):
+        centres, semi = layout([1, 1, 1, 2], R, 0.0, rng)
+        semi = semi * np.asarray(axes)
+        cloud = cloud_from_fruit(centres, semi, V, shape=shape)
+        check(count_fruit(cloud, FruitConfig(radius=R, shape=shape, axes=axes), CountConfig()), centres)
+
+
+def test_cloud_ply_round_trip(tmp_path):
+    centres, semi = layout([1, 2], R, 0.0, np.random.default_rng(9))
+    cloud = cloud_from_fruit(centres, semi, V)
+    path = save_cloud(cloud, tmp_path / "fruit_points.ply")
+    back = load_cloud(path, V)
+    np.testing.assert_allclose(back.points, cloud.points)
+    np.testing.assert_allclose(back.fruit_prob, cloud.fruit_prob)
+    assert not list(tmp_path.glob(".*"))
