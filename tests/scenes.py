@@ -7,7 +7,7 @@ import open3d as o3d
 
 from fruitsplat.capture import ROI, Cameras, Capture, FruitSpec
 from fruitsplat.frames import look_at_c2w
-from fruitsplat.synth.texture import fractal_noise
+from fruitsplat.synth.texture import ValueNoise
 
 
 def ring_cameras(n: int, radius: float, height: float, target, width: int, height_px: int,
@@ -40,6 +40,7 @@ def render_scene(cameras: Cameras, fruit_centres: np.ndarray, fruit_radius: floa
                    ((0.6, -1.4, 0), (1.4, -0.4, 0.8)), ((-0.3, -0.3, 0), (0.3, 0.3, 0.5))):
         scene.add_triangles(_box(lo, hi))
     fruit_ids = {scene.add_triangles(_sphere(c, fruit_radius)) for c in fruit_centres}
+    texture = ValueNoise(3, (0.3, 0.08), (0.6, 0.4), seed)
     images, masks = [], []
     for i in range(len(cameras)):
         o, d = cameras.rays(i)
@@ -48,9 +49,9 @@ def render_scene(cameras: Cameras, fruit_centres: np.ndarray, fruit_radius: floa
         gid = hits["geometry_ids"].numpy()
         hit = np.isfinite(t)
         p = o + d * np.where(hit, t, 0)[:, None]
-        rgb = np.where(hit[:, None], fractal_noise(p, (0.3, 0.08), (0.6, 0.4), seed), [0.55, 0.7, 0.95])
+        rgb = np.where(hit[:, None], texture(p), [0.55, 0.7, 0.95])
         is_fruit = np.isin(gid, list(fruit_ids)) & hit
-        rgb[is_fruit] = [0.8, 0.1, 0.1] * (0.7 + 0.3 * fractal_noise(p[is_fruit], (0.3, 0.08), (0.6, 0.4), seed + 1))
+        rgb[is_fruit] = [0.8, 0.1, 0.1] * (0.7 + 0.3 * texture(p[is_fruit]))
         images.append(rgb.reshape(cameras.height, cameras.width, 3).astype(np.float32))
         masks.append(is_fruit.reshape(cameras.height, cameras.width).astype(np.float32))
     return np.stack(images), np.stack(masks)

@@ -162,3 +162,12 @@ def test_cloud_ply_round_trip(tmp_path):
     np.testing.assert_allclose(back.points, cloud.points)
     np.testing.assert_allclose(back.fruit_prob, cloud.fruit_prob)
     assert not list(tmp_path.glob(".*"))
+
+
+def test_estimated_radius_of_elongated_fruit_is_the_long_semi_axis():
+    axes = [0.62, 0.62, 1.0]
+    centres, semi = layout([1] * 10 + [2], R, 0.05, np.random.default_rng(10))
+    cloud = cloud_from_fruit(centres, semi * np.asarray(axes), V, shape="pear")
+    result = count_fruit(cloud, FruitConfig(shape="pear", axes=axes), CountConfig())
+    assert result.params.radius == pytest.approx(R, rel=0.12)
+    check(result, centres)

@@ -289,6 +289,14 @@ def estimate_radius(cloud: FruitCloud, cfg: CountConfig) -> float:
     return float(np.median(radii[ok] if ok.any() else extents))
 
 
+def sphere_fit_radius_ratio(fruit: FruitConfig) -> float:
+    """What `estimate_radius` reads on one whole fruit of radius 1 of this shape: the sphere fit of
+    an elongated fruit sees its mean radius, not its long semi-axis, so the estimate is divided by this."""
+    unit = make_template(fruit, 1.0, 1.0 / 8)
+    c = fit_sphere_centre(unit.points, 0.0, np.inf)
+    return float(np.median(np.linalg.norm(unit.points - c, axis=1)))
+
+
 def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius: float | None = None) -> CountResult:
     """Run the cascade on a fruit cloud. `radius` (world units) overrides fruit.radius; with neither it is estimated."""
     from sklearn.cluster import DBSCAN
@@ -297,7 +305,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     estimated = False
     r = radius if radius else fruit.radius
     if not r:
-        r = estimate_radius(cloud, cfg)
+        r = estimate_radius(cloud, cfg) / sphere_fit_radius_ratio(fruit)
         estimated = True
     pts_in = cloud.points
     if r / v > cfg.max_voxels_per_radius:

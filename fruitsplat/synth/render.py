@@ -14,7 +14,7 @@ import numpy as np
 from fruitsplat.capture import Cameras
 from fruitsplat.synth.config import RenderParams
 from fruitsplat.synth.scene import FRUIT, GROUND, Scene, hsv_to_rgb
-from fruitsplat.synth.texture import fractal_noise
+from fruitsplat.synth.texture import ValueNoise
 
 SHADOW_EPS = 1e-3  # metres: shadow rays start this far off the surface
 GROUND_CELLS = (0.5, 0.12, 0.03)  # metres: soil/grass patches down to tufts
@@ -47,9 +47,10 @@ class Renderer:
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         dark, light = hsv_to_rgb(np.array([[0.2, 0.55, 0.28], [0.14, 0.45, 0.55]]))
         self.ground_dark, self.ground_light = dark, light
+        self.ground_noise = ValueNoise(2, GROUND_CELLS, GROUND_WEIGHTS, seed=scene.params.seed)
 
     def _cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict:
-        rays = self._o3d.core.Tensor(np.hstack([origins, dirs]).astype(np.float32))
+        rays = self._o3d.core.Tensor(np.hstack([origins, dirs]).astype(np.float32, copy=False))
         hits = self.rc.cast_rays(rays)
         return {k: hits[k].numpy() for k in ("t_hit", "primitive_ids", "primitive_normals")}
 
@@ -61,20 +62,20 @@ class Renderer:
         rgb[~hit] = (1 - up) * np.asarray(self.p.sky_horizon) + up * np.asarray(self.p.sky_zenith)
         prim = hits["primitive_ids"][hit].astype(np.int64)
         points = origins[hit] + dirs[hit] * t[hit, None]
-        normals = hits["primitive_normals"][hit].astype(np.float64)
+        normals = hits["primitive_normals"][hit]
         facing = np.sum(normals * dirs[hit], axis=1) > 0
         normals[facing] *= -1  # leaves are two-sided: shade the side the camera sees
-        albedo = self.scene.mesh.albedo[prim].astype(np.float64)
+        albedo = self.scene.mesh.albedo[prim]
         on_ground = self.scene.mesh.label[prim] == GROUND
         if on_ground.any():
-            noise = fractal_noise(points[on_ground, :2], GROUND_CELLS, GROUND_WEIGHTS, seed=self.scene.params.seed)
+            noise = self.ground_noise(points[on_ground])
             mix = np.clip((noise[:, :1] - 0.5) * GROUND_CONTRAST + 0.5, 0, 1)
             albedo[on_ground] = (1 - mix) * self.ground_dark + mix * self.ground_light + 0.15 * (noise - 0.5)
-        lambert = np.clip(normals @ self.sun, 0, None)
+        lambert = np.clip(normals @ self.sun.astype(np.float32), 0, None)
         if self.p.shadows:
             lit_idx = np.flatnonzero(lambert > 0)
             start = points[lit_idx] + normals[lit_idx] * SHADOW_EPS
-            rays = self._o3d.core.Tensor(np.hstack([start, np.broadcast_to(self.sun, start.shape)]).astype(np.float32))
+            rays = self._o3d.core.Tensor(np.hstack([start, np.broadcast_to(self.sun, start.shape)]).astype(np.float32, copy=False))
             occluded = self.rc.test_occlusions(rays).numpy().astype(bool)
             lambert[lit_idx[occluded]] = 0.0
         light = self.p.ambient + self.p.diffuse * lambert
@@ -83,20 +84,20 @@ class Renderer:
 
     def render(self, cameras: Cameras, i: int) -> View:
         h, w = cameras.height, cameras.width
-        origins, dirs = cameras.rays(i)
+        origins, dirs = (a.astype(np.float32) for a in cameras.rays(i))
         centre_hits = self._cast(origins, dirs)
         s = max(1, int(self.p.supersample))
         if s == 1:
             rgb = self._shade(origins, dirs, centre_hits).reshape(h, w, 3)
         else:
             v, u = np.mgrid[0 : h * s, 0 : w * s]
-            o_ss, d_ss = cameras.rays_at(i, (u.ravel() + 0.5) / s, (v.ravel() + 0.5) / s)
+            o_ss, d_ss = (a.astype(np.float32) for a in cameras.rays_at(i, (u.ravel() + 0.5) / s, (v.ravel() + 0.5) / s))
             rgb = self._shade(o_ss, d_ss, self._cast(o_ss, d_ss)).reshape(h, s, w, s, 3).mean((1, 3))
         t = centre_hits["t_hit"]
         hit = np.isfinite(t)
         prim = np.where(hit, centre_hits["primitive_ids"], 0).astype(np.int64)
         is_fruit = hit & (self.scene.mesh.label[prim] == FRUIT)
         instance = np.where(is_fruit, self.scene.mesh.instance[prim], -1).astype(np.int32)
-        depth = np.where(hit, t * (dirs @ cameras.forward[i]), 0.0).astype(np.float32)
+        depth = np.where(hit, t * (dirs @ cameras.forward[i].astype(np.float32)), 0.0).astype(np.float32)
         return View(rgb.astype(np.float32), is_fruit.reshape(h, w).astype(np.float32),
                     instance.reshape(h, w), depth.reshape(h, w))

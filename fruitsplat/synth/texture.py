@@ -4,35 +4,38 @@ from __future__ import annotations
 
 import numpy as np
 
-# Large odd constants of a spatial hash (Teschner et al. 2003) and of a colour scrambler.
-_HASH = np.array([73856093, 19349663, 83492791], dtype=np.int64)
-_SCRAMBLE = np.array([2654435761, 40503, 1013904223], dtype=np.int64)
+TABLE_SIDE = {2: 256, 3: 64}  # lattice table size per dimension; the noise repeats every side * cell
 
 
-def _lattice(idx: np.ndarray, seed: int) -> np.ndarray:
-    h = np.full(len(idx), seed, dtype=np.int64)
-    for axis in range(idx.shape[1]):
-        h ^= idx[:, axis] * _HASH[axis]
-    return (h[:, None] * _SCRAMBLE) % 1000 / 1000.0
+class ValueNoise:
+    """Fractal value noise: smoothstep-interpolated random lattice colours, summed over cell sizes.
 
+    The random lattice is a precomputed, seeded table indexed modulo its side, so a lookup is a
+    gather instead of a hash: cheap enough for a million shading points per view."""
 
-def value_noise(points: np.ndarray, cell: float, seed: int = 0) -> np.ndarray:
-    """Smoothstep-interpolated hashed lattice colours on a grid of `cell` metres (2D for planes, 3D else)."""
-    q = np.asarray(points, dtype=np.float64) / cell
-    base = np.floor(q).astype(np.int64)
-    f = q - base
-    f = f * f * (3 - 2 * f)  # smoothstep: no creases at cell borders
-    out = np.zeros((len(q), 3))
-    for corner in np.ndindex(*(2,) * q.shape[1]):
-        c = np.asarray(corner)
-        w = np.prod(np.where(c, f, 1 - f), axis=1)
-        out += w[:, None] * _lattice(base + c, seed)
-    return out
+    def __init__(self, dims: int, cells: tuple[float, ...], weights: tuple[float, ...], seed: int = 0):
+        side = TABLE_SIDE[dims]
+        rng = np.random.default_rng(seed)
+        self.dims, self.side, self.cells, self.weights = dims, side, cells, weights
+        self.tables = [rng.random((side,) * dims + (3,), dtype=np.float32) for _ in cells]
 
-
-def fractal_noise(points: np.ndarray, cells: tuple[float, ...], weights: tuple[float, ...], seed: int = 0) -> np.ndarray:
-    """Weighted sum of value noise at several cell sizes (weights should sum to 1)."""
-    out = np.zeros((len(points), 3))
-    for k, (cell, weight) in enumerate(zip(cells, weights)):
-        out += weight * value_noise(points, cell, seed + k)
-    return out
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        points = np.asarray(points, dtype=np.float64)[:, : self.dims]
+        out = np.zeros((len(points), 3), np.float32)
+        strides = self.side ** np.arange(self.dims - 1, -1, -1)  # row-major strides of the table
+        for table, cell, weight in zip(self.tables, self.cells, self.weights):
+            flat_table = table.reshape(-1, 3)
+            q = points / cell
+            base = np.floor(q).astype(np.int64)
+            f = (q - base).astype(np.float32)
+            f = f * f * (3 - 2 * f)  # smoothstep: no creases at cell borders
+            lo = (base % self.side) * strides  # per-dimension offsets of the two lattice neighbours
+            hi = ((base + 1) % self.side) * strides
+            for corner in np.ndindex(*(2,) * self.dims):
+                w = np.ones(len(points), np.float32)
+                idx = np.zeros(len(points), np.int64)
+                for d, c in enumerate(corner):
+                    w *= f[:, d] if c else 1 - f[:, d]
+                    idx += hi[:, d] if c else lo[:, d]
+                out += (weight * w)[:, None] * np.take(flat_table, idx, axis=0)
+        return out
