@@ -136,7 +136,7 @@ def test_synthetic_cache_is_reused(tmp_path):
 
 def test_sfm_registers_views_of_a_small_preset(tmp_path):
     # one ring, 12 degrees between neighbours: how a person walks around a tree
-    scene_p, cam_p, render_p = configs(*SMALL, "cameras.n_views=30", "cameras.resolution=320",
+    scene_p, cam_p, render_p = configs(*SMALL, "cameras.n_views=30", "cameras.resolution=400",
                                        "cameras.placement=rings", "cameras.rings=1", "cameras.min_elevation_deg=20")
     ds = generate(scene_p, cam_p, render_p, tmp_path / "ds", progress=False).path
     cap = read_nerfstudio(ds, LoadOptions(masks=False))

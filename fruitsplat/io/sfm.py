@@ -114,7 +114,7 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     n_registered = max((m.num_reg_images() for m in models.values()), default=0)
     seconds = time.perf_counter() - start
     needed = opts.min_registered_fraction * len(names)
-    if n_registered < needed:
+    if n_registered < needed or not models:
         raise SfMError(
             f"{root}: SfM registered {n_registered} of {len(names)} images in its largest model "
             f"({len(models)} models), below data.sfm.min_registered_fraction={opts.min_registered_fraction} "

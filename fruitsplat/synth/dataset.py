@@ -29,7 +29,7 @@ from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
 from fruitsplat.synth.render import Renderer
 from fruitsplat.synth.scene import MAIN_TREE, Scene, build_scene
 
-GENERATOR_VERSION = 2  # bump when the generator's output changes for the same config
+GENERATOR_VERSION = 3  # bump when the generator's output changes for the same config
 DEPTH_SCALE = 1e-3  # metres per depth-PNG unit
 CONTACT_SHEET = "contact_sheet.png"
 

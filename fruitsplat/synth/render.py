@@ -13,7 +13,7 @@ import numpy as np
 
 from fruitsplat.capture import Cameras
 from fruitsplat.synth.config import RenderParams
-from fruitsplat.synth.scene import FRUIT, GROUND, Scene, hsv_to_rgb
+from fruitsplat.synth.scene import FRUIT, GROUND, LEAF, Scene, hsv_to_rgb
 from fruitsplat.synth.texture import ValueNoise
 
 SHADOW_EPS = 1e-3  # metres: shadow rays start this far off the surface
@@ -63,10 +63,14 @@ class Renderer:
         prim = hits["primitive_ids"][hit].astype(np.int64)
         points = origins[hit] + dirs[hit] * t[hit, None]
         normals = hits["primitive_normals"][hit]
-        facing = np.sum(normals * dirs[hit], axis=1) > 0
-        normals[facing] *= -1  # leaves are two-sided: shade the side the camera sees
+        label = self.scene.mesh.label[prim]
+        # Shade with the normal on the sun's side for leaves (thin and translucent: both sides glow
+        # alike, so a leaf looks the same from every view, as SfM needs) and on the camera's side
+        # for everything else (closed surfaces).
+        toward = np.where(label == LEAF, -(normals @ self.sun.astype(np.float32)), np.sum(normals * dirs[hit], axis=1))
+        normals[toward > 0] *= -1
         albedo = self.scene.mesh.albedo[prim]
-        on_ground = self.scene.mesh.label[prim] == GROUND
+        on_ground = label == GROUND
         if on_ground.any():
             noise = self.ground_noise(points[on_ground])
             mix = np.clip((noise[:, :1] - 0.5) * GROUND_CONTRAST + 0.5, 0, 1)

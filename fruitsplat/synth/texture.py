@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-TABLE_SIDE = {2: 256, 3: 64}  # lattice table size per dimension; the noise repeats every side * cell
+TABLE_SIDE = {2: 1024, 3: 64}  # lattice table size per dimension; the noise repeats every side * cell
 
 
 class ValueNoise:
