@@ -105,9 +105,6 @@ def main() -> None:
     ap.add_argument("--speed-runs", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args()
-    from fruitsplat.config import register_configs
-
-    register_configs()
     rows = []
     for preset in args.presets:
         for seed in args.seeds:

@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 
 import fruitsplat  # noqa: F401  (import-order guard)
-from fruitsplat.app import conf_dir
-from fruitsplat.config import register_configs
+from fruitsplat.config import compose
 from fruitsplat.synth.cameras import place_cameras
 from fruitsplat.synth.dataset import generate
 from fruitsplat.synth.render import Renderer
@@ -30,12 +29,7 @@ PRESETS = ["apple", "pear", "plum", "lemon", "peach", "mango"]
 
 
 def configs(preset: str, *overrides: str):
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
-    with initialize_config_dir(str(conf_dir()), version_base=None):
-        cfg = compose("synth", overrides=[f"scene={preset}", "out=unused", *overrides])
-    conf = OmegaConf.to_object(cfg)
+    conf = compose("synth", [f"scene={preset}", "out=unused", *overrides])
     return conf.scene, conf.cameras, conf.render
 
 
@@ -80,7 +74,6 @@ def main() -> None:
     ap.add_argument("--timing-views", type=int, default=15)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args()
-    register_configs()
     timing = [render_timing(r, args.timing_views) for r in (256, 512)]
     for t in timing:
         print(f"render {t['resolution']}^2: median {t['median_s']:.3f} s/view ({t['triangles']} triangles)")

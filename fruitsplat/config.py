@@ -94,3 +94,18 @@ def register_configs() -> None:
     cs.store(group="fruit", name="fruit_schema", node=FruitConfig)
     cs.store(group="count", name="count_schema", node=CountConfig)
     cs.store(group="export", name="export_schema", node=ExportConfig)
+
+
+def compose(config_name: str = "config", overrides: list[str] | None = None):
+    """The typed config object Hydra would build for `config_name` (config | synth) with these overrides,
+    for notebooks, tests and scripts that call the stages without the command line."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from fruitsplat.app import conf_dir
+
+    register_configs()
+    with initialize_config_dir(str(conf_dir()), version_base=None):
+        cfg = hydra_compose(config_name, overrides=list(overrides or []))
+    return OmegaConf.to_object(cfg)

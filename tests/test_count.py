@@ -171,3 +171,18 @@ def test_estimated_radius_of_elongated_fruit_is_the_long_semi_axis():
     result = count_fruit(cloud, FruitConfig(shape="pear", axes=axes), CountConfig())
     assert result.params.radius == pytest.approx(R, rel=0.12)
     check(result, centres)
+
+
+def test_template_from_ply_scan(tmp_path):
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=3.0, resolution=30)  # any scale: normalised to r
+    path = tmp_path / "apple_scan.ply"
+    o3d.io.write_triangle_mesh(str(path), mesh)
+    centres, semi = layout([1, 1, 2, 3], R, 0.0, np.random.default_rng(11))
+    result = count_fruit(cloud_from_fruit(centres, semi, V), FruitConfig(radius=R, template_ply=str(path)), CountConfig())
+    check(result, centres)
+    with pytest.raises(ValueError, match="no triangles or points"):
+        empty = tmp_path / "empty.ply"
+        o3d.io.write_point_cloud(str(empty), o3d.geometry.PointCloud())
+        count_fruit(cloud_from_fruit(centres, semi, V), FruitConfig(radius=R, template_ply=str(empty)), CountConfig())

@@ -46,6 +46,19 @@ def test_sfm_registers_views_and_recovers_centres(unposed):
     assert np.degrees(np.arccos(np.clip((fwd * truth_fwd).sum(1), -1, 1))).max() < 2.0
 
 
+def test_sfm_with_known_intrinsics_keeps_them(unposed, tmp_path):
+    import shutil
+
+    root, cams = unposed
+    copy = tmp_path / "known"
+    shutil.copytree(root / "images", copy / "images")
+    intr = [cams.fx[0], cams.fy[0], cams.cx[0], cams.cy[0]]
+    report = run_sfm(copy, SfMOptions(max_num_features=4000, intrinsics=intr))
+    assert report.n_registered >= 0.9 * report.n_images
+    cap = read_nerfstudio(copy)
+    np.testing.assert_allclose([cap.cameras.fx[0], cap.cameras.fy[0], cap.cameras.cx[0], cap.cameras.cy[0]], intr)
+
+
 def test_sfm_fails_loudly_when_too_few_images_register(tmp_path):
     rng = np.random.default_rng(0)
     for i in range(4):  # unrelated noise images share no geometry

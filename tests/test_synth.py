@@ -2,11 +2,7 @@ import hashlib
 
 import numpy as np
 import pytest
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
-
-from fruitsplat.app import conf_dir
-from fruitsplat.config import register_configs
+from fruitsplat.config import compose
 from fruitsplat.io import LoadOptions, SfMOptions, read_nerfstudio, run_sfm
 from fruitsplat.io.images import write_image
 from fruitsplat.synth.dataset import cached, generate
@@ -19,10 +15,7 @@ SMALL = ["scene.fruit.count=40", "scene.leaves.count=2500", "scene.tree.crown_ra
 
 
 def configs(*overrides: str, preset: str = "apple"):
-    register_configs()
-    with initialize_config_dir(str(conf_dir()), version_base=None):
-        cfg = compose("synth", overrides=[f"scene={preset}", "out=unused", *overrides])
-    conf = OmegaConf.to_object(cfg)
+    conf = compose("synth", [f"scene={preset}", "out=unused", *overrides])
     return conf.scene, conf.cameras, conf.render
 
 
