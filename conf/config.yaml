@@ -9,6 +9,7 @@ defaults:
   - fruit: ${scene}
   - count: default
   - export: default
+  - backend: nerf
   - _self_
 
 device: auto

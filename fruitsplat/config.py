@@ -8,6 +8,7 @@ from typing import Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.capture import ViewSelection
 from fruitsplat.count.config import CountConfig, FruitConfig
 from fruitsplat.export import ExportConfig
@@ -64,6 +65,7 @@ class FruitsplatConfig:
     fruit: FruitConfig = MISSING  # counting template and size (null radius: from data or estimated)
     count: CountConfig = MISSING
     export: ExportConfig = MISSING
+    backend: NerfConfig = MISSING
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     threads: int = 0  # torch CPU threads; 0 keeps torch's default
     seed: int = 0
@@ -94,6 +96,7 @@ def register_configs() -> None:
     cs.store(group="fruit", name="fruit_schema", node=FruitConfig)
     cs.store(group="count", name="count_schema", node=CountConfig)
     cs.store(group="export", name="export_schema", node=ExportConfig)
+    cs.store(group="backend", name="nerf_schema", node=NerfConfig)
 
 
 def compose(config_name: str = "config", overrides: list[str] | None = None):

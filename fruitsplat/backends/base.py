@@ -25,3 +25,23 @@ class Field(Protocol):
     def bounds(self) -> ROI:
         """Box (in the training frame) outside which the field is empty."""
         ...
+
+
+class Recorder(Protocol):
+    """Where training curves and images go (the rerun recorder lands with the pipeline issue)."""
+
+    def scalar(self, name: str, step: int, value: float) -> None: ...
+
+
+class NullRecorder:
+    """Records nothing."""
+
+    def scalar(self, name: str, step: int, value: float) -> None:
+        return None
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> cuda when available, else cpu; anything else is passed to torch."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)

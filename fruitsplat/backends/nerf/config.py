@@ -1,0 +1,42 @@
+"""Typed config of the semantic NeRF backend (conf/backend/nerf.yaml, nerf_big.yaml)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class NerfConfig:
+    name: str = "nerf"
+    box_scale: float = 1.5  # the modelled box is the ROI grown by this factor sideways (leaves around it) ...
+    box_below: float = 0.5  # ... and down by this many ROI heights, so the ground under the tree is modelled
+    density_res: int = 128  # density grid cells per side
+    color_res: int = 96  # colour feature grid cells per side
+    color_channels: int = 12
+    fruit_res: int = 64  # dedicated fruit feature grid
+    fruit_channels: int = 4
+    hidden: int = 64  # colour MLP width
+    fruit_hidden: int = 32
+    init_alpha: float = 1e-2  # alpha of one sample step at initialisation: a faint fog that gradients can shape
+    samples_per_ray: int = 128  # stratified samples between the ray's box entry and exit
+    rays_per_step: int = 2048
+    steps: int = 3000
+    lr_grid: float = 0.1
+    lr_mlp: float = 1e-3
+    lr_decay: float = 0.1  # learning rates fall by this factor over training
+    occupancy_res: int = 64
+    occupancy_every: int = 50  # steps between occupancy-grid refreshes
+    occupancy_warmup: int = 500  # every cell counts as occupied before this step
+    occupancy_threshold: float = 0.5  # a cell is empty once training pushed its density below this share of the initial
+    weight_threshold: float = 1e-4  # colour and fruit heads run only where the weight exceeds this
+    fruit_weight: float = 1.0  # BCE weight
+    distortion_weight: float = 0.001
+    tv_weight: float = 1e-5  # total variation on the density grid (every tv_every steps)
+    tv_every: int = 4
+    background_logit: float = -8.0  # the world outside the box is never fruit
+    eval_every: int = 500
+    eval_views: int = 2
+    chunk_rays: int = 4096  # rays per chunk when rendering full images
+    chunk_points: int = 262144  # points per chunk in query()
+    threads: int = 0  # torch CPU threads; 0 keeps the process setting
+    seed: int = 0

@@ -1,0 +1,149 @@
+"""The semantic radiance field: points (M, 3) in the model frame -> density, colour, fruit logit; and volume rendering.
+
+DVGO-style (DESIGN §7): a dense density grid, a colour feature grid with a small view-dependent MLP,
+and a fruit head on its own grid plus the *detached* colour features, so the fruit loss can never move
+geometry or colour. Fruit logits are composited with detached weights.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from fruitsplat.backends.nerf.config import NerfConfig
+from fruitsplat.backends.nerf.grid import DenseGrid
+
+
+class NerfField(nn.Module):
+    def __init__(self, cfg: NerfConfig, box_lo: torch.Tensor, box_hi: torch.Tensor):
+        super().__init__()
+        self.cfg = cfg
+        self.register_buffer("box_lo", box_lo.float())
+        self.register_buffer("box_hi", box_hi.float())
+        # Density is parameterised per grid cell (σ = softplus(raw + shift) / cell): a raw value of a few
+        # units already makes a cell opaque, so Adam's bounded steps reach solid surfaces in tens of
+        # steps instead of hundreds. The shift makes the initial alpha of one sample step init_alpha.
+        step = float((box_hi - box_lo).norm()) / cfg.samples_per_ray
+        self.cell = float((box_hi - box_lo).max()) / cfg.density_res
+        sigma0 = -math.log(1 - cfg.init_alpha) / step
+        self.density_shift = math.log(math.expm1(sigma0 * self.cell))
+        self.density = DenseGrid(cfg.density_res, 1)
+        self.color = DenseGrid(cfg.color_res, cfg.color_channels)
+        self.color_mlp = nn.Sequential(nn.Linear(cfg.color_channels + 3, cfg.hidden), nn.ReLU(),
+                                       nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 3))
+        self.fruit = DenseGrid(cfg.fruit_res, cfg.fruit_channels)
+        self.fruit_mlp = nn.Sequential(nn.Linear(cfg.fruit_channels + cfg.color_channels, cfg.fruit_hidden), nn.ReLU(),
+                                       nn.Linear(cfg.fruit_hidden, 1))
+        self.background = nn.Sequential(nn.Linear(3, 32), nn.ReLU(), nn.Linear(32, 3))  # colour by direction
+        with torch.no_grad():
+            self.color.table.normal_(0, 0.1)
+
+    # --- point queries -------------------------------------------------------------------------
+    def normalise(self, points: torch.Tensor) -> torch.Tensor:
+        return (points - self.box_lo) / (self.box_hi - self.box_lo) * 2 - 1
+
+    def inside(self, points: torch.Tensor) -> torch.Tensor:
+        return ((points >= self.box_lo) & (points <= self.box_hi)).all(-1)
+
+    def sigma(self, x: torch.Tensor) -> torch.Tensor:
+        """x: normalised points (M, 3) -> density (M,) per model-frame length unit."""
+        return F.softplus(self.density(x)[:, 0] + self.density_shift) / self.cell
+
+    def rgb(self, features: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.color_mlp(torch.cat([features, dirs], -1)))
+
+    def fruit_logit(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        return self.fruit_mlp(torch.cat([self.fruit(x), features.detach()], -1))[:, 0]
+
+    @torch.no_grad()
+    def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Field protocol: points (M, 3) model frame -> density (M,), fruit_prob (M,), rgb (M, 3), in chunks."""
+        dens, prob, rgb = [], [], []
+        view = torch.tensor([0.0, 0.0, -1.0], device=points.device)  # colour as seen from above
+        for chunk in points.split(self.cfg.chunk_points):
+            chunk = chunk.to(self.box_lo.device).float()
+            x = self.normalise(chunk)
+            inside = self.inside(chunk).float()
+            feat = self.color(x)
+            dens.append(self.sigma(x) * inside)
+            prob.append(torch.sigmoid(self.fruit_logit(x, feat)) * inside)
+            rgb.append(self.rgb(feat, view.expand(len(chunk), 3)))
+        return torch.cat(dens), torch.cat(prob), torch.cat(rgb)
+
+    # --- rays ----------------------------------------------------------------------------------
+    def ray_box(self, origins: torch.Tensor, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Entry and exit distances of rays (R, 3) through the box; exit <= entry where they miss."""
+        inv = 1.0 / torch.where(dirs.abs() < 1e-9, torch.full_like(dirs, 1e-9), dirs)
+        t0 = (self.box_lo - origins) * inv
+        t1 = (self.box_hi - origins) * inv
+        near = torch.minimum(t0, t1).amax(-1).clamp_min(0)
+        far = torch.maximum(t0, t1).amin(-1)
+        return near, far
+
+    def render(self, origins: torch.Tensor, dirs: torch.Tensor, occupancy: torch.Tensor | None,
+               randomise: bool, generator: torch.Generator | None = None,
+               weight_threshold: float | None = None) -> dict[str, torch.Tensor]:
+        """Volume rendering of R rays -> rgb (R, 3), fruit_logit (R,), fruit_prob (R,), depth (R,), alpha (R,),
+        and the distortion loss terms. Samples in empty occupancy cells are skipped, and the colour and
+        fruit heads run only where the weight exceeds `weight_threshold` (default cfg.weight_threshold)."""
+        cfg = self.cfg
+        n = cfg.samples_per_ray
+        near, far = self.ray_box(origins, dirs)
+        hit = far > near
+        span = (far - near).clamp_min(0)
+        offsets = torch.rand(len(origins), n, generator=generator, device=origins.device) if randomise \
+            else torch.full((len(origins), n), 0.5, device=origins.device)
+        frac = (torch.arange(n, device=origins.device)[None] + offsets) / n  # (R, N) in [0, 1)
+        t = near[:, None] + span[:, None] * frac
+        delta = (span / n)[:, None].expand(-1, n)
+        pts = origins[:, None] + dirs[:, None] * t[..., None]  # (R, N, 3)
+        x = self.normalise(pts)
+        valid = hit[:, None] & (x.abs() <= 1).all(-1)
+        if occupancy is not None:
+            res = occupancy.shape[0]
+            cell = ((x + 1) * 0.5 * res).long().clamp(0, res - 1)
+            valid &= occupancy[cell[..., 0], cell[..., 1], cell[..., 2]]
+        sigma = torch.zeros_like(t)
+        flat = valid.nonzero(as_tuple=True)
+        if len(flat[0]):
+            sigma = sigma.index_put(flat, self.sigma(x[flat]))
+        alpha = 1 - torch.exp(-sigma * delta)
+        trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha[:, :-1] + 1e-10], 1), 1)
+        weights = alpha * trans
+        acc = weights.sum(1)
+        threshold = cfg.weight_threshold if weight_threshold is None else weight_threshold
+        busy = (weights > threshold).nonzero(as_tuple=True)
+        rgb_pts = torch.zeros(*t.shape, 3, device=t.device)
+        logit_pts = torch.zeros_like(t)
+        if len(busy[0]):
+            feat = self.color(x[busy])
+            rgb_pts = rgb_pts.index_put(busy, self.rgb(feat, dirs[busy[0]]))
+            logit_pts = logit_pts.index_put(busy, self.fruit_logit(x[busy], feat))
+        background = torch.sigmoid(self.background(dirs))
+        rgb = (weights[..., None] * rgb_pts).sum(1) + (1 - acc)[:, None] * background
+        w_d, acc_d = weights.detach(), acc.detach()
+        fruit_logit = (w_d * logit_pts).sum(1) + (1 - acc_d) * cfg.background_logit
+        fruit_prob = (w_d * torch.sigmoid(logit_pts)).sum(1)  # empty space renders "no fruit"
+        depth = (weights * t).sum(1)
+        # O(N) distortion loss (Mip-NeRF 360) on normalised ray positions
+        mid = frac
+        w_cum = torch.cumsum(weights, 1) - weights
+        wm_cum = torch.cumsum(weights * mid, 1) - weights * mid
+        distortion = (2 * weights * (mid * w_cum - wm_cum)).sum(1) + (weights**2).sum(1) / (3 * n)
+        return {"rgb": rgb, "fruit_logit": fruit_logit, "fruit_prob": fruit_prob, "depth": depth, "alpha": acc,
+                "distortion": distortion}
+
+    @torch.no_grad()
+    def occupancy_grid(self) -> torch.Tensor:
+        """(R, R, R) bool: cells where a cell-sized step of the densest point would be visible, dilated one cell."""
+        cfg = self.cfg
+        sigma = F.softplus(self.density.as_volume() + self.density_shift) / self.cell  # (1, D, D, D)
+        pooled = F.adaptive_max_pool3d(sigma[None], cfg.occupancy_res)[0, 0]
+        # relative to the initial density: cells never pushed down stay occupied, so geometry that has
+        # not formed yet is still sampled; only space that training emptied is skipped
+        sigma_init = F.softplus(torch.tensor(self.density_shift)) / self.cell
+        occ = pooled > cfg.occupancy_threshold * sigma_init
+        return F.max_pool3d(occ[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
