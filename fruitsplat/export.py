@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from fruitsplat.backends.base import Field
 from fruitsplat.capture import ROI
+from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
 
@@ -167,7 +168,7 @@ def warn_if_sparse(stats: ExportStats, cfg: ExportConfig, min_points: int = 100)
 
 def save_cloud(cloud: FruitCloud, path: str | Path) -> Path:
     """PLY with colours and a `fruit_prob` attribute, written atomically."""
-    import open3d as o3d
+    o3d = _open3d()
 
     path = Path(path)
     pc = o3d.t.geometry.PointCloud()
@@ -188,7 +189,7 @@ def save_cloud(cloud: FruitCloud, path: str | Path) -> Path:
 
 
 def load_cloud(path: str | Path, voxel_size: float) -> FruitCloud:
-    import open3d as o3d
+    o3d = _open3d()
 
     pc = o3d.t.io.read_point_cloud(str(path))
     pts = pc.point.positions.numpy().astype(np.float64)

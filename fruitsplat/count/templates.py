@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fruitsplat.count.config import Fill, FruitConfig
+from fruitsplat.deps import open3d as _open3d
 from fruitsplat.shapes import implicit
 
 
@@ -44,7 +45,7 @@ def make_template(fruit: FruitConfig, radius: float, voxel: float) -> Template:
 
 
 def _template_from_ply(fruit: FruitConfig, radius: float, voxel: float) -> Template:
-    import open3d as o3d
+    o3d = _open3d()
 
     mesh = o3d.io.read_triangle_mesh(fruit.template_ply)
     if len(mesh.triangles) == 0:

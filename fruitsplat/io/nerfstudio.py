@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from fruitsplat.capture import ROI, Cameras, Capture, FruitSpec, Truth, estimate_roi
+from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import DatasetError
 from fruitsplat.frames import Similarity, check_rigid, opencv_to_opengl_c2w, opengl_to_opencv_c2w
 from fruitsplat.io.images import (
@@ -223,7 +224,7 @@ def _read_points(root: Path, meta: dict) -> np.ndarray | None:
     if not path.is_file():
         warnings.warn(f"{path}: ply_file_path given in transforms.json but the file is missing; ignoring it", stacklevel=3)
         return None
-    import open3d as o3d
+    o3d = _open3d()
 
     points = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
     return points if len(points) else None

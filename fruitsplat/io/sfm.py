@@ -16,6 +16,7 @@ from typing import List, Optional
 
 import numpy as np
 
+from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import DatasetError, SfMError
 from fruitsplat.io.colmap import SPARSE_PLY, sparse_points, transforms_from_reconstruction
 from fruitsplat.io.images import write_json
@@ -132,7 +133,7 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     model_dir.parent.mkdir(parents=True, exist_ok=True)
     staging.rename(model_dir)
 
-    import open3d as o3d
+    o3d = _open3d()
 
     points = sparse_points(rec)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from fruitsplat.deps import open3d as _open3d
 from fruitsplat.export import FruitCloud
 from fruitsplat.shapes import implicit
 
@@ -61,7 +62,7 @@ def visible_caps(centres: np.ndarray, semi_axes: np.ndarray, rotations: np.ndarr
     """Lattice points on each fruit surface that at least one camera sees unoccluded (open3d RaycastingScene).
 
     Returns the cloud and, per fruit, the fraction of its surface points that are seen (K,)."""
-    import open3d as o3d
+    o3d = _open3d()
 
     parts = [fruit_points(centres[k], semi_axes[k], rotations[k], shape, voxel)[0] for k in range(len(centres))]
     owner = np.repeat(np.arange(len(parts)), [len(p) for p in parts])

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fruitsplat.capture import Cameras
+from fruitsplat.deps import open3d as _open3d
 from fruitsplat.synth.config import RenderParams
 from fruitsplat.synth.scene import FRUIT, GROUND, LEAF, Scene, hsv_to_rgb
 from fruitsplat.synth.texture import ValueNoise
@@ -34,7 +35,7 @@ class Renderer:
     """Holds the ray-casting structure of one scene; `render(cameras, i)` gives one View."""
 
     def __init__(self, scene: Scene, params: RenderParams):
-        import open3d as o3d
+        o3d = _open3d()
 
         self._o3d = o3d
         self.scene, self.p = scene, params
