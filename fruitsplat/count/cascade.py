@@ -159,14 +159,18 @@ def _hausdorff(a: np.ndarray, b: np.ndarray, percentile: float) -> float:
     return float(max(np.percentile(d_ab, percentile), np.percentile(d_ba, percentile)))
 
 
+def radius_bounds(template: Template, fruit: FruitConfig) -> tuple[float, float]:
+    """Range of radii a sphere fit to one fruit of this template may take, given the size spread."""
+    return template.semi_axes.min() * (1 - fruit.size_spread), template.semi_axes.max() * (1 + fruit.size_spread)
+
+
 def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, fruit: FruitConfig, voxel: float,
                   max_k: int) -> tuple[int, np.ndarray, float, list[float]]:
     """Best k in 1..max_k: (k, centres (k, 3), score, scores per k with nan for invalid k)."""
     from scipy.cluster.hierarchy import fcluster, ward
 
-    r_lo = template.semi_axes.min() * (1 - fruit.size_spread)
-    r_hi = template.semi_axes.max() * (1 + fruit.size_spread)
-    min_sep = cfg.min_separation_radii * template.semi_axes.min() * (1 - fruit.size_spread)
+    r_lo, r_hi = radius_bounds(template, fruit)
+    min_sep = cfg.min_separation_radii * r_lo
     min_group = max(cfg.min_points, 3)
     # one ward tree on a subsample serves every k (cut at k clusters); the O(n^2) linkage stays cheap
     # and the other points join their nearest sub-cluster centroid
@@ -226,12 +230,12 @@ def _merge_fragments(points: np.ndarray, labels: np.ndarray, n: int, merge_dista
     caps can be a radius apart."""
     if n < 2:
         return labels, set()
-    centroids = np.stack([fit_sphere_centre(points[labels == j], r_lo, r_hi) for j in range(n)])
+    centres = np.stack([fit_sphere_centre(points[labels == j], r_lo, r_hi) for j in range(n)])
     extents = np.array([principal_extent(points[labels == j]) for j in range(n)])
     owner = np.arange(n)  # cluster id -> the id it was merged into
     members = {j: [j] for j in range(n)}
-    pairs = cKDTree(centroids).query_pairs(merge_distance, output_type="ndarray")
-    order = np.argsort(np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1))
+    pairs = cKDTree(centres).query_pairs(merge_distance, output_type="ndarray")
+    order = np.argsort(np.linalg.norm(centres[pairs[:, 0]] - centres[pairs[:, 1]], axis=1))
     merged = set()
     for a, b in pairs[order]:
         ra, rb = owner[a], owner[b]
@@ -343,8 +347,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     n = int(labels.max()) + 1
     # 3. merge fragments of one fruit
     single_extent = 2 * template.semi_axes.max() * (1 + fruit.size_spread)
-    r_lo = template.semi_axes.min() * (1 - fruit.size_spread)
-    r_hi = template.semi_axes.max() * (1 + fruit.size_spread)
+    r_lo, r_hi = radius_bounds(template, fruit)
     labels, merged = _merge_fragments(kept, labels, n, merge_distance,
                                       cfg.merge_max_extent_radii * template.semi_axes.max(), single_extent, r_lo, r_hi)
     # 4-6. per cluster: volume and extent test, split, prune

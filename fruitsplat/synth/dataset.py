@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from fruitsplat.capture import Capture, FruitSpec
-from fruitsplat.io.images import write_bytes_atomic, to_uint8, write_json
+from fruitsplat.io.images import write_bytes_atomic, write_image, write_json
 from fruitsplat.io.nerfstudio import FRUITS, SCENE, TRANSFORMS, write_nerfstudio
 from fruitsplat.synth.cameras import place_cameras
 from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
@@ -128,7 +128,7 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
         "fruit": {"name": f.name, "shape": capture.fruit.shape, "radius": f.radius, "axes": list(f.axes)},
     })
     sheet = contact_sheet(images, masks, render_p.contact_sheet_views)
-    write_bytes_atomic(tmp / CONTACT_SHEET, cv2.imencode(".png", cv2.cvtColor(to_uint8(sheet), cv2.COLOR_RGB2BGR))[1].tobytes())
+    write_image(tmp / CONTACT_SHEET, sheet)
     if out.exists() and overwrite:
         shutil.rmtree(out)
     out.parent.mkdir(parents=True, exist_ok=True)
