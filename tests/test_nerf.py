@@ -9,7 +9,7 @@ from fruitsplat.backends.nerf import NerfBackend, NerfConfig, NerfField
 from scenes import small_capture
 
 TINY = NerfConfig(density_res=32, color_res=24, fruit_res=16, samples_per_ray=32, rays_per_step=256, steps=100,
-                  occupancy_warmup=20, occupancy_every=10, eval_every=0, chunk_rays=1024)
+                  occupancy_warmup=60, occupancy_every=10, eval_every=0, chunk_rays=1024)
 
 
 class ListRecorder:

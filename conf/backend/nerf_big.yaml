@@ -5,6 +5,7 @@ defaults:
 name: nerf_big
 density_res: 256
 color_res: 192
+view_dependent: true
 fruit_res: 128
 samples_per_ray: 256
 rays_per_step: 8192

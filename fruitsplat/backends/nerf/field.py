@@ -1,8 +1,13 @@
 """The semantic radiance field: points (M, 3) in the model frame -> density, colour, fruit logit; and volume rendering.
 
-DVGO-style (DESIGN §7): a dense density grid, a colour feature grid with a small view-dependent MLP,
-and a fruit head on its own grid plus the *detached* colour features, so the fruit loss can never move
-geometry or colour. Fruit logits are composited with detached weights.
+DVGO-style (DESIGN §7): a dense density grid; colour = sigmoid(base colour grid + a view-dependent MLP on a
+feature grid); a fruit head on its own grid plus the *detached* colour features, so the fruit loss can never
+move geometry or colour. Fruit logits are composited with detached weights.
+
+Speed comes from shading few samples: cells the occupancy grid marks empty are skipped, a gradient-free
+pre-pass drops samples behind opaque surfaces (transmittance below `min_transmittance`), and the MLP heads
+run only where a sample's weight matters. The cheap base colour grid is evaluated everywhere, so the
+transparent start (every weight tiny) still trains colour and geometry.
 """
 
 from __future__ import annotations
@@ -31,15 +36,28 @@ class NerfField(nn.Module):
         sigma0 = -math.log(1 - cfg.init_alpha) / step
         self.density_shift = math.log(math.expm1(sigma0 * self.cell))
         self.density = DenseGrid(cfg.density_res, 1)
-        self.color = DenseGrid(cfg.color_res, cfg.color_channels)
-        self.color_mlp = nn.Sequential(nn.Linear(cfg.color_channels + 3, cfg.hidden), nn.ReLU(),
-                                       nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 3))
+        self.base_rgb = DenseGrid(cfg.color_res, 3)  # colour logits, view-independent
+        # optional view-dependent residual: a feature grid + MLP (off on CPU: the MLP dominates a step's cost
+        # and diffuse scenes such as trees gain little from it)
+        self.feat_channels = cfg.color_channels if cfg.view_dependent else 0
+        if cfg.view_dependent:
+            self.color = DenseGrid(cfg.color_res, cfg.color_channels)
+            self.color_mlp = nn.Sequential(nn.Linear(cfg.color_channels + 3, cfg.hidden), nn.ReLU(),
+                                           nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 3))
         self.fruit = DenseGrid(cfg.fruit_res, cfg.fruit_channels)
-        self.fruit_mlp = nn.Sequential(nn.Linear(cfg.fruit_channels + cfg.color_channels, cfg.fruit_hidden), nn.ReLU(),
+        self.fruit_mlp = nn.Sequential(nn.Linear(cfg.fruit_channels + 3 + self.feat_channels, cfg.fruit_hidden), nn.ReLU(),
                                        nn.Linear(cfg.fruit_hidden, 1))
-        self.background = nn.Sequential(nn.Linear(3, 32), nn.ReLU(), nn.Linear(32, 3))  # colour by direction
+        # Whatever lies outside the box (sky, far ground) is a colour per view direction. A small MLP: with
+        # enough capacity it could paint a blurred tree onto the sky from 100 viewpoints instead of growing density.
+        self.background = nn.Sequential(nn.Linear(3, 16), nn.ReLU(), nn.Linear(16, 3))
         with torch.no_grad():
-            self.color.table.normal_(0, 0.1)
+            self.fruit.table.normal_(0, 0.1)  # symmetric start: zero features would give the fruit MLP no gradient
+        if cfg.view_dependent:
+            with torch.no_grad():
+                self.color.table.normal_(0, 0.1)
+                # the view-dependent residual starts at zero: at first colour is the base grid alone
+                self.color_mlp[-1].weight.zero_()
+                self.color_mlp[-1].bias.zero_()
 
     # --- point queries -------------------------------------------------------------------------
     def normalise(self, points: torch.Tensor) -> torch.Tensor:
@@ -52,8 +70,16 @@ class NerfField(nn.Module):
         """x: normalised points (M, 3) -> density (M,) per model-frame length unit."""
         return F.softplus(self.density(x)[:, 0] + self.density_shift) / self.cell
 
-    def rgb(self, features: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.color_mlp(torch.cat([features, dirs], -1)))
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised points (M, 3) -> colour features (M, 3 [+ C]): base colour logits [+ feature grid]."""
+        base = self.base_rgb(x)
+        return torch.cat([base, self.color(x)], -1) if self.feat_channels else base
+
+    def rgb_logits(self, features: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """Colour features (M, 3 [+ C]) and view directions (M, 3) -> colour logits (M, 3)."""
+        if not self.feat_channels:
+            return features
+        return features[:, :3] + self.color_mlp(torch.cat([features[:, 3:], dirs], -1))
 
     def fruit_logit(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         return self.fruit_mlp(torch.cat([self.fruit(x), features.detach()], -1))[:, 0]
@@ -67,10 +93,10 @@ class NerfField(nn.Module):
             chunk = chunk.to(self.box_lo.device).float()
             x = self.normalise(chunk)
             inside = self.inside(chunk).float()
-            feat = self.color(x)
+            feat = self.features(x)
             dens.append(self.sigma(x) * inside)
             prob.append(torch.sigmoid(self.fruit_logit(x, feat)) * inside)
-            rgb.append(self.rgb(feat, view.expand(len(chunk), 3)))
+            rgb.append(torch.sigmoid(self.rgb_logits(feat, view.expand(len(chunk), 3))))
         return torch.cat(dens), torch.cat(prob), torch.cat(rgb)
 
     # --- rays ----------------------------------------------------------------------------------
@@ -106,22 +132,30 @@ class NerfField(nn.Module):
             res = occupancy.shape[0]
             cell = ((x + 1) * 0.5 * res).long().clamp(0, res - 1)
             valid &= occupancy[cell[..., 0], cell[..., 1], cell[..., 2]]
-        sigma = torch.zeros_like(t)
-        flat = valid.nonzero(as_tuple=True)
-        if len(flat[0]):
-            sigma = sigma.index_put(flat, self.sigma(x[flat]))
+        if cfg.min_transmittance > 0:
+            # gradient-free pre-pass: samples hidden behind opaque matter change nothing and are dropped
+            with torch.no_grad():
+                trans = self._transmittance(self._scatter(valid, self.sigma, x, t) * delta)
+                valid &= trans > cfg.min_transmittance
+        sigma = self._scatter(valid, self.sigma, x, t)
         alpha = 1 - torch.exp(-sigma * delta)
-        trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha[:, :-1] + 1e-10], 1), 1)
-        weights = alpha * trans
+        weights = alpha * self._transmittance(sigma * delta)
         acc = weights.sum(1)
         threshold = cfg.weight_threshold if weight_threshold is None else weight_threshold
-        busy = (weights > threshold).nonzero(as_tuple=True)
+        # colour: the cheap base grid at every shaded sample, the MLP residual and fruit head where it matters
+        base = valid.nonzero(as_tuple=True)
         rgb_pts = torch.zeros(*t.shape, 3, device=t.device)
+        if len(base[0]):
+            rgb_pts = rgb_pts.index_put(base, self.base_rgb(x[base]))
+        busy = (weights > threshold).nonzero(as_tuple=True)
         logit_pts = torch.zeros_like(t)
         if len(busy[0]):
-            feat = self.color(x[busy])
-            rgb_pts = rgb_pts.index_put(busy, self.rgb(feat, dirs[busy[0]]))
+            feat = self.features(x[busy])
+            if self.feat_channels:
+                rgb_pts = rgb_pts.index_put(busy, self.color_mlp(torch.cat([feat[:, 3:], dirs[busy[0]]], -1)),
+                                            accumulate=True)
             logit_pts = logit_pts.index_put(busy, self.fruit_logit(x[busy], feat))
+        rgb_pts = torch.sigmoid(rgb_pts)
         background = torch.sigmoid(self.background(dirs))
         rgb = (weights[..., None] * rgb_pts).sum(1) + (1 - acc)[:, None] * background
         w_d, acc_d = weights.detach(), acc.detach()
@@ -136,14 +170,25 @@ class NerfField(nn.Module):
         return {"rgb": rgb, "fruit_logit": fruit_logit, "fruit_prob": fruit_prob, "depth": depth, "alpha": acc,
                 "distortion": distortion}
 
+    @staticmethod
+    def _scatter(mask: torch.Tensor, fn, x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """fn evaluated at x[mask], zeros elsewhere: (R, N)."""
+        out = torch.zeros_like(like)
+        idx = mask.nonzero(as_tuple=True)
+        return out.index_put(idx, fn(x[idx])) if len(idx[0]) else out
+
+    @staticmethod
+    def _transmittance(optical_depth: torch.Tensor) -> torch.Tensor:
+        """(R, N) per-sample σ·δ -> transmittance before each sample (R, N)."""
+        before = torch.cumsum(optical_depth, 1) - optical_depth
+        return torch.exp(-before)
+
     @torch.no_grad()
     def occupancy_grid(self) -> torch.Tensor:
-        """(R, R, R) bool: cells where a cell-sized step of the densest point would be visible, dilated one cell."""
+        """(R, R, R) bool: cells where one cell-long step through the densest point has alpha above
+        cfg.occupancy_threshold, dilated one cell so surfaces can still grow outwards."""
         cfg = self.cfg
         sigma = F.softplus(self.density.as_volume() + self.density_shift) / self.cell  # (1, D, D, D)
         pooled = F.adaptive_max_pool3d(sigma[None], cfg.occupancy_res)[0, 0]
-        # relative to the initial density: cells never pushed down stay occupied, so geometry that has
-        # not formed yet is still sampled; only space that training emptied is skipped
-        sigma_init = F.softplus(torch.tensor(self.density_shift)) / self.cell
-        occ = pooled > cfg.occupancy_threshold * sigma_init
+        occ = 1 - torch.exp(-pooled * self.cell) > cfg.occupancy_threshold
         return F.max_pool3d(occ[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0

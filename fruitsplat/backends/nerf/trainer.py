@@ -93,8 +93,9 @@ class NerfBackend:
 
     def _optimizer(self) -> torch.optim.Optimizer:
         f = self.field
-        grids = [f.density.table, f.color.table, f.fruit.table]
-        mlps = [p for m in (f.color_mlp, f.fruit_mlp, f.background) for p in m.parameters()]
+        grids = [f.density.table, f.base_rgb.table, f.fruit.table] + ([f.color.table] if f.feat_channels else [])
+        heads = (f.color_mlp, f.fruit_mlp, f.background) if f.feat_channels else (f.fruit_mlp, f.background)
+        mlps = [p for m in heads for p in m.parameters()]
         groups = [{"params": grids, "lr": self.cfg.lr_grid}, {"params": mlps, "lr": self.cfg.lr_mlp}]
         try:  # fused Adam is ~5x faster on CPU for grids of millions of parameters (DESIGN §7)
             return torch.optim.Adam(groups, betas=(0.9, 0.99), fused=True)
@@ -144,10 +145,7 @@ class NerfBackend:
             idx = torch.randint(n_rays, (cfg.rays_per_step,), generator=gen)
             o, d, c = origins[idx].to(self.device), dirs[idx].to(self.device), colours[idx].to(self.device)
             t1 = time.perf_counter()
-            # Before the occupancy warm-up ends every sample is shaded: at the transparent start all weights
-            # sit near init_alpha, and skipping them would leave colour untrained where density must grow.
-            thr = cfg.weight_threshold if step >= cfg.occupancy_warmup else 0.0
-            out = self.field.render(o, d, self.occupancy, randomise=True, generator=None, weight_threshold=thr)
+            out = self.field.render(o, d, self.occupancy, randomise=True, generator=None)
             loss = F.mse_loss(out["rgb"], c)
             if targets is not None:
                 m = targets[idx].to(self.device)
