@@ -15,3 +15,9 @@ defaults:
 device: auto
 threads: 0
 seed: 0
+holdout_every: 10
+reuse: true
+fit_cache_dir: ${oc.env:FRUITSPLAT_CACHE,'~/.cache/fruitsplat'}/fits
+record: true
+record_images: 4
+stop_after: null

@@ -46,18 +46,40 @@ def summarize(capture: Capture) -> str:
     return "\n".join(lines)
 
 
-def run(cfg: DictConfig) -> dict:
-    """Run the configured stages; returns what the run produced (more stages land in later versions)."""
+def run(cfg: DictConfig, out_dir: Path | None = None) -> dict:
+    """Run the configured stages into `out_dir` (default: the Hydra run directory)."""
     import torch
 
-    from fruitsplat.io import load_capture
+    from fruitsplat.pipeline import load_stage, run_pipeline, summary
 
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     conf = OmegaConf.to_object(cfg)
-    capture = load_capture(conf.data, conf.scene, conf.cameras, conf.render)
-    print(summarize(capture))
-    return {"capture": capture}
+    if conf.stop_after is not None and conf.stop_after.value == "data":
+        capture = load_stage(conf)
+        print(summarize(capture))
+        return {"capture": capture}
+    if out_dir is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        out_dir = Path(HydraConfig.get().runtime.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    from fruitsplat.io.images import write_bytes_atomic
+
+    write_bytes_atomic(out_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
+    recorder = None
+    if conf.record:
+        from fruitsplat.record import RunRecorder  # rerun is imported only here
+
+        recorder = RunRecorder(out_dir / "run.rrd", images=conf.record_images)
+    try:
+        result = run_pipeline(conf, out_dir, recorder=recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    print(summarize(result.capture))
+    print(summary(result))
+    return {"capture": result.capture, "result": result}
 
 
 register_configs()

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
+from enum import Enum
+from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
@@ -15,6 +16,10 @@ from fruitsplat.export import ExportConfig
 from fruitsplat.io.nerfstudio import LoadOptions
 from fruitsplat.io.sfm import SfMOptions
 from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
+
+
+class StopAfter(str, Enum):
+    data = "data"
 
 
 @dataclass
@@ -65,8 +70,14 @@ class FruitsplatConfig:
     fruit: FruitConfig = MISSING  # counting template and size (null radius: from data or estimated)
     count: CountConfig = MISSING
     export: ExportConfig = MISSING
-    backend: NerfConfig = MISSING
+    backend: Any = MISSING  # a backend config (conf/backend/*.yaml: NerfConfig, ...); its schema types it
     device: str = "auto"  # auto | cpu | cuda | cuda:N
+    holdout_every: int = 10  # every n-th view is held out of training for PSNR / fruit IoU (0: none)
+    reuse: bool = True  # reuse a finished fit of the same data + backend config (and resume an interrupted one)
+    fit_cache_dir: str = "~/.cache/fruitsplat/fits"  # where finished fits are kept ('' : no cache)
+    record: bool = True  # write run.rrd (rerun); false never imports rerun
+    record_images: int = 4  # camera images shown in the recording
+    stop_after: Optional[StopAfter] = None  # data: load the data, print its summary and stop
     threads: int = 0  # torch CPU threads; 0 keeps torch's default
     seed: int = 0
 

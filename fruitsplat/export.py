@@ -24,6 +24,7 @@ from fruitsplat.capture import ROI
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
+from fruitsplat.io.images import write_bytes_atomic
 
 
 class DensityMode(str, Enum):
@@ -168,13 +169,25 @@ def warn_if_sparse(stats: ExportStats, cfg: ExportConfig, min_points: int = 100)
 
 def save_cloud(cloud: FruitCloud, path: str | Path) -> Path:
     """PLY with colours and a `fruit_prob` attribute, written atomically."""
+    return save_points(path, cloud.points, cloud.colors, fruit_prob=cloud.fruit_prob)
+
+
+def save_points(path: str | Path, points: np.ndarray, colors: np.ndarray, **attributes: np.ndarray) -> Path:
+    """PLY of points (M, 3) with colours (M, 3) in [0, 1] and any per-point scalar attributes (M,), atomically."""
     o3d = _open3d()
 
     path = Path(path)
+    if len(points) == 0:  # open3d refuses to write an empty cloud; an empty PLY still says "nothing found"
+        props = "".join(f"property float {n}\n" for n in ("x", "y", "z", *attributes))
+        header = f"ply\nformat ascii 1.0\nelement vertex 0\n{props}property uchar red\nproperty uchar green\n" \
+                 "property uchar blue\nend_header\n"
+        write_bytes_atomic(path, header.encode())
+        return path
     pc = o3d.t.geometry.PointCloud()
-    pc.point.positions = o3d.core.Tensor(cloud.points.astype(np.float64))
-    pc.point.colors = o3d.core.Tensor(cloud.colors.astype(np.float32).reshape(-1, 3))
-    pc.point.fruit_prob = o3d.core.Tensor(cloud.fruit_prob.astype(np.float32).reshape(-1, 1))
+    pc.point.positions = o3d.core.Tensor(np.asarray(points, np.float64).reshape(-1, 3))
+    pc.point.colors = o3d.core.Tensor(np.asarray(colors, np.float32).reshape(-1, 3))
+    for name, values in attributes.items():
+        pc.point[name] = o3d.core.Tensor(np.asarray(values).reshape(-1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".ply")
     os.close(fd)

@@ -20,7 +20,8 @@ def dataset(tmp_path_factory):
 
 
 def test_app_prints_dataset_summary(dataset, tmp_path):
-    out = run_app("data=folder", f"data.path={dataset}", "data.views.mode=every", "data.views.every=2", cwd=tmp_path)
+    out = run_app("data=folder", f"data.path={dataset}", "data.views.mode=every", "data.views.every=2", "stop_after=data",
+                  cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert "views        3 at 64x48 px" in out.stdout
     assert "fruit pixels" in out.stdout and "roi" in out.stdout
@@ -47,7 +48,7 @@ def test_app_missing_path_and_bad_dataset_give_one_line_errors(tmp_path):
 
 def test_default_synthetic_data_is_generated_then_reused(tmp_path):
     small = ["scene.fruit.count=20", "scene.leaves.count=1000", "cameras.n_views=4", "cameras.resolution=48",
-             f"data.cache_dir={tmp_path / 'cache'}"]
+             f"data.cache_dir={tmp_path / 'cache'}", "stop_after=data"]
     first = run_app(*small, cwd=tmp_path)
     assert first.returncode == 0, first.stderr
     assert "views        4 at 48x48 px" in first.stdout and "truth        20 fruit on the tree in the ROI" in first.stdout

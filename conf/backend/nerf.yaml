@@ -15,8 +15,8 @@ hidden: 64
 fruit_hidden: 32
 init_alpha: 0.01
 samples_per_ray: 96
-rays_per_step: 4096
-steps: 3000
+rays_per_step: 2048
+steps: 1500
 lr_grid: 0.1
 lr_mlp: 0.001
 lr_decay: 0.1
@@ -32,6 +32,7 @@ tv_weight: 1e-05
 tv_every: 4
 background_logit: -8.0
 eval_every: 500
+checkpoint_every: 500
 eval_views: 2
 chunk_rays: 4096
 chunk_points: 262144

@@ -20,8 +20,8 @@ class NerfConfig:
     fruit_hidden: int = 32
     init_alpha: float = 1e-2  # alpha of one sample step at initialisation: a faint fog that gradients can shape
     samples_per_ray: int = 96  # stratified samples between the ray's box entry and exit
-    rays_per_step: int = 4096
-    steps: int = 3000
+    rays_per_step: int = 2048
+    steps: int = 1500
     lr_grid: float = 0.1
     lr_mlp: float = 1e-3
     lr_decay: float = 0.1  # learning rates fall by this factor over training
@@ -37,6 +37,7 @@ class NerfConfig:
     tv_every: int = 4
     background_logit: float = -8.0  # the world outside the box is never fruit
     eval_every: int = 500
+    checkpoint_every: int = 500  # steps between resumable checkpoints (when fit is given a path)
     eval_views: int = 2
     chunk_rays: int = 4096  # rays per chunk when rendering full images
     chunk_points: int = 262144  # points per chunk in query()

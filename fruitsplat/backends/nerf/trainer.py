@@ -104,7 +104,10 @@ class NerfBackend:
 
     # --- training ------------------------------------------------------------------------------
     def fit(self, capture: Capture, recorder: Recorder | None = None, eval_capture: Capture | None = None,
-            resume: str | Path | None = None, progress: bool = True) -> FitReport:
+            resume: str | Path | None = None, progress: bool = True,
+            checkpoint: str | Path | None = None) -> FitReport:
+        """Train on `capture`; with `checkpoint`, a resumable checkpoint is written there every
+        cfg.checkpoint_every steps and when the run is interrupted (Ctrl-C)."""
         cfg = self.cfg
         recorder = recorder or NullRecorder()
         if cfg.threads > 0:
@@ -129,14 +132,34 @@ class NerfBackend:
         origins, dirs = capture_rays(model_cap.cameras)
         colours = torch.from_numpy(model_cap.images.reshape(-1, 3)).float()
         targets = torch.from_numpy(masks.reshape(-1)).float() if masks is not None else None
-        n_rays = len(origins)
         times = StepTimes()
         start = time.perf_counter()
-        loss_value = math.nan
-        decay = cfg.lr_decay ** (1 / max(cfg.steps, 1))
-        base_lrs = [g["lr"] for g in opt.param_groups]
         bar = tqdm(range(self.step, cfg.steps), desc="fit nerf", unit="step", disable=not progress,
                    initial=self.step, total=cfg.steps)
+        try:
+            self._train(bar, opt, gen, origins, dirs, colours, targets, recorder, eval_capture, times, checkpoint)
+        except KeyboardInterrupt:
+            if checkpoint is not None:
+                self.save(checkpoint, opt)
+                print(f"nerf: interrupted at step {self.step}; resumable checkpoint in {checkpoint}")
+            raise
+        bar.close()
+        self._opt = opt
+        self.step = cfg.steps
+        self.occupancy = self.field.occupancy_grid()
+        report = FitReport(cfg.steps, time.perf_counter() - start, self._last_loss, times)
+        if eval_capture is not None:
+            report.eval = self.evaluate(eval_capture)
+        return report
+
+    def _train(self, bar, opt, gen, origins, dirs, colours, targets, recorder, eval_capture, times, checkpoint):
+        cfg = self.cfg
+        n_rays = len(origins)
+        decay = cfg.lr_decay ** (1 / max(cfg.steps, 1))
+        base_lrs = [g.get("initial_lr", g["lr"]) for g in opt.param_groups]
+        for g, lr in zip(opt.param_groups, base_lrs):
+            g["initial_lr"] = lr
+        self._last_loss = math.nan
         for step in bar:
             self.step = step
             if step >= cfg.occupancy_warmup and (step - cfg.occupancy_warmup) % cfg.occupancy_every == 0:
@@ -164,24 +187,21 @@ class NerfBackend:
             times.forward += t2 - t1
             times.backward += t3 - t2
             times.steps += 1
-            loss_value = float(loss.detach())
+            loss_value = self._last_loss = float(loss.detach())
             if not math.isfinite(loss_value):
                 raise FloatingPointError(f"nerf: loss became {loss_value} at step {step}; lower backend.lr_grid")
             recorder.scalar("train/loss", step, loss_value)
             if step % 50 == 0:
-                bar.set_postfix(loss=f"{loss_value:.4f}", psnr=f"{psnr(out['rgb'].detach(), c):.1f}")
+                batch_psnr = psnr(out["rgb"].detach(), c)
+                recorder.scalar("train/psnr", step, batch_psnr)
+                bar.set_postfix(loss=f"{loss_value:.4f}", psnr=f"{batch_psnr:.1f}")
             if eval_capture is not None and cfg.eval_every > 0 and (step + 1) % cfg.eval_every == 0:
                 metrics = self.evaluate(eval_capture, limit=cfg.eval_views)
                 for k, v in metrics.items():
                     recorder.scalar(f"eval/{k}", step, v)
-        bar.close()
-        self._opt = opt
-        self.step = cfg.steps
-        self.occupancy = self.field.occupancy_grid()
-        report = FitReport(cfg.steps, time.perf_counter() - start, loss_value, times)
-        if eval_capture is not None:
-            report.eval = self.evaluate(eval_capture)
-        return report
+            if checkpoint is not None and cfg.checkpoint_every > 0 and (step + 1) % cfg.checkpoint_every == 0:
+                self.step = step + 1
+                self.save(checkpoint, opt)
 
     # --- rendering and evaluation --------------------------------------------------------------
     @torch.no_grad()

@@ -1,0 +1,303 @@
+"""The whole job: a composed config -> capture, fitted backend, fruit cloud, count, metrics, and the run's files.
+
+Each stage is a plain function of dataclasses, so a notebook can call them one by one (README, "From
+Python"); `run_pipeline` chains them, times them, and writes every output atomically into one folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import platform
+import resource
+import time
+import warnings
+from dataclasses import asdict, dataclass, field, is_dataclass
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+
+from fruitsplat.capture import Capture
+from fruitsplat.count import CountResult, count_fruit
+from fruitsplat.errors import ConfigError
+from fruitsplat.evaluate import evaluate
+from fruitsplat.export import ExportStats, FruitCloud, export_fruit_cloud, save_points
+from fruitsplat.io.images import write_bytes_atomic, write_json
+
+CLUSTER_COLOURS = {"single": (0.2, 0.8, 0.2), "multi": (0.95, 0.6, 0.1), "merged": (0.2, 0.5, 1.0),
+                   "pruned": (0.5, 0.5, 0.5)}
+NOISE_COLOUR = (0.85, 0.1, 0.1)
+
+
+@dataclass
+class StageRecord:
+    seconds: float
+    peak_rss_mb: float  # peak resident memory of the process so far
+    reused: bool = False
+
+
+@dataclass
+class RunResult:
+    capture: Capture
+    backend: object
+    cloud: FruitCloud
+    export_stats: ExportStats
+    count: CountResult
+    metrics: dict | None  # evaluate() output; None without ground truth
+    stages: dict[str, StageRecord] = field(default_factory=dict)
+    heldout: dict = field(default_factory=dict)  # PSNR / fruit IoU on held-out views
+    out_dir: Path | None = None
+    warnings: list[str] = field(default_factory=list)
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def plain(obj):
+    """Dataclasses / enums / numpy -> JSON-ready values."""
+    if is_dataclass(obj):
+        return plain(asdict(obj))
+    if isinstance(obj, dict):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v) for v in obj]
+    if isinstance(obj, Enum):
+        return obj.value
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def fit_key(conf) -> str:
+    """Hash of everything a fit depends on (data, synthetic scene, backend, seed): the fit cache key."""
+    parts = {k: plain(getattr(conf, k)) for k in ("data", "scene", "cameras", "render", "backend", "seed", "holdout_every")}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+# --- stages ------------------------------------------------------------------------------------
+def load_stage(conf) -> Capture:
+    from fruitsplat.io import load_capture
+
+    return load_capture(conf.data, conf.scene, conf.cameras, conf.render)
+
+
+def split_views(capture: Capture, holdout_every: int) -> tuple[Capture, Capture | None]:
+    """Every `holdout_every`-th view held out for PSNR / IoU (0: none, everything trains)."""
+    if holdout_every <= 0 or len(capture) < 2 * holdout_every:
+        return capture, None
+    test = np.arange(0, len(capture), holdout_every)
+    return capture.subset(np.setdiff1d(np.arange(len(capture)), test)), capture.subset(test)
+
+
+def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, progress: bool = True):
+    """Fit the configured backend, or load it from the fit cache when this exact fit finished before;
+    an interrupted fit resumes from its last checkpoint. Returns (backend, held-out metrics, reused)."""
+    from fruitsplat.backends import make_backend
+
+    backend = make_backend(conf.backend, conf.device)
+    train, test = split_views(capture, conf.holdout_every)
+    done = partial = None
+    if cache_dir is not None:
+        key_dir = cache_dir / fit_key(conf)
+        done, partial = key_dir / "model.pt", key_dir / "model.partial.pt"
+        if conf.reuse and done.is_file():
+            backend.load(done)
+            heldout = json.loads((key_dir / "heldout.json").read_text()) if (key_dir / "heldout.json").is_file() else {}
+            return backend, heldout, True
+    resume = partial if partial is not None and conf.reuse and partial.is_file() else None
+    report = backend.fit(train, recorder=recorder, eval_capture=test, resume=resume, progress=progress,
+                         checkpoint=partial)
+    if recorder is not None:  # the final held-out figures close the eval curves
+        for k, v in report.eval.items():
+            recorder.scalar(f"eval/{k}", report.steps, v)
+    if done is not None:
+        backend.save(done)
+        write_json(done.parent / "heldout.json", report.eval)
+        partial.unlink(missing_ok=True)
+    return backend, report.eval, False
+
+
+def fruit_radius(conf, capture: Capture) -> float | None:
+    """The configured fruit radius, else the dataset's (synthetic scenes know it), else None (estimated)."""
+    if conf.fruit.radius:
+        return conf.fruit.radius
+    return capture.fruit.radius if capture.fruit is not None else None
+
+
+def export_stage(backend, capture: Capture, conf) -> tuple[FruitCloud, ExportStats]:
+    field_, roi, to_world = backend.export_inputs(capture)
+    radius = fruit_radius(conf, capture)
+    if radius is None and not conf.export.voxel_size:
+        raise ConfigError("export: the fruit radius is unknown; set fruit.radius (world units) or export.voxel_size")
+    # the cloud comes back in the input's world frame, the frame of the capture as loaded
+    return export_fruit_cloud(field_, roi, conf.export, fruit_radius=radius, to_world=to_world)
+
+
+def count_stage(cloud: FruitCloud, capture: Capture, conf) -> CountResult:
+    return count_fruit(cloud, conf.fruit, conf.count, radius=fruit_radius(conf, capture))
+
+
+def evaluate_stage(result: CountResult, capture: Capture, conf) -> dict | None:
+    if capture.truth is None:
+        return None
+    radius = fruit_radius(conf, capture) or (result.params.radius if result.params else None)
+    return evaluate(result.centres, capture.truth, radius)
+
+
+# --- outputs -----------------------------------------------------------------------------------
+def write_clusters(path: Path, cloud: FruitCloud, result: CountResult) -> None:
+    """clusters.ply: the fruit cloud coloured by cluster kind, with a per-point `cluster` index (-1: removed)."""
+    labels = result.labels if result.labels is not None else np.full(len(cloud), -1)
+    colours = np.tile(np.asarray(NOISE_COLOUR, np.float32), (len(cloud), 1))
+    for i, c in enumerate(result.clusters):
+        colours[labels == i] = CLUSTER_COLOURS.get(c.kind, NOISE_COLOUR)
+    save_points(path, cloud.points, colours, cluster=labels.astype(np.int32))
+
+
+def fruits_table(result: CountResult, metrics: dict | None, capture: Capture) -> list[dict]:
+    """One row per counted fruit: centre (input world frame), its cluster's kind, and its truth match."""
+    rows = []
+    kinds = [c.kind for c in result.clusters for _ in range(c.k)]
+    matched = {}
+    if metrics is not None and capture.truth is not None:
+        matched = match_map(result.centres, capture.truth, metrics["hungarian"]["gate"])
+    for i, (x, y, z) in enumerate(np.asarray(result.centres).reshape(-1, 3)):
+        row = {"id": i, "x": float(x), "y": float(y), "z": float(z), "kind": kinds[i] if i < len(kinds) else ""}
+        if capture.truth is not None:
+            row["truth_id"] = matched.get(i, "")
+        rows.append(row)
+    return rows
+
+
+def match_map(pred: np.ndarray, truth, gate: float) -> dict[int, int]:
+    """prediction index -> truth id of its Hungarian match (the same matching as the metrics)."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial.distance import cdist
+
+    from fruitsplat.evaluate import truth_centres
+
+    centres = truth_centres(truth)
+    pred = np.asarray(pred).reshape(-1, 3)
+    if not len(pred) or not len(centres):
+        return {}
+    ids = np.asarray(truth.ids)[truth.on_tree & truth.in_roi]  # the rows truth_centres keeps
+    d = cdist(pred, centres)
+    rows, cols = linear_sum_assignment(np.where(d <= gate, d, gate * 1e3 + d))
+    return {int(i): int(ids[j]) for i, j in zip(rows, cols) if d[i, j] <= gate}
+
+
+def write_csv(path: Path, rows: list[dict], header: list[str]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=header)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_bytes_atomic(path, buf.getvalue().encode())
+
+
+def versions() -> dict:
+    import torch
+
+    import fruitsplat
+
+    return {"fruitsplat": getattr(fruitsplat, "__version__", "dev"), "python": platform.python_version(),
+            "torch": torch.__version__, "numpy": np.__version__}
+
+
+def metrics_record(result: RunResult, conf) -> dict:
+    h = (result.metrics or {}).get("hungarian")
+    import torch
+
+    return {
+        "count": result.count.count,
+        "truth": h["truth"] if h else None,
+        "precision": h["precision"] if h else None,
+        "recall": h["recall"] if h else None,
+        "f1": h["f1"] if h else None,
+        "metrics": result.metrics,
+        "heldout": result.heldout,
+        "kinds": result.count.kinds(),
+        "count_params": plain(result.count.params),
+        "export": plain(result.export_stats),
+        "export_points": len(result.cloud),
+        "stages": plain(result.stages),
+        "seconds_total": sum(s.seconds for s in result.stages.values()),
+        "peak_rss_mb": peak_rss_mb(),
+        "backend": conf.backend.name,
+        "device": str(getattr(result.backend, "device", conf.device)),
+        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+        "versions": versions(),
+        "warnings": result.warnings,
+    }
+
+
+# --- the chain ---------------------------------------------------------------------------------
+def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> RunResult:
+    """Every stage in order; outputs land in `out_dir` (the Hydra run directory)."""
+    import torch
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if conf.threads > 0:
+        torch.set_num_threads(conf.threads)
+    torch.manual_seed(conf.seed)
+    stages: dict[str, StageRecord] = {}
+    caught: list[str] = []
+
+    def timed(name, fn, *args, **kwargs):
+        t0 = time.perf_counter()
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            value = fn(*args, **kwargs)
+        for w in seen:  # shown to the user and kept in metrics.json
+            caught.append(f"{name}: {w.message}")
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+        stages[name] = StageRecord(time.perf_counter() - t0, peak_rss_mb())
+        return value
+
+    capture = timed("data", load_stage, conf)
+    if recorder is not None:
+        recorder.capture(capture)
+    cache = Path(conf.fit_cache_dir).expanduser() if conf.fit_cache_dir else None
+    backend, heldout, reused = timed("fit", fit_stage, capture, conf, cache, recorder, progress)
+    stages["fit"].reused = reused
+    backend.save(out_dir / "model.pt")
+    cloud, stats = timed("export", export_stage, backend, capture, conf)
+    count = timed("count", count_stage, cloud, capture, conf)
+    metrics = timed("evaluate", evaluate_stage, count, capture, conf)
+    result = RunResult(capture, backend, cloud, stats, count, metrics, stages, heldout, out_dir, caught)
+
+    save_points(out_dir / "fruit_points.ply", cloud.points, cloud.colors, fruit_prob=cloud.fruit_prob)
+    write_clusters(out_dir / "clusters.ply", cloud, count)
+    rows = fruits_table(count, metrics, capture)
+    header = ["id", "x", "y", "z", "kind"] + (["truth_id"] if capture.truth is not None else [])
+    write_csv(out_dir / "fruits.csv", rows, header)
+    record = metrics_record(result, conf)
+    if recorder is not None:
+        recorder.result(result, record)
+    write_json(out_dir / "metrics.json", record)
+    return result
+
+
+def summary(result: RunResult) -> str:
+    """What a user reads at the end of a run."""
+    lines = []
+    m = (result.metrics or {}).get("hungarian")
+    if m:
+        lines.append(f"count        {result.count.count} (truth {m['truth']}): precision {m['precision']:.3f}, "
+                     f"recall {m['recall']:.3f}, F1 {m['f1']:.3f}")
+    else:
+        lines.append(f"count        {result.count.count} (no ground truth)")
+    if result.heldout:
+        lines.append("held-out     " + ", ".join(f"{k} {v:.3f}" for k, v in result.heldout.items()))
+    lines.append("stages       " + ", ".join(f"{k} {v.seconds:.1f} s" + (" (reused)" if v.reused else "")
+                                             for k, v in result.stages.items()))
+    lines.append(f"peak memory  {peak_rss_mb():.0f} MB")
+    if result.out_dir is not None:
+        lines.append(f"outputs      {result.out_dir}")
+    return "\n".join(lines)

@@ -1,0 +1,118 @@
+"""The whole job through the `fruitsplat` command on a tiny synthetic tree: outputs, reuse, recording, sweeps."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+TINY = ["scene.fruit.count=20", "scene.leaves.count=1000", "cameras.n_views=20", "cameras.resolution=64",
+        "backend.steps=150", "backend.density_res=48", "backend.color_res=32", "backend.fruit_res=24",
+        "backend.samples_per_ray=48", "backend.rays_per_step=1024", "backend.occupancy_warmup=60",
+        "backend.occupancy_every=20", "backend.checkpoint_every=50", "holdout_every=5",
+        # a 150-step fit is foggy: low thresholds so the counter still gets a cloud to work on
+        "export.voxels_per_radius=2", "export.density_threshold=0.01", "export.fruit_threshold=0.3", "threads=2"]
+OUTPUTS = ["config.yaml", "metrics.json", "fruit_points.ply", "clusters.ply", "fruits.csv", "model.pt"]
+
+
+def fruitsplat(*args, cwd, cache, code=None):
+    env = {**os.environ, "FRUITSPLAT_CACHE": str(cache)}
+    argv = [sys.executable, "-c", code, *args] if code else [sys.executable, "-m", "fruitsplat", *args]
+    return subprocess.run(argv, capture_output=True, text=True, cwd=cwd, env=env, timeout=600)
+
+
+def only_run_dir(root: Path) -> Path:
+    runs = [p.parent for p in root.rglob("metrics.json")]
+    assert len(runs) == 1, runs
+    return runs[0]
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    work = tmp_path_factory.mktemp("pipeline")
+    out = fruitsplat(*TINY, "hydra.run.dir=run1", cwd=work, cache=work / "cache")
+    assert out.returncode == 0, out.stderr[-3000:]
+    return work, out
+
+
+def test_default_command_runs_every_stage_and_writes_all_outputs(first_run):
+    work, out = first_run
+    run = work / "run1"
+    for name in OUTPUTS + ["run.rrd"]:
+        assert (run / name).is_file(), name
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["truth"] == 20 and m["backend"] == "nerf"
+    assert set(m["stages"]) == {"data", "fit", "export", "count", "evaluate"}
+    assert all(s["seconds"] >= 0 and s["peak_rss_mb"] > 0 for s in m["stages"].values())
+    assert 0 <= m["f1"] <= 1 and m["metrics"]["hungarian"]["count"] == m["count"]
+    assert "psnr" in m["heldout"] and m["versions"]["torch"]
+    with (run / "fruits.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == m["count"]
+    tp = sum(1 for r in rows if r["truth_id"] != "")
+    assert tp == m["metrics"]["hungarian"]["tp"]  # the CSV's matches are the metrics' matches
+    assert f"count        {m['count']} (truth 20)" in out.stdout and "outputs" in out.stdout
+
+
+def test_recording_holds_the_expected_entities(first_run):
+    from fruitsplat.record import entity_paths
+
+    work, _ = first_run
+    paths = set(entity_paths(work / "run1" / "run.rrd"))
+    expected = {"/world/roi", "/world/fruit_cloud", "/world/clusters", "/world/dense", "/world/centres/tp",
+                "/world/centres/fp", "/world/centres/fn", "/heldout/rgb", "/heldout/fruit", "/heldout/depth",
+                "/summary", "/curves/train/loss", "/curves/eval/psnr"}
+    assert expected <= paths, expected - paths
+    assert any(p.startswith("/world/cameras/") and p.endswith("/image") for p in paths)
+
+
+def test_rerun_reuses_the_fit_and_record_false_never_imports_rerun(first_run):
+    work, _ = first_run
+    code = ("import sys; sys.argv = ['fruitsplat', *sys.argv[1:]]; from fruitsplat.app import main\n"
+            "try:\n    main()\nfinally:\n    print('rerun imported:', 'rerun' in sys.modules)")
+    out = fruitsplat(*TINY, "record=false", "hydra.run.dir=run2", cwd=work, cache=work / "cache", code=code)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "fit 0.0 s (reused)" in out.stdout or "(reused)" in out.stdout.split("stages")[1].split("\n")[0]
+    assert "rerun imported: False" in out.stdout
+    assert not (work / "run2" / "run.rrd").exists()
+    a = json.loads((work / "run1" / "metrics.json").read_text())
+    b = json.loads((work / "run2" / "metrics.json").read_text())
+    assert b["stages"]["fit"]["reused"] and a["count"] == b["count"]
+
+
+def test_empty_fruit_cloud_still_writes_metrics_saying_why(first_run):
+    work, _ = first_run
+    out = fruitsplat(*TINY, "export.density_threshold=0.9999", "record=false", "hydra.run.dir=run3",
+                     cwd=work, cache=work / "cache")
+    assert out.returncode == 0, out.stderr[-3000:]
+    m = json.loads((work / "run3" / "metrics.json").read_text())
+    assert m["count"] == 0 and m["f1"] == 0.0
+    assert any("density threshold removed nearly everything" in w for w in m["warnings"])
+    assert (work / "run3" / "fruit_points.ply").is_file()
+
+
+def test_sweep_and_collect(first_run, tmp_path):
+    from fruitsplat.collect import collect
+
+    work, _ = first_run
+    out = fruitsplat("-m", *TINY, "export.fruit_threshold=0.3,0.6", "record=false", f"hydra.sweep.dir={tmp_path}/sweep",
+                     cwd=work, cache=work / "cache")
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = collect(tmp_path / "sweep", record=True)
+    assert len(rows) == 2
+    assert {"export.fruit_threshold=0.3", "export.fruit_threshold=0.6"} <= {
+        o for r in rows for o in r["overrides"].split()}
+    for name in ("collect.md", "collect.csv", "collect.png", "compare.rrd"):
+        assert (tmp_path / "sweep" / name).is_file(), name
+    from fruitsplat.record import entity_paths
+
+    assert sum(p.endswith("/centres") for p in entity_paths(tmp_path / "sweep" / "compare.rrd")) == 2
+
+
+def test_unknown_backend_lists_the_valid_ones(tmp_path):
+    out = fruitsplat("backend=nerfz", cwd=tmp_path, cache=tmp_path / "cache")
+    assert out.returncode != 0
+    assert "nerf" in out.stderr and "nerf_big" in out.stderr and "backend" in out.stderr
