@@ -153,11 +153,17 @@ def evaluate_stage(result: CountResult, capture: Capture, conf) -> dict | None:
 # --- outputs -----------------------------------------------------------------------------------
 def write_clusters(path: Path, cloud: FruitCloud, result: CountResult) -> None:
     """clusters.ply: the fruit cloud coloured by cluster kind, with a per-point `cluster` index (-1: removed)."""
+    labels, colours = cluster_colours(cloud, result)
+    save_points(path, cloud.points, colours, cluster=labels.astype(np.int32))
+
+
+def cluster_colours(cloud: FruitCloud, result: CountResult) -> tuple[np.ndarray, np.ndarray]:
+    """Per-point cluster index (M,) (-1: removed) and colour by cluster kind (M, 3) in [0, 1]."""
     labels = result.labels if result.labels is not None else np.full(len(cloud), -1)
     colours = np.tile(np.asarray(NOISE_COLOUR, np.float32), (len(cloud), 1))
     for i, c in enumerate(result.clusters):
         colours[labels == i] = CLUSTER_COLOURS.get(c.kind, NOISE_COLOUR)
-    save_points(path, cloud.points, colours, cluster=labels.astype(np.int32))
+    return labels, colours
 
 
 def fruits_table(result: CountResult, metrics: dict | None, capture: Capture) -> list[dict]:

@@ -77,7 +77,7 @@ class RunRecorder:
 
     # --- results -----------------------------------------------------------------------------
     def result(self, result, record: dict) -> None:
-        from fruitsplat.pipeline import CLUSTER_COLOURS, NOISE_COLOUR, match_map
+        from fruitsplat.pipeline import cluster_colours, match_map
 
         rec, capture, count = self.rec, result.capture, result.count
         render = result.backend.render(capture.cameras, 0)
@@ -92,10 +92,7 @@ class RunRecorder:
         cloud = result.cloud
         rec.log("world/fruit_cloud", rr.Points3D(cloud.points, colors=_u8(cloud.colors), radii=0.5 * cloud.voxel_size),
                 static=True)
-        labels = count.labels if count.labels is not None else np.full(len(cloud), -1)
-        colours = np.tile(np.asarray(NOISE_COLOUR, np.float32), (len(cloud), 1))
-        for i, c in enumerate(count.clusters):
-            colours[labels == i] = CLUSTER_COLOURS.get(c.kind, NOISE_COLOUR)
+        labels, colours = cluster_colours(cloud, count)
         rec.log("world/clusters", rr.Points3D(cloud.points, colors=_u8(colours), radii=0.5 * cloud.voxel_size,
                                               class_ids=labels), static=True)
         radius = (count.params.radius if count.params else cloud.voxel_size * 8)
