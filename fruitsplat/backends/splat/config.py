@@ -1,0 +1,89 @@
+"""Typed config of the semantic Gaussian splatting backend (conf/backend/splat.yaml, splat_big.yaml).
+
+Lengths are in the model frame (the ROI's largest half-extent is 1), pixels where marked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from fruitsplat.backends.splat.rasterize import RasterSettings
+
+
+@dataclass
+class InitConfig:
+    """Where the Gaussians start when the capture has no SfM points (else at the points)."""
+
+    n_box: int = 6000  # random Gaussians in the modelled box (the ROI grown like the NeRF's)
+    box_scale: float = 1.5  # the box is the ROI grown by this factor sideways ...
+    box_below: float = 0.5  # ... and down by this many ROI heights (the ground under the tree)
+    n_background: int = 3000  # Gaussians on a sphere around the scene for sky and far ground
+    background_radius: float = 3.0  # sphere radius in multiples of the farthest camera's distance from the ROI centre
+    opacity: float = 0.1
+    scale_neighbours: int = 3  # initial scale = mean distance to this many nearest neighbours
+    colour_views: int = 8  # initial colour = mean of the pixels the Gaussian projects to in this many views
+
+
+@dataclass
+class LearningRates:
+    """Adam step sizes; `means` is multiplied by the scene scale and decays to means * means_final."""
+
+    means: float = 1.6e-4
+    means_final: float = 0.01
+    scales: float = 5e-3
+    quats: float = 1e-3
+    opacities: float = 5e-2
+    sh0: float = 2.5e-3
+    sh_rest: float = 1.25e-4
+    fruit: float = 5e-2
+
+
+@dataclass
+class DensifyConfig:
+    """gsplat's default strategy (grow where the screen-space gradient is high, prune faint and huge
+    Gaussians, reset opacity now and then) under a hard cap on the number of Gaussians."""
+
+    start: int = 200  # first refinement step
+    stop_fraction: float = 0.7  # no refinement after this fraction of the steps
+    every: int = 100
+    grad_threshold: float = 2e-4  # mean |d loss / d mean2d| in normalised device units (gsplat's)
+    small_scale: float = 0.01  # Gaussians below this fraction of the scene scale are cloned, larger ones split
+    prune_opacity: float = 0.005
+    prune_scale: float = 0.1  # after the first opacity reset, Gaussians larger than this × scene scale are pruned
+    reset_every: int = 1500  # steps between opacity resets (0: never)
+    reset_opacity: float = 0.01
+    max_gaussians: int = 40000  # hard cap: keeps the CPU step time predictable
+
+
+@dataclass
+class ScheduleStage:
+    """Train at 1/downscale resolution from `from_fraction` of the steps on, on random crops of `crop` pixels (0: whole image)."""
+
+    from_fraction: float = 0.0
+    downscale: int = 1
+    crop: int = 0
+
+
+@dataclass
+class SplatConfig:
+    name: str = "splat"
+    steps: int = 3000
+    sh_degree: int = 0  # spherical harmonics degree of the colour (0: view-independent)
+    sh_every: int = 1000  # one more SH degree every this many steps, up to sh_degree
+    init: InitConfig = field(default_factory=InitConfig)
+    lr: LearningRates = field(default_factory=LearningRates)
+    densify: DensifyConfig = field(default_factory=DensifyConfig)
+    raster: RasterSettings = field(default_factory=RasterSettings)
+    schedule: list[ScheduleStage] = field(default_factory=lambda: [ScheduleStage(0.0, 4, 0), ScheduleStage(0.3, 2, 0),
+                                                                   ScheduleStage(0.6, 1, 128)])
+    ssim_weight: float = 0.2  # loss = (1 - w)·L1 + w·(1 - SSIM) + fruit_weight·BCE
+    ssim_window: int = 11
+    fruit_weight: float = 0.5
+    background: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # colour where no Gaussian covers a pixel
+    eval_every: int = 1000
+    eval_views: int = 2
+    checkpoint_every: int = 1000
+    query_cutoff: float = 3.0  # the field view evaluates a Gaussian within this many standard deviations
+    query_chunk: int = 4_000_000  # (point, Gaussian) pairs per chunk in query()
+    threads: int = 0  # torch CPU threads; 0 keeps the process setting
+    seed: int = 0

@@ -1,0 +1,219 @@
+"""The Gaussians as trainable tensors, their initialisation, and densification that keeps the optimizer aligned.
+
+Every per-Gaussian tensor lives in `Gaussians.params` with its own Adam, so a clone, split or prune is
+one index/cat applied to each parameter and to each of its optimizer moments alike.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from fruitsplat.backends.splat.config import DensifyConfig, InitConfig, LearningRates
+from fruitsplat.backends.splat.rasterize import quat_to_rotmat
+from fruitsplat.backends.splat.sh import n_coeffs, rgb_to_sh0
+
+PARAMS = ("means", "quats", "log_scales", "opacity_logits", "sh0", "sh_rest", "fruit_logits")
+
+
+class Gaussians:
+    """N Gaussians: means (N, 3), quats (N, 4) wxyz, log_scales (N, 3), opacity_logits (N,),
+    sh0 (N, 1, 3), sh_rest (N, K-1, 3), fruit_logits (N,)."""
+
+    def __init__(self, params: dict[str, torch.Tensor]):
+        self.params = {k: torch.nn.Parameter(params[k].contiguous()) for k in PARAMS}
+        self.optimizers: dict[str, torch.optim.Adam] = {}
+
+    def __len__(self) -> int:
+        return len(self.params["means"])
+
+    # --- derived quantities -------------------------------------------------------------------------
+    @property
+    def means(self) -> torch.Tensor:
+        return self.params["means"]
+
+    @property
+    def scales(self) -> torch.Tensor:
+        return torch.exp(self.params["log_scales"])
+
+    @property
+    def opacities(self) -> torch.Tensor:
+        return torch.sigmoid(self.params["opacity_logits"])
+
+    @property
+    def fruit_prob(self) -> torch.Tensor:
+        return torch.sigmoid(self.params["fruit_logits"])
+
+    @property
+    def sh(self) -> torch.Tensor:
+        return torch.cat([self.params["sh0"], self.params["sh_rest"]], 1)
+
+    # --- optimisation -------------------------------------------------------------------------------
+    def make_optimizers(self, lr: LearningRates, scene_scale: float) -> None:
+        rates = {"means": lr.means * scene_scale, "quats": lr.quats, "log_scales": lr.scales,
+                 "opacity_logits": lr.opacities, "sh0": lr.sh0, "sh_rest": lr.sh_rest, "fruit_logits": lr.fruit}
+        # eps 1e-15 as in 3DGS: the gradients of a mean over 10⁴–10⁵ pixels are tiny
+        self.optimizers = {k: torch.optim.Adam([self.params[k]], lr=rates[k], eps=1e-15) for k in PARAMS}
+
+    def zero_grad(self) -> None:
+        for opt in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+
+    def step(self) -> None:
+        for opt in self.optimizers.values():
+            opt.step()
+
+    def _replace(self, fn) -> None:
+        """Apply fn (tensor (N, ...) -> tensor (N', ...)) to every parameter and its Adam moments."""
+        for k in PARAMS:
+            old = self.params[k]
+            new = torch.nn.Parameter(fn(old.detach()).contiguous())
+            self.params[k] = new
+            opt = self.optimizers.get(k)
+            if opt is None:
+                continue
+            state = opt.state.pop(old, None)
+            opt.param_groups[0]["params"] = [new]
+            if state:
+                for name in ("exp_avg", "exp_avg_sq"):
+                    state[name] = fn(state[name]).contiguous()
+                opt.state[new] = state
+
+    def keep(self, mask: torch.Tensor) -> None:
+        """Drop the Gaussians where mask (N,) is False."""
+        idx = torch.nonzero(mask).squeeze(1)
+        self._replace(lambda t: t.index_select(0, idx))
+
+    def append(self, new: dict[str, torch.Tensor]) -> None:
+        """Add Gaussians; their optimizer moments start at zero."""
+        n_new = len(new["means"])
+        for k in PARAMS:
+            old = self.params[k]
+            extra = new[k].to(old)
+            param = torch.nn.Parameter(torch.cat([old.detach(), extra]).contiguous())
+            self.params[k] = param
+            opt = self.optimizers.get(k)
+            if opt is None:
+                continue
+            state = opt.state.pop(old, None)
+            opt.param_groups[0]["params"] = [param]
+            if state:
+                for name in ("exp_avg", "exp_avg_sq"):
+                    pad = torch.zeros((n_new, *state[name].shape[1:]), dtype=state[name].dtype, device=state[name].device)
+                    state[name] = torch.cat([state[name], pad]).contiguous()
+                opt.state[param] = state
+
+    def state_dict(self) -> dict:
+        return {"params": {k: v.detach().cpu() for k, v in self.params.items()},
+                "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()}}
+
+
+# --- initialisation -------------------------------------------------------------------------------
+def init_gaussians(points: np.ndarray, colours: np.ndarray, sh_degree: int, cfg: InitConfig,
+                   generator: torch.Generator) -> Gaussians:
+    """Isotropic Gaussians at points (N, 3) with colours (N, 3) in [0, 1]; scale from neighbour spacing."""
+    n = len(points)
+    k = min(cfg.scale_neighbours, n - 1)
+    if k >= 1:
+        dist, _ = cKDTree(points).query(points, k=k + 1)
+        spacing = np.maximum(dist[:, 1:].mean(1), 1e-7)
+    else:
+        spacing = np.full(n, 0.01)
+    quats = torch.zeros(n, 4)
+    quats[:, 0] = 1
+    logit = math.log(cfg.opacity / (1 - cfg.opacity))
+    return Gaussians({
+        "means": torch.from_numpy(points).float(),
+        "quats": quats,
+        "log_scales": torch.from_numpy(np.log(spacing)).float()[:, None].repeat(1, 3),
+        "opacity_logits": torch.full((n,), logit),
+        "sh0": rgb_to_sh0(torch.from_numpy(colours).float().clamp(0, 1))[:, None, :],
+        "sh_rest": torch.zeros(n, n_coeffs(sh_degree) - 1, 3),
+        "fruit_logits": torch.randn(n, generator=generator) * 0.1 - 2.0,
+    })
+
+
+def sphere_points(n: int, centre: np.ndarray, radius: float, rng: np.random.Generator) -> np.ndarray:
+    """n points uniformly on a sphere, (n, 3)."""
+    v = rng.normal(size=(n, 3))
+    return centre + radius * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+# --- densification --------------------------------------------------------------------------------
+class Densifier:
+    """gsplat's default strategy with a hard cap: accumulates screen-space gradients between refinements."""
+
+    def __init__(self, cfg: DensifyConfig, scene_scale: float, total_steps: int):
+        self.cfg = cfg
+        self.scene_scale = scene_scale
+        self.stop = int(cfg.stop_fraction * total_steps)
+        self.grad_sum: torch.Tensor | None = None
+        self.count: torch.Tensor | None = None
+        self.resets = 0
+
+    def accumulate(self, g: Gaussians, ids: torch.Tensor, grad2d: torch.Tensor, width: int, height: int) -> None:
+        """grad2d (V, 2) pixel gradients of the visible Gaussians `ids` (V,) in a width × height render."""
+        n = len(g)
+        if self.grad_sum is None or len(self.grad_sum) != n:
+            self.grad_sum = torch.zeros(n, device=g.means.device)
+            self.count = torch.zeros(n, device=g.means.device)
+        ndc = grad2d * torch.tensor([width / 2, height / 2], device=grad2d.device, dtype=grad2d.dtype)
+        self.grad_sum.index_add_(0, ids, ndc.norm(dim=-1))
+        self.count.index_add_(0, ids, torch.ones_like(ids, dtype=self.count.dtype))
+
+    @torch.no_grad()
+    def refine(self, g: Gaussians, step: int, generator: torch.Generator) -> dict[str, int]:
+        """Clone / split / prune / reset as due at `step`; returns how many of each happened."""
+        cfg = self.cfg
+        out = {"cloned": 0, "split": 0, "pruned": 0}
+        if step < cfg.start or step >= self.stop or step % cfg.every != 0 or self.grad_sum is None:
+            return out
+        avg = self.grad_sum / self.count.clamp_min(1)
+        high = avg > cfg.grad_threshold
+        max_scale = g.scales.max(1).values
+        small = max_scale <= cfg.small_scale * self.scene_scale
+        room = max(cfg.max_gaussians - len(g), 0)
+        grow = high & (self.count > 0)
+        if int(grow.sum()) > room:  # the cap: grow only the highest-gradient ones (a split adds one net Gaussian)
+            top = torch.topk(torch.where(grow, avg, torch.full_like(avg, -1.0)), room).indices
+            grow = torch.zeros_like(grow)
+            grow[top] = True
+        clone, split = grow & small, grow & ~small
+        out["cloned"], out["split"] = int(clone.sum()), int(split.sum())
+        if out["cloned"]:
+            g.append({k: v.detach()[clone] for k, v in g.params.items()})
+        if out["split"]:
+            pad = torch.zeros(len(g) - len(split), dtype=torch.bool, device=split.device)
+            split = torch.cat([split, pad])
+            self._split(g, split, generator)
+        prune = g.opacities < cfg.prune_opacity
+        if self.resets > 0:
+            prune |= g.scales.max(1).values > cfg.prune_scale * self.scene_scale
+        out["pruned"] = int(prune.sum())
+        if out["pruned"] and out["pruned"] < len(g):
+            g.keep(~prune)
+        if cfg.reset_every > 0 and step % cfg.reset_every == 0:
+            limit = math.log(cfg.reset_opacity / (1 - cfg.reset_opacity))
+            g.params["opacity_logits"].data.clamp_(max=limit)
+            self.resets += 1
+        self.grad_sum = self.count = None
+        return out
+
+    @staticmethod
+    def _split(g: Gaussians, split: torch.Tensor, generator: torch.Generator) -> None:
+        """Each selected Gaussian becomes two, drawn from it, with scales / 1.6 (3DGS); the original is removed."""
+        p = {k: v.detach()[split] for k, v in g.params.items()}
+        scales = torch.exp(p["log_scales"])
+        rot = quat_to_rotmat(p["quats"])
+        children = []
+        for _ in range(2):
+            z = torch.randn(scales.shape, generator=generator).to(scales)
+            child = dict(p)
+            child["means"] = p["means"] + (rot @ (z * scales).unsqueeze(-1)).squeeze(-1)
+            child["log_scales"] = p["log_scales"] - math.log(1.6)
+            children.append(child)
+        g.keep(~split)
+        g.append({k: torch.cat([c[k] for c in children]) for k in PARAMS})

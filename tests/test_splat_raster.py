@@ -1,0 +1,126 @@
+"""The splatting rasterizer against a dense, obviously-correct autograd reference (every Gaussian × every pixel)."""
+
+import math
+
+import pytest
+import torch
+
+from fruitsplat.backends.splat.rasterize import Camera, RasterSettings, project, quat_to_rotmat, rasterize
+
+torch.set_default_dtype(torch.float64)
+
+
+def reference_render(means, quats, scales, opacities, feats, cam: Camera, s: RasterSettings, n_geom, background):
+    """Straight from the definitions: full-matrix EWA projection, per-pixel sort by depth, sequential compositing."""
+    R = quat_to_rotmat(quats)
+    sigma = R @ torch.diag_embed(scales**2) @ R.transpose(1, 2)
+    p = means @ cam.R.T + cam.t
+    keep = p[:, 2] > s.near
+    p, sigma, o, f = p[keep], sigma[keep], opacities[keep], feats[keep]
+    x, y, z = p.unbind(-1)
+    lx, ly = s.fov_clamp * 0.5 * cam.width / cam.fx, s.fov_clamp * 0.5 * cam.height / cam.fy
+    tx, ty = (x / z).clamp(-lx, lx) * z, (y / z).clamp(-ly, ly) * z
+    J = torch.zeros(len(z), 2, 3)
+    J[:, 0, 0], J[:, 0, 2] = cam.fx / z, -cam.fx * tx / z**2
+    J[:, 1, 1], J[:, 1, 2] = cam.fy / z, -cam.fy * ty / z**2
+    cov = J @ cam.R @ sigma @ cam.R.T @ J.transpose(1, 2) + s.low_pass * torch.eye(2)
+    conic = torch.linalg.inv(cov)
+    mu = torch.stack([cam.fx * x / z + cam.cx, cam.fy * y / z + cam.cy], -1)
+    v, u = torch.meshgrid(torch.arange(cam.height) + 0.5, torch.arange(cam.width) + 0.5, indexing="ij")
+    pix = torch.stack([u, v], -1).reshape(-1, 2)
+    d = pix[:, None, :] - mu[None]  # (P, G, 2)
+    power = -0.5 * torch.einsum("pgi,gij,pgj->pg", d, conic, d)
+    alpha = (o[None] * torch.exp(power)).clamp(max=s.alpha_max)
+    alpha = torch.where(alpha >= s.alpha_min, alpha, torch.zeros_like(alpha))
+    order = torch.argsort(z)
+    out = torch.zeros(len(pix), f.shape[1])
+    T = torch.ones(len(pix))
+    for g in order.tolist():
+        a = alpha[:, g] * (T >= s.t_min)
+        w = a * T
+        geom = w[:, None] * f[g, :n_geom]
+        rest = w.detach()[:, None] * f[g, n_geom:]
+        out = out + torch.cat([geom, rest], 1)
+        T = T * (1 - a)
+    out = out + torch.cat([T[:, None] * background[:n_geom], T.detach()[:, None] * background[n_geom:]], 1)
+    return out.reshape(cam.height, cam.width, -1), (1 - T).reshape(cam.height, cam.width)
+
+
+def random_problem(seed, n=12):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g) * torch.tensor([0.6, 0.6, 0.5]) + torch.tensor([0.0, 0.0, 3.0])
+    means[0] = torch.tensor([0.1, 0.0, -1.0])  # behind the camera
+    means[1] = torch.tensor([4.0, 0.2, 3.0])  # off-screen to the right
+    means[2] = torch.tensor([0.0, 0.0, 2.0])  # overlapping in depth with 3
+    means[3] = torch.tensor([0.02, 0.01, 2.05])
+    means[4] = torch.tensor([1.6, 0.0, 3.0])  # straddling the image edge
+    quats = torch.randn(n, 4, generator=g)
+    scales = torch.exp(torch.randn(n, 3, generator=g) * 0.5 - 1.8)
+    scales[5] = torch.tensor([0.3, 0.002, 0.2])  # very thin
+    opacities = torch.rand(n, generator=g) * 0.9 + 0.05
+    opacities[2] = 0.999  # nearly opaque: hits the alpha clamp and early termination behind it
+    feats = torch.rand(n, 5, generator=g)
+    ang = 0.1
+    Rc = torch.tensor([[math.cos(ang), 0, math.sin(ang)], [0, 1, 0], [-math.sin(ang), 0, math.cos(ang)]])
+    cam = Camera(Rc, torch.tensor([0.05, -0.02, 0.1]), fx=24.0, fy=22.0, cx=13.0, cy=9.5, width=26, height=19)
+    return means, quats, scales, opacities, feats, cam
+
+
+def fast_render(means, quats, scales, opacities, feats, cam, s, n_geom, background):
+    proj = project(means, quats, scales, opacities, cam, s)
+    return rasterize(proj, feats.index_select(0, proj.ids), cam, s, n_geom, background)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("block", [4, 5])
+def test_forward_and_gradients_match_dense_reference(seed, block):
+    s = RasterSettings(block=block)
+    n_geom = 3
+    background = torch.tensor([0.2, 0.4, 0.6, 0.0, 0.0])
+    leaves = [t.clone().requires_grad_(True) for t in random_problem(seed)[:5]]
+    cam = random_problem(seed)[5]
+    weights_img = torch.rand(cam.height, cam.width, 5, generator=torch.Generator().manual_seed(seed + 10))
+    weights_a = torch.rand(cam.height, cam.width, generator=torch.Generator().manual_seed(seed + 20))
+
+    def grads(render):
+        img, alpha = render(*leaves, cam, s, n_geom, background)
+        loss = (img * weights_img).sum() + (alpha * weights_a).sum()
+        return img.detach(), alpha.detach(), torch.autograd.grad(loss, leaves)
+
+    img_f, a_f, g_f = grads(fast_render)
+    img_r, a_r, g_r = grads(reference_render)
+    assert float(a_r.max()) > 0.5, "the problem should cover some pixels well"
+    torch.testing.assert_close(img_f, img_r, atol=1e-10, rtol=1e-8)
+    torch.testing.assert_close(a_f, a_r, atol=1e-10, rtol=1e-8)
+    for name, gf, gr in zip(("means", "quats", "scales", "opacities", "features"), g_f, g_r):
+        assert float(gr.abs().max()) > 0, f"reference {name} gradient is zero: the test would not see a bug"
+        torch.testing.assert_close(gf, gr, atol=1e-9, rtol=1e-6, msg=lambda m: f"{name}: {m}")
+
+
+def test_culls_gaussians_behind_and_far_off_screen():
+    means, quats, scales, opacities, feats, cam = random_problem(0)
+    proj = project(means, quats, scales, opacities, cam, RasterSettings())
+    assert 0 not in proj.ids.tolist()  # behind the camera
+    assert 1 not in proj.ids.tolist()  # its whole extent lies right of the image
+
+
+def test_fruit_channel_leaves_geometry_gradients_zero():
+    """Channels past n_geom are composited with detached weights: a fruit loss moves fruit features only."""
+    means, quats, scales, opacities, feats, cam = random_problem(3)
+    leaves = [t.clone().requires_grad_(True) for t in (means, quats, scales, opacities, feats)]
+    img, alpha = fast_render(*leaves, cam, RasterSettings(), 3, None)
+    fruit_loss = torch.nn.functional.binary_cross_entropy(img[..., 3].clamp(1e-6, 1 - 1e-6),
+                                                          torch.rand(cam.height, cam.width))
+    g = torch.autograd.grad(fruit_loss, leaves, allow_unused=True)
+    for name, gi in zip(("means", "quats", "scales", "opacities"), g[:4]):
+        assert gi is None or float(gi.abs().max()) == 0.0, name
+    assert float(g[4][:, 3].abs().max()) > 0  # the fruit feature itself learns
+    assert float(g[4][:, :3].abs().max()) == 0.0
+
+
+def test_empty_pixels_render_no_fruit_and_background():
+    means, quats, scales, opacities, feats, cam = random_problem(1)
+    bg = torch.tensor([0.3, 0.3, 0.3, 0.0, 0.0])
+    img, alpha = fast_render(means[:1], quats[:1], scales[:1], opacities[:1], feats[:1], cam, RasterSettings(), 3, bg)
+    assert float(alpha.max()) == 0.0  # the only Gaussian is behind the camera
+    assert torch.all(img[..., 3] == 0) and torch.allclose(img[..., :3], bg[:3].expand_as(img[..., :3]))
