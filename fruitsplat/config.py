@@ -10,6 +10,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
 from fruitsplat.backends.nerf.config import NerfConfig
+from fruitsplat.backends.splat.config import SplatConfig
 from fruitsplat.capture import ViewSelection
 from fruitsplat.count.config import CountConfig, FruitConfig
 from fruitsplat.export import ExportConfig
@@ -108,6 +109,7 @@ def register_configs() -> None:
     cs.store(group="count", name="count_schema", node=CountConfig)
     cs.store(group="export", name="export_schema", node=ExportConfig)
     cs.store(group="backend", name="nerf_schema", node=NerfConfig)
+    cs.store(group="backend", name="splat_schema", node=SplatConfig)
 
 
 def compose(config_name: str = "config", overrides: list[str] | None = None):

@@ -107,6 +107,8 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     else:
         raise ConfigError("export.voxel_size is 0 and the fruit radius is unknown; set export.voxel_size or fruit.radius")
     voxel = voxel_world / to_world.scale  # in the field's frame
+    if hasattr(field, "prefiltered"):  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
+        field = field.prefiltered(voxel)
     axes = grid_axes(roi, voxel)
     shape = tuple(len(a) for a in axes)
     n_grid = int(np.prod(shape))

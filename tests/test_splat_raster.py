@@ -72,9 +72,11 @@ def fast_render(means, quats, scales, opacities, feats, cam, s, n_geom, backgrou
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize("block", [4, 5])
-def test_forward_and_gradients_match_dense_reference(seed, block):
-    s = RasterSettings(block=block)
+@pytest.mark.parametrize("block,depth_stage,t_min", [(4, 32, 1e-4), (5, 32, 1e-4), (4, 1, 0.05)])
+def test_forward_and_gradients_match_dense_reference(seed, block, depth_stage, t_min):
+    """depth_stage=1 makes pass 1 walk the rows in many stages; t_min=0.05 saturates many pixels, so
+    early termination and closing saturated blocks both matter."""
+    s = RasterSettings(block=block, depth_stage=depth_stage, t_min=t_min)
     n_geom = 3
     background = torch.tensor([0.2, 0.4, 0.6, 0.0, 0.0])
     leaves = [t.clone().requires_grad_(True) for t in random_problem(seed)[:5]]

@@ -1,12 +1,16 @@
-"""The protocols every backend implements: `Field` (what the exporter samples) and `Backend` (fit, render, save/load)."""
+"""The protocols every backend implements (`Field`: what the exporter samples), and what backends share: the model frame, image metrics."""
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
+import numpy as np
 import torch
 
 from fruitsplat.capture import ROI
+from fruitsplat.frames import Similarity
 
 
 @runtime_checkable
@@ -16,6 +20,10 @@ class Field(Protocol):
     `query` must be callable on any chunk of points and give the same values however the points are
     chunked. density is the volume density σ (1 / length unit of the training frame), fruit_prob is
     P(fruit | x) in [0, 1], rgb in [0, 1].
+
+    A field may also offer `prefiltered(spacing) -> Field`: the field to sample on a grid of that spacing
+    (training-frame units). The exporter uses it when present, so fields of discrete primitives
+    (Gaussians thinner than a voxel) are not missed between grid points.
     """
 
     def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -45,3 +53,31 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
+
+
+@dataclass
+class FitReport:
+    """What a backend's fit() returns."""
+
+    steps: int
+    seconds: float
+    final_loss: float
+    times: object  # the backend's own per-part timing breakdown
+    eval: dict = field(default_factory=dict)  # held-out metrics (psnr, fruit_iou) when an eval capture was given
+
+
+def model_frame(roi: ROI) -> Similarity:
+    """World -> model: ROI centre to the origin, largest ROI half-extent to 1."""
+    scale = 2.0 / float(max(roi.size))
+    return Similarity(scale, np.eye(3), -scale * roi.centre)
+
+
+def psnr(pred: torch.Tensor, target: torch.Tensor) -> float:
+    mse = float(((pred - target) ** 2).mean())
+    return 10 * math.log10(1.0 / max(mse, 1e-12))
+
+
+def mask_iou(prob: torch.Tensor, target: torch.Tensor, threshold: float = 0.5) -> float:
+    p, t = prob > threshold, target > 0.5
+    union = (p | t).sum()
+    return float((p & t).sum() / union) if union > 0 else 1.0

@@ -105,3 +105,7 @@ class RenderParams:
     sky_horizon: List[float] = field(default_factory=lambda: [0.85, 0.9, 0.95])
     sky_zenith: List[float] = field(default_factory=lambda: [0.35, 0.55, 0.85])
     contact_sheet_views: int = 4
+    sparse_points: int = 20000  # simulated SfM cloud written as sparse_pc.ply (0: none)
+    sparse_noise_px: float = 0.5  # its reprojection error, pixels
+    sparse_min_views: int = 2  # a point is kept when this many depth maps see it
+    sparse_depth_tolerance: float = 0.01  # relative depth agreement that counts as "seen"

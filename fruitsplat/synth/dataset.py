@@ -2,7 +2,8 @@
 
 Besides the foundation's layout (transforms.json, images/, semantics/) it writes instances/ (16-bit
 PNG, fruit id + 1, 0 elsewhere), depths/ (16-bit PNG, millimetres along the optical axis, the
-nerfstudio depth convention), fruits.json, scene.json and contact_sheet.png. Generation happens in
+nerfstudio depth convention), sparse_pc.ply (a simulated SfM cloud, nerfstudio's `ply_file_path`),
+fruits.json, scene.json and contact_sheet.png. Generation happens in
 a temporary folder renamed into place at the end, so a dataset folder is always complete.
 """
 
@@ -22,16 +23,19 @@ import numpy as np
 from tqdm import tqdm
 
 from fruitsplat.capture import Capture, FruitSpec
+from fruitsplat.export import save_points
 from fruitsplat.io.images import write_bytes_atomic, write_image, write_json
 from fruitsplat.io.nerfstudio import FRUITS, SCENE, TRANSFORMS, write_nerfstudio
 from fruitsplat.synth.cameras import place_cameras
 from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
 from fruitsplat.synth.render import Renderer
 from fruitsplat.synth.scene import MAIN_TREE, Scene, build_scene
+from fruitsplat.synth.sparse import simulated_sfm
 
-GENERATOR_VERSION = 3  # bump when the generator's output changes for the same config
+GENERATOR_VERSION = 4  # bump when the generator's output changes for the same config
 DEPTH_SCALE = 1e-3  # metres per depth-PNG unit
 CONTACT_SHEET = "contact_sheet.png"
+SPARSE = "sparse_pc.ply"
 
 
 def _jsonable(obj):
@@ -95,11 +99,12 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
     n = len(cams)
     images = np.empty((n, cams.height, cams.width, 3), np.float32)
     masks = np.empty((n, cams.height, cams.width), np.float32)
+    depths = np.empty((n, cams.height, cams.width), np.float32)
     pixels = np.zeros((n, len(scene.fruit)), np.int64)  # visible pixels per view and fruit
     names = [f"view_{i:04d}.png" for i in range(n)]
     for i in tqdm(range(n), desc=f"render {scene_p.fruit.name}", unit="view", disable=not progress):
         view = renderer.render(cams, i)
-        images[i], masks[i] = view.rgb, view.mask
+        images[i], masks[i], depths[i] = view.rgb, view.mask, view.depth
         ids = view.instance[view.instance >= 0]
         pixels[i] = np.bincount(ids, minlength=len(scene.fruit))
         _write_png16(tmp / "instances" / names[i], view.instance + 1)
@@ -114,7 +119,13 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
                       fruit=FruitSpec(f.name, f.shape.value if isinstance(f.shape, Enum) else f.shape,
                                       f.radius, tuple(f.axes)))
     frame_extras = [{"depth_file_path": f"depths/{nm}", "instance_path": f"instances/{nm}"} for nm in names]
-    write_nerfstudio(capture, tmp, extra={"depth_unit_scale_factor": DEPTH_SCALE}, frame_extras=frame_extras)
+    extra = {"depth_unit_scale_factor": DEPTH_SCALE}
+    if render_p.sparse_points > 0:
+        points = simulated_sfm(cams, depths, render_p.sparse_points, render_p.sparse_noise_px, render_p.sparse_min_views,
+                               render_p.sparse_depth_tolerance, np.random.default_rng(scene_p.seed))
+        save_points(tmp / SPARSE, points, np.full((len(points), 3), 0.5, np.float32))
+        extra["ply_file_path"] = SPARSE
+    write_nerfstudio(capture, tmp, extra=extra, frame_extras=frame_extras)
     write_json(tmp / FRUITS, {"fruits": [
         {"id": k, "centre": fr.centres[k].round(6).tolist(), "radii": fr.radii[k].round(6).tolist(),
          "rotation": fr.rotations[k].round(6).tolist(), "type": f.name, "on_tree": bool(fr.on_tree[k]),

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,34 +17,17 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from fruitsplat.backends.base import NullRecorder, Recorder
+from fruitsplat.backends.base import FitReport, NullRecorder, Recorder, mask_iou, model_frame, psnr
 from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.backends.nerf.field import NerfField
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.frames import Similarity
 
 
-def model_frame(roi: ROI) -> Similarity:
-    """World -> model: ROI centre to the origin, largest ROI half-extent to 1."""
-    scale = 2.0 / float(max(roi.size))
-    return Similarity(scale, np.eye(3), -scale * roi.centre)
-
-
 def capture_rays(cameras: Cameras) -> tuple[torch.Tensor, torch.Tensor]:
     """All pixel rays of all views, (N*H*W, 3) origins and directions, float32."""
     o, d = zip(*(cameras.rays(i) for i in range(len(cameras))))
     return torch.from_numpy(np.concatenate(o)).float(), torch.from_numpy(np.concatenate(d)).float()
-
-
-def psnr(pred: torch.Tensor, target: torch.Tensor) -> float:
-    mse = float(((pred - target) ** 2).mean())
-    return 10 * math.log10(1.0 / max(mse, 1e-12))
-
-
-def mask_iou(prob: torch.Tensor, target: torch.Tensor, threshold: float = 0.5) -> float:
-    p, t = prob > threshold, target > 0.5
-    union = (p | t).sum()
-    return float((p & t).sum() / union) if union > 0 else 1.0
 
 
 @dataclass
@@ -59,15 +42,6 @@ class StepTimes:
     def per_step(self) -> dict:
         n = max(self.steps, 1)
         return {"sampling": self.sampling / n, "forward": self.forward / n, "backward": self.backward / n}
-
-
-@dataclass
-class FitReport:
-    steps: int
-    seconds: float
-    final_loss: float
-    times: StepTimes
-    eval: dict = field(default_factory=dict)
 
 
 class NerfBackend:

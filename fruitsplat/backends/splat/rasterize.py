@@ -43,6 +43,7 @@ class RasterSettings:
     alpha_max: float = 0.99  # alpha is clamped here so 1 - alpha never vanishes
     t_min: float = 1e-4  # a pixel stops compositing once its transmittance is below this
     fov_clamp: float = 1.3  # x/z, y/z are clamped to this multiple of the half field of view in the Jacobian
+    depth_stage: int = 32  # pass 1 walks each block's rows in stages of this many, then doubling
 
 
 @dataclass
@@ -154,55 +155,133 @@ def _segments(block: torch.Tensor, n_blocks: int) -> tuple[torch.Tensor, torch.T
 
 
 def _transmittance(alpha: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
-    """(R, P) alphas of rows sorted by block and depth -> (R, P) transmittance in front of each row.
+    """(P, R) alphas of rows sorted by block and depth -> (P, R) transmittance in front of each row.
 
-    A segmented exclusive cumsum of log(1 - alpha), in float64 so long segments keep their precision."""
+    A segmented exclusive cumsum of log(1 - alpha) along the contiguous row axis, in float64 so long
+    scans keep their precision."""
     log_t = torch.log1p(-alpha.double())
-    excl = torch.cumsum(log_t, 0) - log_t
-    return torch.exp(excl - excl.index_select(0, first)).to(alpha.dtype)
+    excl = torch.cumsum(log_t, 1) - log_t
+    return torch.exp(excl - excl.index_select(1, first)).to(alpha.dtype)
+
+
+def _exponent_coefs(means2d, conics, opacities, rows, block, nbx: int, B: int) -> torch.Tensor:
+    """(6, R) coefficients of each row's log-alpha as a quadratic in the pixel offset (lx, ly) inside its block.
+
+    With o = block origin − mean: log α = log opacity − ½ dᵀ conic d, d = o + (lx, ly), which expands to
+    c0 + c1·lx + c2·ly + c3·lx² + c4·ly² + c5·lx·ly; the (P, R) exponent is then one matrix product.
+    """
+    ca, cb, cc = (conics[:, j].index_select(0, rows) for j in range(3))
+    ox = (block % nbx).to(means2d.dtype) * B - means2d[:, 0].index_select(0, rows)
+    oy = (block // nbx).to(means2d.dtype) * B - means2d[:, 1].index_select(0, rows)
+    log_o = torch.log(opacities.index_select(0, rows))
+    return torch.stack([log_o - 0.5 * (ca * ox * ox + 2 * cb * ox * oy + cc * oy * oy),
+                        -(ca * ox + cb * oy), -(cb * ox + cc * oy), -0.5 * ca, -0.5 * cc, -cb])
+
+
+def _pixel_basis(B: int, dtype, device) -> torch.Tensor:
+    """(P, 6) monomials [1, lx, ly, lx², ly², lx·ly] of the pixel centres' offsets inside a block."""
+    off = torch.arange(B, device=device, dtype=dtype) + 0.5
+    lx, ly = (t.reshape(-1) for t in torch.meshgrid(off, off, indexing="xy"))
+    return torch.stack([torch.ones_like(lx), lx, ly, lx * lx, ly * ly, lx * ly], 1)
 
 
 class _Composite(torch.autograd.Function):
-    """C_p = Σ_r α_rp T_rp f_r + T_final,p · bg over the rows r of pixel p's block, T the transmittance.
+    """C_p = Σ_r α_rp T_rp f_r + T_final,p · bg over the rows r of pixel p's block, T the transmittance,
+    α_rp = min(exp(basis_p · coef_r), alpha_max) where the (pixel, row) term is live.
 
     Only the first `n_geom` feature channels pass gradients to alpha: the others (fruit, depth) are
     composited with detached weights, so they train their features but never the geometry.
     """
 
     @staticmethod
-    def forward(ctx, alpha, feats, block, first, last, n_blocks: int, n_geom: int, background):
+    def forward(ctx, coefs, feats, rows, block, live, basis, n_blocks: int, n_geom: int, background, alpha_max: float):
+        raw = torch.exp(basis @ coefs)  # (P, R)
+        alpha = raw.clamp_max(alpha_max) * live
+        first, last = _segments(block, n_blocks)
         trans = _transmittance(alpha, first)
-        weights = alpha * trans  # (R, P)
-        n_pix, n_ch = alpha.shape[1], feats.shape[1]
-        out = torch.zeros(n_blocks, n_pix, n_ch, dtype=feats.dtype, device=feats.device)
-        out.index_add_(0, block, weights.unsqueeze(-1) * feats.unsqueeze(1))
-        log_final = torch.zeros(n_blocks, n_pix, dtype=torch.float64, device=alpha.device)
-        log_final.index_add_(0, block, torch.log1p(-alpha.double()))
+        weights = alpha * trans
+        f = feats.index_select(0, rows)  # (R, C)
+        n_pix = alpha.shape[0]
+        out = torch.zeros(feats.shape[1], n_pix, n_blocks, dtype=feats.dtype, device=feats.device)
+        for c in range(feats.shape[1]):
+            out[c].index_add_(1, block, weights * f[:, c])
+        log_final = torch.zeros(n_pix, n_blocks, dtype=torch.float64, device=alpha.device)
+        log_final.index_add_(1, block, torch.log1p(-alpha.double()))
         t_final = torch.exp(log_final).to(alpha.dtype)
-        out = out + t_final.unsqueeze(-1) * background
-        ctx.save_for_backward(alpha, feats, block, first, last, trans, t_final, background)
-        ctx.n_geom = n_geom
+        out = out + t_final * background[:, None, None]
+        ctx.save_for_backward(raw, alpha, trans, f, rows, block, last, t_final, background, live, basis)
+        ctx.shapes = (len(feats), feats.shape[1], n_geom, alpha_max)
         return out, t_final
 
     @staticmethod
     def backward(ctx, g_out, g_final):
-        alpha, feats, block, first, last, trans, t_final, background = ctx.saved_tensors
-        k = ctx.n_geom
+        raw, alpha, trans, f, rows, block, last, t_final, background, live, basis = ctx.saved_tensors
+        n_v, n_ch, k, alpha_max = ctx.shapes
         weights = alpha * trans
-        g_rows = g_out.index_select(0, block)  # (R, P, C)
-        g_feats = (weights.unsqueeze(-1) * g_rows).sum(1)
-        g_alpha = None
-        if ctx.needs_input_grad[0]:
-            dot = (g_rows[..., :k] * feats[:, None, :k]).sum(-1)  # (R, P): dL/dC · f_r, geometry channels
-            q = (weights * dot).double()
-            cq = torch.cumsum(q, 0)
-            behind = cq.index_select(0, last) - cq  # Σ of q over the rows behind r in its block
-            g_t = (g_out[..., :k] * background[:k]).sum(-1)
-            if g_final is not None:
-                g_t = g_t + g_final
-            behind = behind + (t_final * g_t).double().index_select(0, block)
-            g_alpha = (trans * dot - (behind / (1 - alpha.double())).to(alpha.dtype))
-        return g_alpha, g_feats, None, None, None, None, None, None
+        g_feats_rows = torch.empty_like(f)
+        dot = torch.zeros_like(alpha)  # dL/dC · f_r over the geometry channels
+        for c in range(n_ch):
+            g_rows = g_out[c].index_select(1, block)  # (P, R)
+            g_feats_rows[:, c] = (weights * g_rows).sum(0)
+            if c < k:
+                dot += g_rows * f[:, c]
+        g_feats = torch.zeros(n_v, n_ch, dtype=f.dtype, device=f.device).index_add_(0, rows, g_feats_rows)
+        q = (weights * dot).double()
+        cq = torch.cumsum(q, 1)
+        behind = cq.index_select(1, last) - cq  # Σ of q over the rows behind r in its block
+        g_t = (g_out[:k] * background[:k, None, None]).sum(0)
+        if g_final is not None:
+            g_t = g_t + g_final
+        behind = behind + (t_final * g_t).double().index_select(1, block)
+        g_alpha = trans * dot - (behind / (1 - alpha.double())).to(alpha.dtype)
+        g_exponent = g_alpha * raw * ((raw < alpha_max) & live)  # d raw / d exponent = raw
+        return basis.T @ g_exponent, g_feats, None, None, None, None, None, None, None, None
+
+
+@torch.no_grad()
+def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSettings) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pass 1, without gradients: which rows contribute at all, and to which of their pixels.
+
+    A (pixel, row) term is live when its alpha reaches alpha_min and the pixel's transmittance in front
+    of it is still >= t_min. Each block's rows are walked front to back in stages of doubling depth
+    rank, and blocks whose pixels are all saturated are left out of later stages: behind a dense canopy
+    most rows are never evaluated. Returns live row indices (L,) into `bins` and their masks (P, L).
+    """
+    n_blocks = bins.nbx * bins.nby
+    B = int(round(basis.shape[0] ** 0.5))
+    counts = torch.bincount(bins.block, minlength=n_blocks)
+    rank = torch.arange(len(bins.block), device=basis.device) - (torch.cumsum(counts, 0) - counts).index_select(0, bins.block)
+    log_t = torch.zeros(basis.shape[0], n_blocks, dtype=torch.float64, device=basis.device)  # per block pixel
+    open_block = torch.ones(n_blocks, dtype=torch.bool, device=basis.device)
+    log_t_min = math.log(s.t_min)
+    rows_out, live_out = [], []
+    lo, hi = 0, s.depth_stage
+    max_rank = int(counts.max()) if len(counts) else 0
+    while lo < max_rank:
+        sel = torch.nonzero((rank >= lo) & (rank < hi) & open_block.index_select(0, bins.block)).squeeze(1)
+        if len(sel) == 0:
+            break
+        blk = bins.block.index_select(0, sel)
+        coefs = _exponent_coefs(proj.means2d.detach(), proj.conics.detach(), proj.opacities.detach(),
+                                bins.gaussian.index_select(0, sel), blk, bins.nbx, B)
+        a = torch.exp(basis @ coefs).clamp_max_(s.alpha_max)
+        a = torch.where(a >= s.alpha_min, a, torch.zeros_like(a))
+        first, _ = _segments(blk, n_blocks)
+        la = torch.log1p(-a.double())
+        excl = torch.cumsum(la, 1) - la
+        entering = log_t.index_select(1, blk)  # what the earlier stages left of each pixel's transmittance
+        live = (a > 0) & (excl - excl.index_select(1, first) + entering >= log_t_min)
+        log_t.index_add_(1, blk, la * live)
+        keep = torch.nonzero(live.any(0)).squeeze(1)
+        rows_out.append(sel.index_select(0, keep))
+        live_out.append(live.index_select(1, keep))
+        open_block &= ~(log_t < log_t_min).all(0)
+        lo, hi = hi, 2 * hi
+    if not rows_out:
+        return torch.zeros(0, dtype=torch.long, device=basis.device), torch.zeros(basis.shape[0], 0, dtype=torch.bool)
+    rows, live = torch.cat(rows_out), torch.cat(live_out, 1)
+    order = torch.argsort(rows)  # back to block-then-depth order
+    return rows.index_select(0, order), live.index_select(1, order)
 
 
 def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: RasterSettings, n_geom: int,
@@ -219,31 +298,13 @@ def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: Ra
     bins = bin_gaussians(proj, W, H, B)
     n_blocks = bins.nbx * bins.nby
     dev, dt = features.device, features.dtype
-    # pixel centres of every block, (n_blocks, P, 2)
-    off = torch.arange(B, device=dev, dtype=dt) + 0.5
-    local = torch.stack(torch.meshgrid(off, off, indexing="xy"), -1).reshape(-1, 2)  # (P, 2) x, y
-    bxy = torch.stack([torch.arange(n_blocks, device=dev) % bins.nbx, torch.arange(n_blocks, device=dev) // bins.nbx], -1)
-    pix = bxy.to(dt).unsqueeze(1) * B + local
-
-    def alphas(g: torch.Tensor, blk: torch.Tensor, means2d, conics, opacities) -> torch.Tensor:
-        d = pix.index_select(0, blk) - means2d.index_select(0, g).unsqueeze(1)  # (R, P, 2)
-        con = conics.index_select(0, g)
-        power = -0.5 * (con[:, None, 0] * d[..., 0] ** 2 + con[:, None, 2] * d[..., 1] ** 2) - con[:, None, 1] * d[..., 0] * d[..., 1]
-        a = (opacities.index_select(0, g).unsqueeze(1) * torch.exp(power.clamp_max(0))).clamp_max(settings.alpha_max)
-        return a
-
-    with torch.no_grad():  # pass 1: which (row, pixel) terms count at all (alpha large enough, pixel not saturated)
-        a0 = alphas(bins.gaussian, bins.block, proj.means2d, proj.conics, proj.opacities)
-        a0 = torch.where(a0 >= settings.alpha_min, a0, torch.zeros_like(a0))
-        first0, _ = _segments(bins.block, n_blocks)
-        live = (a0 > 0) & (_transmittance(a0, first0) >= settings.t_min)
-        rows = torch.nonzero(live.any(1)).squeeze(1)
-        live = live.index_select(0, rows)
-        g, blk = bins.gaussian.index_select(0, rows), bins.block.index_select(0, rows)
-        first, last = _segments(blk, n_blocks)
-    a = alphas(g, blk, proj.means2d, proj.conics, proj.opacities) * live
-    out, t_final = _Composite.apply(a, features.index_select(0, g), blk, first, last, n_blocks, n_geom, background)
-    # (n_blocks, P, C) -> (H, W, C), cropping the blocks' overhang past the image edge
-    img = out.reshape(bins.nby, bins.nbx, B, B, n_ch).permute(0, 2, 1, 3, 4).reshape(bins.nby * B, bins.nbx * B, n_ch)
-    alpha = 1 - t_final.reshape(bins.nby, bins.nbx, B, B).permute(0, 2, 1, 3).reshape(bins.nby * B, bins.nbx * B)
+    basis = _pixel_basis(B, dt, dev)
+    rows, live = _live_terms(proj, bins, basis, settings)
+    g, blk = bins.gaussian.index_select(0, rows), bins.block.index_select(0, rows)
+    coefs = _exponent_coefs(proj.means2d, proj.conics, proj.opacities, g, blk, bins.nbx, B)
+    out, t_final = _Composite.apply(coefs, features, g, blk, live, basis, n_blocks, n_geom, background,
+                                    settings.alpha_max)
+    # (C, P, n_blocks) -> (H, W, C), cropping the blocks' overhang past the image edge
+    img = out.reshape(n_ch, B, B, bins.nby, bins.nbx).permute(3, 1, 4, 2, 0).reshape(bins.nby * B, bins.nbx * B, n_ch)
+    alpha = 1 - t_final.reshape(B, B, bins.nby, bins.nbx).permute(2, 0, 3, 1).reshape(bins.nby * B, bins.nbx * B)
     return img[:H, :W], alpha[:H, :W]

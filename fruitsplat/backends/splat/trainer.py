@@ -1,0 +1,349 @@
+"""Capture -> trained Gaussians: initialisation, the coarse-to-fine training loop, densification, checkpoints, 3DGS PLY.
+
+Training happens in the same model frame as the NeRF (ROI centre at the origin, largest ROI half-extent 1);
+the capture's `to_input` keeps the way back to the input world frame.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from kornia.metrics import ssim
+from omegaconf import OmegaConf
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from fruitsplat.backends.base import FitReport, NullRecorder, Recorder, mask_iou, model_frame, psnr
+from fruitsplat.backends.splat.config import SplatConfig
+from fruitsplat.backends.splat.field import FieldSettings, SplatField
+from fruitsplat.backends.splat.gaussians import Densifier, Gaussians, init_gaussians, sphere_points
+from fruitsplat.backends.splat.rasterize import Camera, project, rasterize
+from fruitsplat.backends.splat.sh import sh_to_rgb
+from fruitsplat.capture import ROI, Cameras, Capture
+from fruitsplat.frames import Similarity
+from fruitsplat.io.images import write_bytes_atomic
+
+
+@dataclass
+class StepTimes:
+    """Seconds per training step, summed over the run, and the Gaussian count at the end."""
+
+    render: float = 0.0
+    backward: float = 0.0
+    steps: int = 0
+
+    def per_step(self) -> dict:
+        n = max(self.steps, 1)
+        return {"render": self.render / n, "backward": self.backward / n}
+
+
+def view_camera(cams: Cameras, i: int, device: torch.device) -> Camera:
+    """The rasterizer's camera for view i of `cams` (OpenCV c2w)."""
+    c2w = torch.as_tensor(cams.c2w[i], dtype=torch.float32, device=device)
+    R = c2w[:3, :3].T.contiguous()
+    return Camera(R, -R @ c2w[:3, 3], float(cams.fx[i]), float(cams.fy[i]), float(cams.cx[i]), float(cams.cy[i]),
+                  cams.width, cams.height)
+
+
+def modelled_box(roi: ROI, scale: float, below: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ROI grown by `scale` sideways and down by `below` ROI heights (the ground under the tree)."""
+    half = roi.size / 2 * scale
+    lo, hi = roi.centre - half, roi.centre + half
+    lo[2] = min(lo[2], roi.lo[2] - below * roi.size[2])
+    return lo, hi
+
+
+def initial_colours(points: np.ndarray, cap: Capture, views: int, rng: np.random.Generator) -> np.ndarray:
+    """(P, 3) mean colour of the pixels each point projects to in up to `views` random views (grey where none)."""
+    total, hits = np.zeros((len(points), 3)), np.zeros(len(points))
+    for i in rng.choice(len(cap), size=min(views, len(cap)), replace=False):
+        uv, z = cap.cameras.project(i, points)
+        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        ok = (z > 0) & (u >= 0) & (u < cap.width) & (v >= 0) & (v < cap.height)
+        total[ok] += cap.images[i][v[ok], u[ok]]
+        hits += ok
+    return np.where(hits[:, None] > 0, total / np.maximum(hits, 1)[:, None], 0.5)
+
+
+class SplatBackend:
+    """Semantic Gaussian splatting backend: fit(capture) -> Gaussians; render(cameras, i); save/load; field view."""
+
+    def __init__(self, cfg: SplatConfig | None = None, device: str | torch.device = "cpu"):
+        self.cfg = cfg or SplatConfig()
+        self.device = torch.device(device)
+        self.gaussians: Gaussians | None = None
+        self.to_model: Similarity | None = None
+        self.scene_scale = 1.0
+        self.step = 0
+        self._resets = 0
+
+    # --- set-up ------------------------------------------------------------------------------------
+    def _build(self, cap: Capture, gen: torch.Generator) -> None:
+        """Gaussians at the SfM points, else random in the modelled box; plus a background sphere. `cap` in the model frame."""
+        c = self.cfg.init
+        rng = np.random.default_rng(self.cfg.seed)
+        lo, hi = modelled_box(cap.roi, c.box_scale, c.box_below)
+        if cap.points is not None and len(cap.points) >= 4:
+            inner = cap.points
+        else:
+            inner = lo + rng.random((c.n_box, 3)) * (hi - lo)
+        far = np.linalg.norm(cap.cameras.centres - cap.roi.centre, axis=1).max()
+        shell = sphere_points(c.n_background, cap.roi.centre, c.background_radius * far, rng) if c.n_background else np.zeros((0, 3))
+        points = np.concatenate([inner, shell])
+        g = init_gaussians(points, initial_colours(points, cap, c.colour_views, rng), self.cfg.sh_degree, c, gen)
+        self.gaussians = self._to_device(g)
+        centres = cap.cameras.centres
+        # gsplat's scene scale: the cameras' spread, which sets the step size of the means
+        self.scene_scale = float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
+
+    def _to_device(self, g: Gaussians) -> Gaussians:
+        return Gaussians({k: v.detach().to(self.device) for k, v in g.params.items()})
+
+    # --- rendering ---------------------------------------------------------------------------------
+    def _render(self, cam: Camera, sh_degree: int, background: torch.Tensor):
+        """-> (rgb (H, W, 3), fruit (H, W), depth (H, W) model units, alpha (H, W), Projected)."""
+        g = self.gaussians
+        proj = project(g.means, g.params["quats"], g.scales, g.opacities, cam, self.cfg.raster)
+        centre = -cam.R.T @ cam.t
+        sh = g.sh.index_select(0, proj.ids)
+        dirs = None
+        if sh_degree > 0:
+            dirs = F.normalize(g.means.index_select(0, proj.ids) - centre, dim=-1)
+        rgb = sh_to_rgb(sh, dirs, sh_degree)
+        fruit = g.fruit_prob.index_select(0, proj.ids)
+        feats = torch.cat([rgb, fruit[:, None], proj.depths.detach()[:, None]], 1)
+        bg = torch.cat([background, torch.zeros(2, device=self.device)])
+        img, alpha = rasterize(proj, feats, cam, self.cfg.raster, n_geom=3, background=bg)
+        depth = img[..., 4] / alpha.detach().clamp_min(1e-6)
+        return img[..., :3], img[..., 3], depth, alpha, proj
+
+    def _active_sh(self, step: int) -> int:
+        return min(self.cfg.sh_degree, step // max(self.cfg.sh_every, 1))
+
+    @torch.no_grad()
+    def render(self, cameras: Cameras, i: int, world: bool = True) -> dict[str, np.ndarray]:
+        """One view -> rgb (H, W, 3), fruit (H, W) probability, depth (H, W) in world units, alpha (H, W)."""
+        cams = cameras.transformed(self.to_model) if world else cameras
+        bg = torch.tensor(self.cfg.background, dtype=torch.float32, device=self.device)
+        rgb, fruit, depth, alpha, _ = self._render(view_camera(cams, i, self.device), self._active_sh(self.step), bg)
+        return {"rgb": rgb.clamp(0, 1).cpu().numpy(), "fruit": fruit.clamp(0, 1).cpu().numpy(),
+                "depth": (depth / self.to_model.scale).cpu().numpy(), "alpha": alpha.cpu().numpy()}
+
+    def evaluate(self, capture: Capture, limit: int | None = None) -> dict[str, float]:
+        """Mean PSNR and fruit-mask IoU over (up to `limit`) views of a capture in the input world frame."""
+        cap = capture.transformed(capture.to_input)
+        views = range(len(cap)) if limit is None else range(min(limit, len(cap)))
+        ps, ious = [], []
+        for i in views:
+            r = self.render(cap.cameras, i)
+            ps.append(psnr(torch.from_numpy(r["rgb"]), torch.from_numpy(cap.images[i])))
+            if cap.masks is not None:
+                ious.append(mask_iou(torch.from_numpy(r["fruit"]), torch.from_numpy(cap.masks[i])))
+        out = {"psnr": float(np.mean(ps))}
+        if ious:
+            out["fruit_iou"] = float(np.mean(ious))
+        return out
+
+    # --- training ----------------------------------------------------------------------------------
+    def fit(self, capture: Capture, recorder: Recorder | None = None, eval_capture: Capture | None = None,
+            resume: str | Path | None = None, progress: bool = True,
+            checkpoint: str | Path | None = None) -> FitReport:
+        """Train on `capture`; with `checkpoint`, a resumable checkpoint is written there every
+        cfg.checkpoint_every steps and when the run is interrupted (Ctrl-C)."""
+        cfg = self.cfg
+        recorder = recorder or NullRecorder()
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        gen = torch.Generator().manual_seed(cfg.seed)
+        if capture.masks is None:
+            warnings.warn("splat: the capture has no fruit masks; training colour only, every Gaussian stays "
+                          "not-fruit and the count will be 0", stacklevel=2)
+        elif capture.masks.max() <= 0:
+            warnings.warn("splat: the fruit masks contain no fruit pixels at all; the count will be 0", stacklevel=2)
+        world_cap = capture.transformed(capture.to_input)
+        if resume is not None:
+            self.load(resume, optimizer=True)
+        else:
+            self.to_model = model_frame(world_cap.roi)
+        model_cap = world_cap.transformed(self.to_model)
+        if resume is None:
+            self._build(model_cap, gen)
+            self.gaussians.make_optimizers(cfg.lr, self.scene_scale)
+        times = StepTimes()
+        start = time.perf_counter()
+        bar = tqdm(range(self.step, cfg.steps), desc="fit splat", unit="step", disable=not progress,
+                   initial=self.step, total=cfg.steps)
+        try:
+            self._train(bar, model_cap, gen, recorder, eval_capture, times, checkpoint)
+        except KeyboardInterrupt:
+            if checkpoint is not None:
+                self.save(checkpoint)
+                print(f"splat: interrupted at step {self.step}; resumable checkpoint in {checkpoint}")
+            raise
+        bar.close()
+        self.step = cfg.steps
+        report = FitReport(cfg.steps, time.perf_counter() - start, self._last_loss, times)
+        if eval_capture is not None:
+            report.eval = self.evaluate(eval_capture)
+        return report
+
+    def _levels(self, cap: Capture) -> dict[int, tuple[Capture, torch.Tensor, torch.Tensor | None]]:
+        """Per downscale factor of the schedule: the capture, its images (N, H, W, 3) and masks (N, H, W) as tensors."""
+        out = {}
+        for stage in self.cfg.schedule:
+            f = int(stage.downscale)
+            if f not in out:
+                c = cap.downscaled(f)
+                masks = None if c.masks is None else torch.from_numpy(c.masks)
+                out[f] = (c, torch.from_numpy(c.images), masks)
+        return out
+
+    def _stage(self, step: int):
+        current = self.cfg.schedule[0]
+        for stage in self.cfg.schedule:
+            if step >= stage.from_fraction * self.cfg.steps:
+                current = stage
+        return current
+
+    def _train(self, bar, cap: Capture, gen, recorder, eval_capture, times, checkpoint) -> None:
+        cfg = self.cfg
+        g = self.gaussians
+        levels = self._levels(cap)
+        densifier = Densifier(cfg.densify, self.scene_scale, cfg.steps)
+        densifier.resets = self._resets
+        bg = torch.tensor(cfg.background, dtype=torch.float32, device=self.device)
+        lr0 = g.optimizers["means"].param_groups[0].get("initial_lr", g.optimizers["means"].param_groups[0]["lr"])
+        g.optimizers["means"].param_groups[0]["initial_lr"] = lr0
+        order = torch.randperm(len(cap), generator=gen)
+        self._last_loss = math.nan
+        for step in bar:
+            self.step = step
+            stage = self._stage(step)
+            level_cap, images, masks = levels[int(stage.downscale)]
+            i = int(order[step % len(order)])
+            cam = view_camera(level_cap.cameras, i, self.device)
+            x0 = y0 = 0
+            h, w = cam.height, cam.width
+            if stage.crop and (stage.crop < w or stage.crop < h):
+                w, h = min(stage.crop, w), min(stage.crop, h)
+                x0 = int(torch.randint(cam.width - w + 1, (1,), generator=gen))
+                y0 = int(torch.randint(cam.height - h + 1, (1,), generator=gen))
+                cam = cam.crop(x0, y0, w, h)
+            target = images[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
+            t0 = time.perf_counter()
+            rgb, fruit, _, _, proj = self._render(cam, self._active_sh(step), bg)
+            proj.means2d.retain_grad()
+            l1 = (rgb - target).abs().mean()
+            d_ssim = 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], cfg.ssim_window).mean()
+            loss = (1 - cfg.ssim_weight) * l1 + cfg.ssim_weight * d_ssim
+            if masks is not None:
+                m = masks[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
+                loss = loss + cfg.fruit_weight * F.binary_cross_entropy(fruit.clamp(1e-5, 1 - 1e-5), m)
+            t1 = time.perf_counter()
+            g.zero_grad()
+            loss.backward()
+            if proj.means2d.grad is not None:
+                densifier.accumulate(g, proj.ids, proj.means2d.grad, w, h)
+            g.step()
+            frac = step / max(cfg.steps - 1, 1)
+            g.optimizers["means"].param_groups[0]["lr"] = lr0 * cfg.lr.means_final**frac
+            changes = densifier.refine(g, step, gen)
+            self._resets = densifier.resets
+            times.render += t1 - t0
+            times.backward += time.perf_counter() - t1
+            times.steps += 1
+            loss_value = self._last_loss = float(loss.detach())
+            if not math.isfinite(loss_value):
+                raise FloatingPointError(f"splat: loss became {loss_value} at step {step}; lower backend.lr.means")
+            recorder.scalar("train/loss", step, loss_value)
+            if step % 50 == 0 or any(changes.values()):
+                batch_psnr = psnr(rgb.detach().clamp(0, 1), target)
+                recorder.scalar("train/psnr", step, batch_psnr)
+                recorder.scalar("train/gaussians", step, len(g))
+                bar.set_postfix(loss=f"{loss_value:.4f}", psnr=f"{batch_psnr:.1f}", n=len(g), res=f"{w}x{h}")
+            if eval_capture is not None and cfg.eval_every > 0 and (step + 1) % cfg.eval_every == 0:
+                for k, v in self.evaluate(eval_capture, limit=cfg.eval_views).items():
+                    recorder.scalar(f"eval/{k}", step, v)
+            if checkpoint is not None and cfg.checkpoint_every > 0 and (step + 1) % cfg.checkpoint_every == 0:
+                self.step = step + 1
+                self.save(checkpoint)
+
+    # --- the Field the exporter samples ------------------------------------------------------------
+    def field(self, bounds: ROI) -> SplatField:
+        g = self.gaussians
+        rgb = sh_to_rgb(g.sh.detach(), None, 0)
+        c = self.cfg
+        settings = FieldSettings(cutoff=c.query_cutoff, alpha_min=c.raster.alpha_min, alpha_max=c.raster.alpha_max,
+                                 chunk_pairs=c.query_chunk)
+        return SplatField(g.means.detach(), g.params["quats"].detach(), g.scales.detach(), g.opacities.detach(),
+                          g.fruit_prob.detach(), rgb, bounds, settings)
+
+    def export_inputs(self, capture: Capture) -> tuple[SplatField, ROI, Similarity]:
+        """(field, ROI in the model frame, model -> input world similarity) for `export_fruit_cloud`."""
+        roi = capture.roi.transformed(capture.to_input).transformed(self.to_model)
+        return self.field(roi), roi, self.to_model.inverse()
+
+    # --- checkpoints and files ---------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {"config": OmegaConf.to_container(OmegaConf.structured(self.cfg)), "step": self.step,
+                 "to_model": self.to_model.matrix().tolist(), "scene_scale": self.scene_scale,
+                 "resets": self._resets, **self.gaussians.state_dict()}
+        tmp = path.with_name(f".{path.name}.tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+        return path
+
+    def load(self, path: str | Path, optimizer: bool = False) -> "SplatBackend":
+        state = torch.load(Path(path), map_location="cpu", weights_only=False)
+        self.cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(SplatConfig), state["config"]))
+        self.to_model = Similarity.from_matrix(np.asarray(state["to_model"]))
+        self.scene_scale, self.step, self._resets = state["scene_scale"], state["step"], state["resets"]
+        self.gaussians = Gaussians({k: v.to(self.device) for k, v in state["params"].items()})
+        if optimizer:
+            self.gaussians.make_optimizers(self.cfg.lr, self.scene_scale)
+            for k, opt in self.gaussians.optimizers.items():
+                opt.load_state_dict(state["optimizers"][k])
+        return self
+
+    def save_ply(self, path: str | Path) -> Path:
+        """The Gaussians as a standard 3DGS PLY (input world frame), readable by common splat viewers,
+        with the fruit logit as an extra `fruit_logit` property."""
+        g = self.gaussians
+        inv = self.to_model.inverse()
+        means = inv.apply_points(g.means.detach().cpu().double().numpy()).astype(np.float32)
+        log_scales = (g.params["log_scales"].detach().cpu() + math.log(inv.scale)).numpy()
+        rot = torch.from_numpy(inv.rotation).float()
+        quats = _rotate_quats(F.normalize(g.params["quats"].detach().cpu(), dim=-1), rot).numpy()
+        sh0 = g.params["sh0"].detach().cpu().reshape(len(g), 3).numpy()
+        rest = g.params["sh_rest"].detach().cpu().transpose(1, 2).reshape(len(g), -1).numpy()  # channel-major, as 3DGS
+        cols = {"x": means[:, 0], "y": means[:, 1], "z": means[:, 2],
+                "nx": np.zeros(len(g), np.float32), "ny": np.zeros(len(g), np.float32), "nz": np.zeros(len(g), np.float32)}
+        cols.update({f"f_dc_{j}": sh0[:, j] for j in range(3)})
+        cols.update({f"f_rest_{j}": rest[:, j] for j in range(rest.shape[1])})
+        cols["opacity"] = g.params["opacity_logits"].detach().cpu().numpy()
+        cols.update({f"scale_{j}": log_scales[:, j] for j in range(3)})
+        cols.update({f"rot_{j}": quats[:, j] for j in range(4)})
+        cols["fruit_logit"] = g.params["fruit_logits"].detach().cpu().numpy()
+        header = "ply\nformat binary_little_endian 1.0\n" f"element vertex {len(g)}\n"
+        header += "".join(f"property float {name}\n" for name in cols) + "end_header\n"
+        body = np.stack([np.asarray(v, np.float32) for v in cols.values()], 1).astype("<f4").tobytes()
+        write_bytes_atomic(Path(path), header.encode() + body)
+        return Path(path)
+
+
+def _rotate_quats(q: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
+    """Quaternions (N, 4) wxyz of rotations R_i -> those of rot @ R_i."""
+    r = Rotation.from_matrix(rot.double().numpy())
+    xyzw = q[:, [1, 2, 3, 0]].double().numpy()
+    out = (r * Rotation.from_quat(xyzw)).as_quat()
+    return torch.from_numpy(out[:, [3, 0, 1, 2]]).float()

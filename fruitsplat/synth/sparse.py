@@ -1,0 +1,44 @@
+"""Rendered depth maps + cameras -> a simulated SfM point cloud: surface points seen in several views, jittered.
+
+Real captures reach fruitsplat with COLMAP's sparse points (nerfstudio's `sparse_pc.ply`); the synthetic
+scenes ship the same kind of cloud so a backend that starts from SfM points is exercised on them too.
+Points are back-projected from random pixels, kept only where at least `min_views` depth maps agree that
+the point is visible (what triangulation needs), and moved by `noise_px` pixels of reprojection error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fruitsplat.capture import Cameras
+
+
+def simulated_sfm(cameras: Cameras, depths: np.ndarray, n_points: int, noise_px: float, min_views: int,
+                  depth_tolerance: float, rng: np.random.Generator) -> np.ndarray:
+    """depths (N, H, W) metres along the optical axis (0: sky) -> up to n_points points (P, 3)."""
+    n, h, w = depths.shape
+    candidates = []
+    per_view = max(1, 2 * n_points // n)  # oversampled: some candidates fail the visibility test
+    for i in range(n):
+        v, u = rng.integers(0, h, per_view), rng.integers(0, w, per_view)
+        z = depths[i, v, u]
+        ok = z > 0
+        origins, dirs = cameras.rays_at(i, u[ok] + 0.5, v[ok] + 0.5)
+        along = dirs @ cameras.forward[i]
+        candidates.append(origins + dirs * (z[ok] / along)[:, None])
+    points = np.concatenate(candidates)
+    seen = np.zeros(len(points), np.int64)
+    for j in range(n):
+        uv, z = cameras.project(j, points)
+        u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
+        inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d = np.zeros(len(points))
+        d[inside] = depths[j, v[inside].astype(int), u[inside].astype(int)]
+        seen += inside & (np.abs(d - z) <= depth_tolerance * np.maximum(z, 1e-9))
+    points = points[seen >= min_views]
+    points = points[rng.permutation(len(points))[:n_points]]
+    if len(points) == 0:
+        return points
+    # reprojection error of noise_px pixels at each point's distance from the nearest camera
+    dist = np.linalg.norm(points[:, None, :] - cameras.centres[None], axis=-1).min(1)
+    return points + rng.normal(size=points.shape) * (noise_px * dist / float(np.mean(cameras.fx)))[:, None]

@@ -1,0 +1,219 @@
+"""The splatting backend: densification bookkeeping, the field view, checkpoints, the 3DGS PLY, a short fit."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fruitsplat.backends.splat import SplatBackend, SplatConfig, SplatField
+from fruitsplat.backends.splat.config import DensifyConfig, InitConfig, LearningRates, ScheduleStage
+from fruitsplat.backends.splat.field import FieldSettings
+from fruitsplat.backends.splat.gaussians import PARAMS, Densifier, Gaussians
+from fruitsplat.backends.splat.rasterize import covariances
+from fruitsplat.capture import ROI
+from scenes import small_capture
+
+TINY = SplatConfig(steps=120, init=InitConfig(n_box=400, n_background=100, colour_views=3),
+                   densify=DensifyConfig(start=40, every=40, max_gaussians=3000, reset_every=0),
+                   schedule=[ScheduleStage(0.0, 2, 0), ScheduleStage(0.5, 1, 0)], eval_every=0, checkpoint_every=0)
+
+
+class ListRecorder:
+    def __init__(self):
+        self.values = {}
+
+    def scalar(self, name, step, value):
+        self.values.setdefault(name, []).append(value)
+
+
+def random_gaussians(n, seed=0, sh_rest=3):
+    g = torch.Generator().manual_seed(seed)
+    return Gaussians({
+        "means": torch.randn(n, 3, generator=g) * 0.5,
+        "quats": torch.randn(n, 4, generator=g),
+        "log_scales": torch.randn(n, 3, generator=g) * 0.3 - 2.5,
+        "opacity_logits": torch.randn(n, generator=g),
+        "sh0": torch.randn(n, 1, 3, generator=g),
+        "sh_rest": torch.randn(n, sh_rest, 3, generator=g),
+        "fruit_logits": torch.randn(n, generator=g),
+    })
+
+
+@pytest.fixture(scope="module")
+def capture():
+    return small_capture(n_views=8, width=48, height=36)
+
+
+@pytest.fixture(scope="module")
+def trained(capture):
+    backend = SplatBackend(TINY)
+    rec = ListRecorder()
+    backend.fit(capture, recorder=rec, progress=False)
+    return backend, rec
+
+
+# --- densification -------------------------------------------------------------------------------
+def test_densify_keeps_parameters_and_adam_state_aligned():
+    g = random_gaussians(50)
+    g.make_optimizers(LearningRates(), 1.0)
+    sum(p.square().sum() for p in g.params.values()).backward()
+    g.step()  # Adam moments now hold per-Gaussian values
+    before = {k: v.detach().clone() for k, v in g.params.items()}
+    moments = {k: g.optimizers[k].state[g.params[k]]["exp_avg"].clone() for k in PARAMS}
+    cfg = DensifyConfig(start=0, every=1, grad_threshold=0.5, small_scale=0.1, prune_opacity=0.3, max_gaussians=1000,
+                        reset_every=0)
+    d = Densifier(cfg, scene_scale=1.0, total_steps=10)
+    grads = torch.zeros(50, 2)
+    grads[:20] = 1.0  # the first 20 have high gradients: 20 grow
+    d.accumulate(g, torch.arange(50), grads, width=2, height=2)
+    small = g.scales.max(1).values <= 0.1
+    faint = g.opacities < 0.3
+    out = d.refine(g, step=1, generator=torch.Generator().manual_seed(0))
+    n_clone, n_split = int(small[:20].sum()), int((~small[:20]).sum())
+    assert out["cloned"] == n_clone and out["split"] == n_split
+    for k in PARAMS:
+        assert g.params[k].shape[0] == len(g), k
+        state = g.optimizers[k].state[g.params[k]]
+        assert state["exp_avg"].shape == g.params[k].shape and state["exp_avg_sq"].shape == g.params[k].shape, k
+        assert g.optimizers[k].param_groups[0]["params"][0] is g.params[k], k
+    # the Gaussians that were neither split nor pruned keep their values and Adam moments, in order, at the front
+    split = (torch.arange(50) < 20) & ~small
+    untouched = torch.nonzero(~split & ~faint).squeeze(1)
+    for k in PARAMS:
+        torch.testing.assert_close(g.params[k].detach()[: len(untouched)], before[k][untouched])
+        torch.testing.assert_close(g.optimizers[k].state[g.params[k]]["exp_avg"][: len(untouched)], moments[k][untouched])
+    # every fruit logit now present descends from an original Gaussian's (clones and split children copy it)
+    assert set(np.round(g.params["fruit_logits"].detach().numpy(), 6)) <= set(np.round(before["fruit_logits"].numpy(), 6))
+
+
+def test_densify_respects_the_cap():
+    g = random_gaussians(30)
+    g.make_optimizers(LearningRates(), 1.0)
+    d = Densifier(DensifyConfig(start=0, every=1, grad_threshold=0.0, prune_opacity=0.0, max_gaussians=35,
+                                reset_every=0), 1.0, 10)
+    d.accumulate(g, torch.arange(30), torch.ones(30, 2), 2, 2)
+    d.refine(g, 1, torch.Generator().manual_seed(0))
+    assert len(g) <= 35
+
+
+# --- the field view ------------------------------------------------------------------------------
+def brute_force(field_args, points):
+    means, quats, scales, opacities, fruit, rgb = field_args
+    cov = covariances(quats, scales)
+    prec = torch.linalg.inv(cov)
+    thin = torch.linalg.eigvalsh(cov)[:, 0].sqrt()
+    o = opacities.clamp(max=0.99)
+    peak = -torch.log1p(-o) / (math.sqrt(2 * math.pi) * thin)
+    d = points[:, None] - means[None]
+    m2 = torch.einsum("pgi,gij,pgj->pg", d, prec, d)
+    d2max = torch.minimum(torch.full_like(o, 9.0), 2 * torch.log((o * 255).clamp_min(1.0)))
+    w = peak * torch.exp(-0.5 * m2) * (m2 <= d2max)
+    dens = w.sum(1)
+    return dens, (w * fruit).sum(1) / dens.clamp_min(1e-30)
+
+
+def test_query_matches_brute_force_and_is_chunking_invariant():
+    g = random_gaussians(300, seed=1)
+    args = (g.means.detach().double(), g.params["quats"].detach().double(), g.scales.detach().double(),
+            g.opacities.detach().double(), g.fruit_prob.detach().double(), torch.rand(300, 3, dtype=torch.float64))
+    args[2][:3] *= 30  # a few large Gaussians take the "evaluate against every point" path
+    bounds = ROI((-1, -1, -1), (1, 1, 1))
+    field = SplatField(*args, bounds, FieldSettings(chunk_pairs=10_000_000))
+    pts = torch.rand(4000, 3, dtype=torch.float64) * 2.2 - 1.1
+    dens, fruit, rgb = field.query(pts)
+    ref_d, ref_f = brute_force(args, pts)
+    inside = torch.from_numpy(bounds.contains(pts.numpy()))
+    assert float(ref_d[inside].max()) > 1.0
+    torch.testing.assert_close(dens[inside], ref_d[inside], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(fruit[inside & (ref_d > 0)], ref_f[inside & (ref_d > 0)], rtol=1e-7, atol=1e-9)
+    small = SplatField(*args, bounds, FieldSettings(chunk_pairs=97))
+    parts = [small.query(c) for c in pts.split(333)]
+    for a, b in zip((dens, fruit, rgb), (torch.cat([p[i] for p in parts]) for i in range(3))):
+        assert torch.equal(a, b)
+
+
+def test_empty_space_has_no_density_and_no_fruit():
+    g = random_gaussians(20)
+    field = SplatField(g.means.detach(), g.params["quats"].detach(), g.scales.detach(), g.opacities.detach(),
+                       g.fruit_prob.detach(), torch.rand(20, 3), ROI((-5, -5, -5), (5, 5, 5)), FieldSettings())
+    dens, fruit, _ = field.query(torch.tensor([[4.9, 4.9, 4.9]]))
+    assert float(dens) == 0.0 and float(fruit) == 0.0
+
+
+def test_prefiltered_field_still_sees_thin_gaussians_on_a_coarse_grid():
+    """A Gaussian far thinner than the grid spacing must not fall between grid points."""
+    means = torch.zeros(1, 3)
+    quats = torch.tensor([[1.0, 0, 0, 0]])
+    scales = torch.tensor([[0.2, 0.2, 0.001]])
+    field = SplatField(means, quats, scales, torch.tensor([0.95]), torch.tensor([1.0]), torch.ones(1, 3),
+                       ROI((-1, -1, -1), (1, 1, 1)), FieldSettings())
+    spacing = 0.05
+    grid = torch.tensor([[0.0, 0.0, spacing / 2]])  # the nearest grid point is half a spacing off the plane
+    alpha = lambda f: float(1 - torch.exp(-f.query(grid)[0] * spacing))
+    assert alpha(field) < 0.01
+    assert alpha(field.prefiltered(spacing)) > 0.5
+
+
+# --- training, checkpoints, files ------------------------------------------------------------------
+def test_short_fit_lowers_the_loss_and_logs_curves(trained, capture):
+    backend, rec = trained
+    loss = rec.values["train/loss"]
+    assert np.mean(loss[-20:]) < np.mean(loss[:10])
+    untrained = SplatBackend(dataclasses.replace(TINY, steps=1))
+    untrained.fit(capture, progress=False)
+    assert backend.evaluate(capture)["psnr"] > untrained.evaluate(capture)["psnr"] + 2.0
+    assert "train/gaussians" in rec.values and "train/psnr" in rec.values
+
+
+def test_save_load_reproduces_renders(trained, capture, tmp_path):
+    backend, _ = trained
+    path = backend.save(tmp_path / "model.pt")
+    loaded = SplatBackend().load(path)
+    a, b = backend.render(capture.cameras, 1), loaded.render(capture.cameras, 1)
+    for k in ("rgb", "fruit", "depth", "alpha"):
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_resume_continues_from_the_checkpoint(capture, tmp_path):
+    first = SplatBackend(dataclasses.replace(TINY, steps=60))
+    first.fit(capture, progress=False)
+    first.save(tmp_path / "partial.pt")
+    resumed = SplatBackend(TINY)
+    rec = ListRecorder()
+    resumed.fit(capture, recorder=rec, resume=tmp_path / "partial.pt", progress=False)
+    assert resumed.step == TINY.steps and len(rec.values["train/loss"]) == TINY.steps - 60
+
+
+def test_3dgs_ply_has_the_standard_properties_in_the_input_frame(trained, tmp_path):
+    backend, _ = trained
+    path = backend.save_ply(tmp_path / "gaussians.ply")
+    raw = path.read_bytes()
+    header, body = raw.split(b"end_header\n", 1)
+    lines = header.decode().splitlines()
+    names = [l.split()[-1] for l in lines if l.startswith("property")]
+    n = int(next(l for l in lines if l.startswith("element vertex")).split()[-1])
+    assert n == len(backend.gaussians)
+    for name in ("x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
+                 "rot_0", "rot_1", "rot_2", "rot_3", "fruit_logit"):
+        assert name in names
+    data = np.frombuffer(body, dtype="<f4").reshape(n, len(names))
+    xyz = data[:, [names.index(c) for c in "xyz"]]
+    expected = backend.to_model.inverse().apply_points(backend.gaussians.means.detach().double().numpy())
+    np.testing.assert_allclose(xyz, expected, rtol=1e-5, atol=1e-5)
+    scale0 = data[:, names.index("scale_0")]
+    np.testing.assert_allclose(np.exp(scale0), backend.gaussians.scales[:, 0].detach().numpy() / backend.to_model.scale,
+                               rtol=1e-4)
+
+
+def test_export_inputs_give_a_field_the_shared_exporter_samples(trained, capture):
+    from fruitsplat.export import ExportConfig, export_fruit_cloud
+
+    backend, _ = trained
+    field, roi, to_world = backend.export_inputs(capture)
+    cloud, stats = export_fruit_cloud(field, roi, ExportConfig(voxel_size=0.05, density_threshold=0.01,
+                                                                fruit_threshold=0.0, progress=False),
+                                      to_world=to_world)
+    assert stats.n_dense > 0 and len(cloud) > 0
+    assert capture.roi.contains(cloud.points).all()
