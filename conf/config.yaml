@@ -9,7 +9,7 @@ defaults:
   - fruit: ${scene}
   - count: default
   - export: default
-  - backend: nerf
+  - backend: splat
   - _self_
 
 device: auto

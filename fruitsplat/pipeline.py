@@ -273,6 +273,8 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
     backend, heldout, reused = timed("fit", fit_stage, capture, conf, cache, recorder, progress)
     stages["fit"].reused = reused
     backend.save(out_dir / "model.pt")
+    if hasattr(backend, "save_ply"):  # splatting: the Gaussians for any 3DGS viewer
+        backend.save_ply(out_dir / "gaussians.ply")
     cloud, stats = timed("export", export_stage, backend, capture, conf)
     count = timed("count", count_stage, cloud, capture, conf)
     metrics = timed("evaluate", evaluate_stage, count, capture, conf)

@@ -10,12 +10,10 @@ from pathlib import Path
 import pytest
 
 TINY = ["scene.fruit.count=20", "scene.leaves.count=1000", "cameras.n_views=20", "cameras.resolution=64",
-        "backend.steps=150", "backend.density_res=48", "backend.color_res=32", "backend.fruit_res=24",
-        "backend.samples_per_ray=48", "backend.rays_per_step=1024", "backend.occupancy_warmup=60",
-        "backend.occupancy_every=20", "backend.checkpoint_every=50", "holdout_every=5",
-        # a 150-step fit is foggy: low thresholds so the counter still gets a cloud to work on
+        "render.sparse_points=2000", "backend=splat_tiny", "holdout_every=5",
+        # a 150-step fit is rough: low thresholds so the counter still gets a cloud to work on
         "export.voxels_per_radius=2", "export.density_threshold=0.01", "export.fruit_threshold=0.3", "threads=2"]
-OUTPUTS = ["config.yaml", "metrics.json", "fruit_points.ply", "clusters.ply", "fruits.csv", "model.pt"]
+OUTPUTS = ["config.yaml", "metrics.json", "fruit_points.ply", "clusters.ply", "fruits.csv", "model.pt", "gaussians.ply"]
 
 
 def fruitsplat(*args, cwd, cache, code=None):
@@ -44,7 +42,7 @@ def test_default_command_runs_every_stage_and_writes_all_outputs(first_run):
     for name in OUTPUTS + ["run.rrd"]:
         assert (run / name).is_file(), name
     m = json.loads((run / "metrics.json").read_text())
-    assert m["truth"] == 20 and m["backend"] == "nerf"
+    assert m["truth"] == 20 and m["backend"] == "splat_tiny"
     assert set(m["stages"]) == {"data", "fit", "export", "count", "evaluate"}
     assert all(s["seconds"] >= 0 and s["peak_rss_mb"] > 0 for s in m["stages"].values())
     assert 0 <= m["f1"] <= 1 and m["metrics"]["hungarian"]["count"] == m["count"]
@@ -64,7 +62,7 @@ def test_recording_holds_the_expected_entities(first_run):
     paths = set(entity_paths(work / "run1" / "run.rrd"))
     expected = {"/world/roi", "/world/fruit_cloud", "/world/clusters", "/world/dense", "/world/centres/tp",
                 "/world/centres/fp", "/world/centres/fn", "/heldout/rgb", "/heldout/fruit", "/heldout/depth",
-                "/summary", "/curves/train/loss", "/curves/eval/psnr"}
+                "/summary", "/curves/train/loss", "/curves/train/gaussians", "/curves/eval/psnr"}
     assert expected <= paths, expected - paths
     assert any(p.startswith("/world/cameras/") and p.endswith("/image") for p in paths)
 
@@ -94,17 +92,17 @@ def test_empty_fruit_cloud_still_writes_metrics_saying_why(first_run):
     assert (work / "run3" / "fruit_points.ply").is_file()
 
 
-def test_sweep_and_collect(first_run, tmp_path):
+def test_backend_sweep_and_collect(first_run, tmp_path):
+    """`fruitsplat -m backend=...` over both backends, collected into one table and one comparison recording."""
     from fruitsplat.collect import collect
 
     work, _ = first_run
-    out = fruitsplat("-m", *TINY, "export.fruit_threshold=0.3,0.6", "record=false", f"hydra.sweep.dir={tmp_path}/sweep",
+    out = fruitsplat("-m", *TINY, "backend=nerf_tiny,splat_tiny", "record=false", f"hydra.sweep.dir={tmp_path}/sweep",
                      cwd=work, cache=work / "cache")
     assert out.returncode == 0, out.stderr[-3000:]
     rows = collect(tmp_path / "sweep", record=True)
     assert len(rows) == 2
-    assert {"export.fruit_threshold=0.3", "export.fruit_threshold=0.6"} <= {
-        o for r in rows for o in r["overrides"].split()}
+    assert {"backend=nerf_tiny", "backend=splat_tiny"} <= {o for r in rows for o in r["overrides"].split()}
     for name in ("collect.md", "collect.csv", "collect.png", "compare.rrd"):
         assert (tmp_path / "sweep" / name).is_file(), name
     from fruitsplat.record import entity_paths
@@ -115,4 +113,4 @@ def test_sweep_and_collect(first_run, tmp_path):
 def test_unknown_backend_lists_the_valid_ones(tmp_path):
     out = fruitsplat("backend=nerfz", cwd=tmp_path, cache=tmp_path / "cache")
     assert out.returncode != 0
-    assert "nerf" in out.stderr and "nerf_big" in out.stderr and "backend" in out.stderr
+    assert all(name in out.stderr for name in ("nerf", "nerf_big", "splat", "splat_big", "backend"))

@@ -6,4 +6,4 @@ hydra:
   sweeper:
     params:
       scene: apple,pear,plum,lemon,peach,mango
-      backend: nerf
+      backend: nerf,splat

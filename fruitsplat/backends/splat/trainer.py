@@ -107,8 +107,8 @@ class SplatBackend:
         return Gaussians({k: v.detach().to(self.device) for k, v in g.params.items()})
 
     # --- rendering ---------------------------------------------------------------------------------
-    def _render(self, cam: Camera, sh_degree: int, background: torch.Tensor):
-        """-> (rgb (H, W, 3), fruit (H, W), depth (H, W) model units, alpha (H, W), Projected)."""
+    def _render(self, cam: Camera, sh_degree: int, background: torch.Tensor, with_depth: bool = True):
+        """-> (rgb (H, W, 3), fruit (H, W), depth (H, W) model units or None, alpha (H, W), Projected)."""
         g = self.gaussians
         proj = project(g.means, g.params["quats"], g.scales, g.opacities, cam, self.cfg.raster)
         centre = -cam.R.T @ cam.t
@@ -118,10 +118,11 @@ class SplatBackend:
             dirs = F.normalize(g.means.index_select(0, proj.ids) - centre, dim=-1)
         rgb = sh_to_rgb(sh, dirs, sh_degree)
         fruit = g.fruit_prob.index_select(0, proj.ids)
-        feats = torch.cat([rgb, fruit[:, None], proj.depths.detach()[:, None]], 1)
-        bg = torch.cat([background, torch.zeros(2, device=self.device)])
+        parts = [rgb, fruit[:, None]] + ([proj.depths.detach()[:, None]] if with_depth else [])
+        feats = torch.cat(parts, 1)
+        bg = torch.cat([background, torch.zeros(feats.shape[1] - 3, device=self.device)])  # no fruit, no depth
         img, alpha = rasterize(proj, feats, cam, self.cfg.raster, n_geom=3, background=bg)
-        depth = img[..., 4] / alpha.detach().clamp_min(1e-6)
+        depth = img[..., 4] / alpha.detach().clamp_min(1e-6) if with_depth else None
         return img[..., :3], img[..., 3], depth, alpha, proj
 
     def _active_sh(self, step: int) -> int:
@@ -239,7 +240,7 @@ class SplatBackend:
                 cam = cam.crop(x0, y0, w, h)
             target = images[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
             t0 = time.perf_counter()
-            rgb, fruit, _, _, proj = self._render(cam, self._active_sh(step), bg)
+            rgb, fruit, _, _, proj = self._render(cam, self._active_sh(step), bg, with_depth=False)
             proj.means2d.retain_grad()
             l1 = (rgb - target).abs().mean()
             d_ssim = 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], cfg.ssim_window).mean()
