@@ -68,10 +68,11 @@ class ExportStats:
 
     grid_shape: tuple[int, int, int]
     n_grid: int
-    n_dense: int  # passed the density threshold
+    n_dense: int  # passed the density threshold (among the evaluated points)
     n_kept: int  # passed both thresholds
     density_quantiles: dict  # of the thresholded density quantity (alpha or σ) over the grid
     fruit_quantiles_dense: dict  # of fruit_prob among dense points
+    n_evaluated: int = -1  # grid points the field was queried at (the rest cannot be fruit; -1: all)
 
 
 def grid_axes(roi: ROI, voxel: float) -> list[np.ndarray]:
@@ -109,6 +110,9 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     voxel = voxel_world / to_world.scale  # in the field's frame
     if hasattr(field, "prefiltered"):  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
         field = field.prefiltered(voxel)
+    # a field that knows where fruit_prob cannot reach the threshold is queried only elsewhere
+    support = getattr(field, "fruit_support", None)
+    n_evaluated = 0
     axes = grid_axes(roi, voxel)
     shape = tuple(len(a) for a in axes)
     n_grid = int(np.prod(shape))
@@ -128,6 +132,12 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         ix, rem = idx // (shape[1] * shape[2]), idx % (shape[1] * shape[2])
         iy, iz = rem // shape[2], rem % shape[2]
         pts = torch.stack([ax[0][ix], ax[1][iy], ax[2][iz]], 1)
+        if support is not None:
+            pts = pts[support(pts.to(device), cfg.fruit_threshold).cpu()]
+        n_evaluated += len(pts)
+        if len(pts) == 0:
+            bar.update(len(idx))
+            continue
         density, fruit_prob, rgb = field.query(pts.to(device))
         density, fruit_prob, rgb = density.float().cpu(), fruit_prob.float().cpu(), rgb.float().cpu()
         measure = 1 - torch.exp(-density * voxel) if cfg.density_mode == DensityMode.alpha else density
@@ -137,18 +147,21 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         keep_pts.append(pts[kept])
         keep_rgb.append(rgb[kept])
         keep_prob.append(fruit_prob[kept])
-        pick = rng.choice(len(idx), size=min(per_chunk_sample, len(idx)), replace=False)
+        pick = rng.choice(len(pts), size=min(per_chunk_sample, len(pts)), replace=False)
         dens_sample.append(measure.numpy()[pick])
         if dense.any():
             d = fruit_prob[dense].numpy()
             prob_sample.append(d[rng.choice(len(d), size=min(per_chunk_sample, len(d)), replace=False)])
         bar.update(len(idx))
     bar.close()
-    points = torch.cat(keep_pts).double().numpy()
-    cloud = FruitCloud(to_world.apply_points(points), torch.cat(keep_rgb).numpy(), torch.cat(keep_prob).numpy(),
-                       voxel_world)
-    stats = ExportStats(shape, n_grid, n_dense, len(points), _quantiles(np.concatenate(dens_sample)),
-                        _quantiles(np.concatenate(prob_sample)) if prob_sample else {})
+    empty = torch.zeros(0, 3)
+    points = torch.cat([empty, *keep_pts]).double().numpy()
+    cloud = FruitCloud(to_world.apply_points(points), torch.cat([empty, *keep_rgb]).numpy(),
+                       torch.cat([torch.zeros(0), *keep_prob]).numpy(), voxel_world)
+    stats = ExportStats(shape, n_grid, n_dense, len(points),
+                        _quantiles(np.concatenate(dens_sample)) if dens_sample else {},
+                        _quantiles(np.concatenate(prob_sample)) if prob_sample else {},
+                        n_evaluated if support is not None else -1)
     warn_if_sparse(stats, cfg)
     return cloud, stats
 
@@ -158,9 +171,14 @@ def warn_if_sparse(stats: ExportStats, cfg: ExportConfig, min_points: int = 100)
     if stats.n_kept >= min_points:
         return
     name = "alpha (1-exp(-σ·voxel))" if cfg.density_mode == DensityMode.alpha else "σ"
-    if stats.n_dense < min_points:
-        why = (f"the density threshold removed nearly everything: only {stats.n_dense} of {stats.n_grid} grid points "
-               f"have {name} >= export.density_threshold={cfg.density_threshold}; {name} quantiles over the grid: "
+    sampled = stats.n_grid if stats.n_evaluated < 0 else stats.n_evaluated
+    where = "grid points" if stats.n_evaluated < 0 else "grid points near fruit-labelled parts of the field"
+    if stats.n_evaluated == 0:
+        why = (f"no part of the field reaches fruit_prob >= export.fruit_threshold={cfg.fruit_threshold} at all "
+               "(the fruit head learned no fruit: check the masks, or lower the threshold)")
+    elif stats.n_dense < min_points:
+        why = (f"the density threshold removed nearly everything: only {stats.n_dense} of {sampled} {where} "
+               f"have {name} >= export.density_threshold={cfg.density_threshold}; {name} quantiles over them: "
                f"{stats.density_quantiles}")
     else:
         why = (f"the fruit threshold removed nearly everything: {stats.n_dense} points are dense but only "

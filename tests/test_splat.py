@@ -118,7 +118,7 @@ def test_query_matches_brute_force_and_is_chunking_invariant():
     g = random_gaussians(300, seed=1)
     args = (g.means.detach().double(), g.params["quats"].detach().double(), g.scales.detach().double(),
             g.opacities.detach().double(), g.fruit_prob.detach().double(), torch.rand(300, 3, dtype=torch.float64))
-    args[2][:3] *= 30  # a few large Gaussians take the "evaluate against every point" path
+    args[2][:3] *= 30  # a few large Gaussians land on coarser grid levels
     bounds = ROI((-1, -1, -1), (1, 1, 1))
     field = SplatField(*args, bounds, FieldSettings(chunk_pairs=10_000_000))
     pts = torch.rand(4000, 3, dtype=torch.float64) * 2.2 - 1.1

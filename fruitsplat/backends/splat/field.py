@@ -5,10 +5,10 @@ along its thinnest axis gathers its opacity: σᵢ·√(2π)·sᵢ,min = −ln(1
 1 / length like the NeRF's, so one export threshold serves both. fruit_prob and rgb are the same weights
 applied to each Gaussian's sigmoid(fruit logit) and colour, divided by the density (DESIGN §8).
 
-Gaussians are found through a uniform grid of cells: each is listed in the cells its cutoff box meets,
-and a point meets only the Gaussians of its cell. The few Gaussians whose box spans many cells are
-evaluated against every point instead. Each point's value depends on that point alone, so any chunking
-gives the same result.
+Gaussians are found through a hierarchy of uniform grids (cells 4× larger per level): each Gaussian
+is listed in the cells its cutoff box meets on the finest level where that is at most `max_cells`
+cells, and a point meets only the Gaussians of its own cell on each level. Each point's value depends
+on that point alone, so any chunking gives the same result.
 """
 
 from __future__ import annotations
@@ -28,7 +28,9 @@ class FieldSettings:
     alpha_min: float = 1.0 / 255.0  # ... nor where o·exp(−½d²) is below this (the rasterizer's limit)
     alpha_max: float = 0.99
     chunk_pairs: int = 4_000_000  # (point, Gaussian) pairs evaluated at once: bounds memory
-    big_cells: int = 64  # a Gaussian meeting more cells than this is evaluated against every point
+    max_cells: int = 64  # a Gaussian is listed on the finest grid level where its box meets at most this many cells
+    level_factor: int = 4  # cell size ratio between grid levels
+    cell_scale: float = 0.5  # finest cell edge / the median Gaussian box width
 
 
 class SplatField:
@@ -58,38 +60,42 @@ class SplatField:
         self.peak, self.d2max = peak[keep], d2max[keep]
         self.fruit, self.rgb = fruit_prob[keep], rgb[keep]
         half = half[keep]
-        self._build_cells(half, lo_b, hi_b)
+        self.half = half
+        self.levels = self._build_levels(torch.ones(len(keep), dtype=torch.bool, device=means.device), lo_b, hi_b)
+        self.lo, self.hi = lo_b, hi_b
+        self._support: dict[float, list[_Level]] = {}
 
-    def _build_cells(self, half: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> None:
-        dev = self.means.device
-        n = len(self.means)
-        self.lo = lo
-        if n == 0:
-            self.cell, self.dims = 1.0, (1, 1, 1)
-            self.keys = torch.zeros(0, dtype=torch.long, device=dev)
-            self.members = self.big = torch.zeros(0, dtype=torch.long, device=dev)
-            return
-        # cells about as large as a typical Gaussian's box: most Gaussians then meet a handful of cells
-        self.cell = float(torch.quantile(2 * half.max(1).values.float(), 0.5).clamp_min(1e-6))
-        dims = torch.clamp(torch.ceil((hi - lo) / self.cell).long(), min=1)
-        self.dims = tuple(int(d) for d in dims)
-        c0 = torch.floor((self.means - half - lo) / self.cell).long().clamp_min(0)
-        c1 = torch.minimum(torch.floor((self.means + half - lo) / self.cell).long(), dims - 1)
-        span = (c1 - c0 + 1).clamp_min(0)
-        n_cells = span.prod(1)
-        big = n_cells > self.settings.big_cells
-        self.big = torch.nonzero(big).squeeze(1)
-        small = torch.nonzero(~big & (n_cells > 0)).squeeze(1)
-        counts = n_cells[small]
-        g = torch.repeat_interleave(small, counts)
-        k = torch.arange(len(g), device=dev) - (torch.cumsum(counts, 0) - counts).repeat_interleave(counts)
-        sx, sy = span[g, 0], span[g, 1]
-        ix = c0[g, 0] + k % sx
-        iy = c0[g, 1] + (k // sx) % sy
-        iz = c0[g, 2] + k // (sx * sy)
-        keys = (ix * self.dims[1] + iy) * self.dims[2] + iz
-        self.keys, order = torch.sort(keys)
-        self.members = g[order]
+    def _build_levels(self, chosen: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> list["_Level"]:
+        """The grid hierarchy over the Gaussians where `chosen` (N,) is True."""
+        levels: list[_Level] = []
+        todo = torch.nonzero(chosen).squeeze(1)
+        if len(todo) == 0:
+            return levels
+        half = self.half
+        # finest cells a fraction of a typical Gaussian's box: most Gaussians then meet a handful of cells
+        cell = self.settings.cell_scale * float(torch.quantile(2 * half.max(1).values.float(), 0.5).clamp_min(1e-6))
+        while len(todo):
+            dims = torch.clamp(torch.ceil((hi - lo) / cell).long(), min=1)
+            c0 = torch.floor((self.means[todo] - half[todo] - lo) / cell).long().clamp_min(0)
+            c1 = torch.minimum(torch.floor((self.means[todo] + half[todo] - lo) / cell).long(), dims - 1)
+            span = (c1 - c0 + 1).clamp_min(0)
+            here = (span.prod(1) <= self.settings.max_cells) | bool(torch.all(dims == 1))
+            levels.append(_Level.build(cell, dims, todo[here], c0[here], span[here]))
+            todo = todo[~here]
+            cell *= self.settings.level_factor
+        return levels
+
+    def fruit_support(self, points: torch.Tensor, threshold: float) -> torch.Tensor:
+        """(M,) bool: where fruit_prob can reach `threshold` at all. fruit_prob is a weighted mean of the
+        Gaussians' probabilities, so it needs a Gaussian with probability >= threshold nearby; the
+        exporter samples only these points."""
+        if threshold not in self._support:
+            self._support[threshold] = self._build_levels(self.fruit >= threshold, self.lo, self.hi)
+        pts = points.to(self.means)
+        near = torch.zeros(len(pts), dtype=torch.bool, device=pts.device)
+        for level in self._support[threshold]:
+            near |= level.ranges(pts, self.lo)[1] > 0
+        return near
 
     def bounds(self) -> ROI:
         return self._bounds
@@ -97,15 +103,6 @@ class SplatField:
     def prefiltered(self, spacing: float) -> "SplatField":
         """The field to sample on a grid of `spacing` (model units): every Gaussian widened by spacing / 2."""
         return SplatField(*self.raw, self._bounds, self.settings, dilation=math.hypot(self.dilation, spacing / 2))
-
-    def _cell_ranges(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """For points (M, 3): where their cell's Gaussians start in `members`, and how many there are, (M,) each."""
-        c = torch.floor((points - self.lo) / self.cell).long()
-        inside = torch.all((c >= 0) & (c < torch.tensor(self.dims, device=points.device)), 1)
-        key = (c[:, 0] * self.dims[1] + c[:, 1]) * self.dims[2] + c[:, 2]
-        start = torch.searchsorted(self.keys, key)
-        counts = torch.searchsorted(self.keys, key, right=True) - start
-        return start, torch.where(inside, counts, torch.zeros_like(counts))
 
     @torch.no_grad()
     def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -115,16 +112,17 @@ class SplatField:
         density = torch.zeros(m, dtype=pts.dtype, device=pts.device)
         fruit = torch.zeros_like(density)
         rgb = torch.zeros(m, 3, dtype=pts.dtype, device=pts.device)
-        if len(self.means):
-            start, counts = self._cell_ranges(pts)
-            load = torch.cumsum(counts + len(self.big), 0)
+        if self.levels:
+            ranges = [level.ranges(pts, self.lo) for level in self.levels]  # (start, count) per level, (M,) each
+            load = torch.cumsum(sum(c for _, c in ranges), 0)
             # consecutive runs of points whose pairs fit in chunk_pairs (a run has at least one point)
             s = 0
             while s < m:
                 base = int(load[s - 1]) if s > 0 else 0
-                e = max(s + 1, int(torch.searchsorted(load, base + self.settings.chunk_pairs, right=True)))
-                e = min(e, m)
-                self._accumulate(pts[s:e], start[s:e], counts[s:e], density[s:e], fruit[s:e], rgb[s:e])
+                e = min(m, max(s + 1, int(torch.searchsorted(load, base + self.settings.chunk_pairs, right=True))))
+                pairs = [level.pairs(start[s:e], count[s:e]) for level, (start, count) in zip(self.levels, ranges)]
+                p, g = torch.cat([p for p, _ in pairs]), torch.cat([g for _, g in pairs])
+                self._accumulate(pts[s:e], p, g, density[s:e], fruit[s:e], rgb[s:e])
                 s = e
         safe = density.clamp_min(1e-30)
         has = density > 0
@@ -132,14 +130,8 @@ class SplatField:
         rgb = torch.where(has[:, None], rgb / safe[:, None], torch.zeros_like(rgb))
         return density, fruit.clamp(0, 1), rgb.clamp(0, 1)
 
-    def _accumulate(self, pts, start, counts, density, fruit, rgb) -> None:
-        dev = pts.device
-        p = torch.repeat_interleave(torch.arange(len(pts), device=dev), counts)
-        k = torch.arange(len(p), device=dev) - (torch.cumsum(counts, 0) - counts).repeat_interleave(counts)
-        g = self.members[start.repeat_interleave(counts) + k]
-        if len(self.big):
-            p = torch.cat([p, torch.arange(len(pts), device=dev).repeat_interleave(len(self.big))])
-            g = torch.cat([g, self.big.repeat(len(pts))])
+    def _accumulate(self, pts, p, g, density, fruit, rgb) -> None:
+        """Add the contributions of the (point, Gaussian) pairs p, g (Q,) to the outputs of pts."""
         if len(p) == 0:
             return
         d = pts.index_select(0, p) - self.means.index_select(0, g)
@@ -150,3 +142,40 @@ class SplatField:
         density.index_add_(0, p, w)
         fruit.index_add_(0, p, w * self.fruit.index_select(0, g))
         rgb.index_add_(0, p, w[:, None] * self.rgb.index_select(0, g))
+
+
+@dataclass
+class _Level:
+    """One grid of the hierarchy: the Gaussians listed in each cell, as (cell key, Gaussian) pairs sorted by key."""
+
+    cell: float
+    dims: tuple[int, int, int]
+    keys: torch.Tensor  # (K,) long, sorted
+    members: torch.Tensor  # (K,) long, Gaussian index of each key
+
+    @staticmethod
+    def build(cell: float, dims: torch.Tensor, ids: torch.Tensor, c0: torch.Tensor, span: torch.Tensor) -> "_Level":
+        """Gaussians `ids` (G,) whose boxes cover cells c0 .. c0 + span - 1, (G, 3) each."""
+        counts = span.prod(1)
+        rep = torch.repeat_interleave(torch.arange(len(ids), device=ids.device), counts)
+        k = torch.arange(len(rep), device=ids.device) - (torch.cumsum(counts, 0) - counts).index_select(0, rep)
+        sx, sy = span[rep, 0], span[rep, 1]
+        ix, iy, iz = c0[rep, 0] + k % sx, c0[rep, 1] + (k // sx) % sy, c0[rep, 2] + k // (sx * sy)
+        d = tuple(int(x) for x in dims)
+        keys, order = torch.sort((ix * d[1] + iy) * d[2] + iz)
+        return _Level(cell, d, keys, ids.index_select(0, rep.index_select(0, order)))
+
+    def ranges(self, points: torch.Tensor, lo: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """For points (M, 3): where their cell's Gaussians start in `members`, and how many there are, (M,) each."""
+        c = torch.floor((points - lo) / self.cell).long()
+        inside = torch.all((c >= 0) & (c < torch.tensor(self.dims, device=points.device)), 1)
+        key = (c[:, 0] * self.dims[1] + c[:, 1]) * self.dims[2] + c[:, 2]
+        start = torch.searchsorted(self.keys, key)
+        counts = torch.searchsorted(self.keys, key, right=True) - start
+        return start, torch.where(inside, counts, torch.zeros_like(counts))
+
+    def pairs(self, start: torch.Tensor, counts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(point, Gaussian) index pairs (Q,) each, for points with these ranges (point indices local to the run)."""
+        p = torch.repeat_interleave(torch.arange(len(start), device=start.device), counts)
+        k = torch.arange(len(p), device=start.device) - (torch.cumsum(counts, 0) - counts).index_select(0, p)
+        return p, self.members.index_select(0, start.index_select(0, p) + k)
