@@ -7,7 +7,15 @@ import torch
 
 from fruitsplat.backends.splat.rasterize import Camera, RasterSettings, project, quat_to_rotmat, rasterize
 
-torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def float64():
+    """Tight tolerances need float64; restored afterwards so other test modules keep float32."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def reference_render(means, quats, scales, opacities, feats, cam: Camera, s: RasterSettings, n_geom, background):

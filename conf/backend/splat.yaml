@@ -4,7 +4,7 @@ defaults:
   - splat_schema
 
 name: splat
-steps: 3000
+steps: 2000
 sh_degree: 0
 sh_every: 1000
 init:
@@ -35,7 +35,7 @@ densify:
   prune_scale: 0.1
   reset_every: 1500
   reset_opacity: 0.01
-  max_gaussians: 40000
+  max_gaussians: 30000
 raster:
   block: 4
   low_pass: 0.3

@@ -52,7 +52,7 @@ class DensifyConfig:
     prune_scale: float = 0.1  # after the first opacity reset, Gaussians larger than this × scene scale are pruned
     reset_every: int = 1500  # steps between opacity resets (0: never)
     reset_opacity: float = 0.01
-    max_gaussians: int = 40000  # hard cap: keeps the CPU step time predictable
+    max_gaussians: int = 30000  # hard cap: keeps the CPU step time predictable
 
 
 @dataclass
@@ -67,7 +67,7 @@ class ScheduleStage:
 @dataclass
 class SplatConfig:
     name: str = "splat"
-    steps: int = 3000
+    steps: int = 2000
     sh_degree: int = 0  # spherical harmonics degree of the colour (0: view-independent)
     sh_every: int = 1000  # one more SH degree every this many steps, up to sh_degree
     init: InitConfig = field(default_factory=InitConfig)
