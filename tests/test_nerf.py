@@ -6,18 +6,11 @@ import torch
 import torch.nn.functional as F
 
 from fruitsplat.backends.nerf import NerfBackend, NerfConfig, NerfField
+from recorders import ListRecorder
 from scenes import small_capture
 
 TINY = NerfConfig(density_res=32, color_res=24, fruit_res=16, samples_per_ray=32, rays_per_step=256, steps=100,
                   occupancy_warmup=60, occupancy_every=10, eval_every=0, chunk_rays=1024)
-
-
-class ListRecorder:
-    def __init__(self):
-        self.values = {}
-
-    def scalar(self, name, step, value):
-        self.values.setdefault(name, []).append(value)
 
 
 @pytest.fixture(scope="module")

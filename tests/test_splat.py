@@ -13,19 +13,12 @@ from fruitsplat.backends.splat.field import FieldSettings
 from fruitsplat.backends.splat.gaussians import PARAMS, Densifier, Gaussians
 from fruitsplat.backends.splat.rasterize import covariances
 from fruitsplat.capture import ROI
+from recorders import ListRecorder
 from scenes import small_capture
 
 TINY = SplatConfig(steps=120, init=InitConfig(n_box=400, n_background=100, colour_views=3),
                    densify=DensifyConfig(start=40, every=40, max_gaussians=3000, reset_every=0),
                    schedule=[ScheduleStage(0.0, 2, 0), ScheduleStage(0.5, 1, 0)], eval_every=0, checkpoint_every=0)
-
-
-class ListRecorder:
-    def __init__(self):
-        self.values = {}
-
-    def scalar(self, name, step, value):
-        self.values.setdefault(name, []).append(value)
 
 
 def random_gaussians(n, seed=0, sh_rest=3):

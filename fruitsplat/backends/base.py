@@ -66,6 +66,31 @@ class FitReport:
     eval: dict = field(default_factory=dict)  # held-out metrics (psnr, fruit_iou) when an eval capture was given
 
 
+def evaluate_views(render, capture, limit: int | None = None) -> dict[str, float]:
+    """Mean PSNR and fruit-mask IoU of `render(cameras, i) -> {"rgb", "fruit", ...}` over (up to `limit`)
+    views of a capture, compared in the input world frame."""
+    cap = capture.transformed(capture.to_input)
+    views = range(len(cap)) if limit is None else range(min(limit, len(cap)))
+    ps, ious = [], []
+    for i in views:
+        r = render(cap.cameras, i)
+        ps.append(psnr(torch.from_numpy(r["rgb"]), torch.from_numpy(cap.images[i])))
+        if cap.masks is not None:
+            ious.append(mask_iou(torch.from_numpy(r["fruit"]), torch.from_numpy(cap.masks[i])))
+    out = {"psnr": float(np.mean(ps))}
+    if ious:
+        out["fruit_iou"] = float(np.mean(ious))
+    return out
+
+
+def modelled_box(roi: ROI, scale: float, below: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ROI grown by `scale` sideways and down by `below` ROI heights (the ground under the tree)."""
+    half = roi.size / 2 * scale
+    lo, hi = roi.centre - half, roi.centre + half
+    lo[2] = min(lo[2], roi.lo[2] - below * roi.size[2])
+    return lo, hi
+
+
 def model_frame(roi: ROI) -> Similarity:
     """World -> model: ROI centre to the origin, largest ROI half-extent to 1."""
     scale = 2.0 / float(max(roi.size))

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from fruitsplat.backends.base import FitReport, NullRecorder, Recorder, mask_iou, model_frame, psnr
+from fruitsplat.backends.base import FitReport, NullRecorder, Recorder, evaluate_views, model_frame, modelled_box, psnr
 from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.backends.nerf.field import NerfField
 from fruitsplat.capture import ROI, Cameras, Capture
@@ -59,10 +59,7 @@ class NerfBackend:
     def _build(self, roi_world: ROI) -> None:
         self.to_model = model_frame(roi_world)
         roi = roi_world.transformed(self.to_model)
-        centre = torch.tensor(roi.centre)
-        half = torch.tensor(roi.size) / 2 * self.cfg.box_scale
-        lo, hi = centre - half, centre + half
-        lo[2] = min(float(lo[2]), roi.lo[2] - self.cfg.box_below * float(roi.size[2]))
+        lo, hi = (torch.from_numpy(v) for v in modelled_box(roi, self.cfg.box_scale, self.cfg.box_below))
         self.field = NerfField(self.cfg, lo, hi).to(self.device)
 
     def _optimizer(self) -> torch.optim.Optimizer:
@@ -194,18 +191,7 @@ class NerfBackend:
 
     def evaluate(self, capture: Capture, limit: int | None = None) -> dict[str, float]:
         """Mean PSNR and fruit-mask IoU over (up to `limit`) views of a capture in the input world frame."""
-        cap = capture.transformed(capture.to_input)
-        views = range(len(cap)) if limit is None else range(min(limit, len(cap)))
-        ps, ious = [], []
-        for i in views:
-            r = self.render(cap.cameras, i)
-            ps.append(psnr(torch.from_numpy(r["rgb"]), torch.from_numpy(cap.images[i])))
-            if cap.masks is not None:
-                ious.append(mask_iou(torch.from_numpy(r["fruit"]), torch.from_numpy(cap.masks[i])))
-        out = {"psnr": float(np.mean(ps))}
-        if ious:
-            out["fruit_iou"] = float(np.mean(ious))
-        return out
+        return evaluate_views(self.render, capture, limit)
 
     # --- the Field the exporter samples --------------------------------------------------------
     def export_inputs(self, capture: Capture) -> tuple[NerfField, ROI, Similarity]:

@@ -59,14 +59,14 @@ class SplatField:
         self.means, self.precision = means[keep], torch.linalg.inv(cov[keep])
         self.peak, self.d2max = peak[keep], d2max[keep]
         self.fruit, self.rgb = fruit_prob[keep], rgb[keep]
-        half = half[keep]
-        self.half = half
-        self.levels = self._build_levels(torch.ones(len(keep), dtype=torch.bool, device=means.device), lo_b, hi_b)
+        self.half = half[keep]
         self.lo, self.hi = lo_b, hi_b
+        self.levels = self._build_levels(torch.ones(len(keep), dtype=torch.bool, device=means.device))
         self._support: dict[float, list[_Level]] = {}
 
-    def _build_levels(self, chosen: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> list["_Level"]:
-        """The grid hierarchy over the Gaussians where `chosen` (N,) is True."""
+    def _build_levels(self, chosen: torch.Tensor) -> list["_Level"]:
+        """The grid hierarchy over the bounds, listing the Gaussians where `chosen` (N,) is True."""
+        lo, hi = self.lo, self.hi
         levels: list[_Level] = []
         todo = torch.nonzero(chosen).squeeze(1)
         if len(todo) == 0:
@@ -90,7 +90,7 @@ class SplatField:
         Gaussians' probabilities, so it needs a Gaussian with probability >= threshold nearby; the
         exporter samples only these points."""
         if threshold not in self._support:
-            self._support[threshold] = self._build_levels(self.fruit >= threshold, self.lo, self.hi)
+            self._support[threshold] = self._build_levels(self.fruit >= threshold)
         pts = points.to(self.means)
         near = torch.zeros(len(pts), dtype=torch.bool, device=pts.device)
         for level in self._support[threshold]:

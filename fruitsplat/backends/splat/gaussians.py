@@ -66,11 +66,13 @@ class Gaussians:
         for opt in self.optimizers.values():
             opt.step()
 
-    def _replace(self, fn) -> None:
-        """Apply fn (tensor (N, ...) -> tensor (N', ...)) to every parameter and its Adam moments."""
+    def _replace(self, fn, state_fn=None) -> None:
+        """Apply fn (tensor (N, ...), name -> tensor (N', ...)) to every parameter, and state_fn (default fn)
+        to its Adam moments, keeping each optimizer pointed at the new parameter."""
+        state_fn = state_fn or fn
         for k in PARAMS:
             old = self.params[k]
-            new = torch.nn.Parameter(fn(old.detach()).contiguous())
+            new = torch.nn.Parameter(fn(old.detach(), k).contiguous())
             self.params[k] = new
             opt = self.optimizers.get(k)
             if opt is None:
@@ -79,32 +81,19 @@ class Gaussians:
             opt.param_groups[0]["params"] = [new]
             if state:
                 for name in ("exp_avg", "exp_avg_sq"):
-                    state[name] = fn(state[name]).contiguous()
+                    state[name] = state_fn(state[name], k).contiguous()
                 opt.state[new] = state
 
     def keep(self, mask: torch.Tensor) -> None:
         """Drop the Gaussians where mask (N,) is False."""
         idx = torch.nonzero(mask).squeeze(1)
-        self._replace(lambda t: t.index_select(0, idx))
+        self._replace(lambda t, _: t.index_select(0, idx))
 
     def append(self, new: dict[str, torch.Tensor]) -> None:
         """Add Gaussians; their optimizer moments start at zero."""
         n_new = len(new["means"])
-        for k in PARAMS:
-            old = self.params[k]
-            extra = new[k].to(old)
-            param = torch.nn.Parameter(torch.cat([old.detach(), extra]).contiguous())
-            self.params[k] = param
-            opt = self.optimizers.get(k)
-            if opt is None:
-                continue
-            state = opt.state.pop(old, None)
-            opt.param_groups[0]["params"] = [param]
-            if state:
-                for name in ("exp_avg", "exp_avg_sq"):
-                    pad = torch.zeros((n_new, *state[name].shape[1:]), dtype=state[name].dtype, device=state[name].device)
-                    state[name] = torch.cat([state[name], pad]).contiguous()
-                opt.state[param] = state
+        self._replace(lambda t, k: torch.cat([t, new[k].to(t)]),
+                      lambda t, _: torch.cat([t, t.new_zeros((n_new, *t.shape[1:]))]))
 
     def state_dict(self) -> dict:
         return {"params": {k: v.detach().cpu() for k, v in self.params.items()},

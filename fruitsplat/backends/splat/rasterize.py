@@ -248,7 +248,7 @@ def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSe
     most rows are never evaluated. Returns live row indices (L,) into `bins` and their masks (P, L).
     """
     n_blocks = bins.nbx * bins.nby
-    B = int(round(basis.shape[0] ** 0.5))
+    B = s.block
     counts = torch.bincount(bins.block, minlength=n_blocks)
     rank = torch.arange(len(bins.block), device=basis.device) - (torch.cumsum(counts, 0) - counts).index_select(0, bins.block)
     log_t = torch.zeros(basis.shape[0], n_blocks, dtype=torch.float64, device=basis.device)  # per block pixel
@@ -278,7 +278,8 @@ def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSe
         open_block &= ~(log_t < log_t_min).all(0)
         lo, hi = hi, 2 * hi
     if not rows_out:
-        return torch.zeros(0, dtype=torch.long, device=basis.device), torch.zeros(basis.shape[0], 0, dtype=torch.bool)
+        return (torch.zeros(0, dtype=torch.long, device=basis.device),
+                torch.zeros(basis.shape[0], 0, dtype=torch.bool, device=basis.device))
     rows, live = torch.cat(rows_out), torch.cat(live_out, 1)
     order = torch.argsort(rows)  # back to block-then-depth order
     return rows.index_select(0, order), live.index_select(1, order)

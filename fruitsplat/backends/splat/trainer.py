@@ -20,7 +20,7 @@ from omegaconf import OmegaConf
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from fruitsplat.backends.base import FitReport, NullRecorder, Recorder, mask_iou, model_frame, psnr
+from fruitsplat.backends.base import FitReport, NullRecorder, Recorder, evaluate_views, model_frame, modelled_box, psnr
 from fruitsplat.backends.splat.config import SplatConfig
 from fruitsplat.backends.splat.field import FieldSettings, SplatField
 from fruitsplat.backends.splat.gaussians import Densifier, Gaussians, init_gaussians, sphere_points
@@ -33,7 +33,7 @@ from fruitsplat.io.images import write_bytes_atomic
 
 @dataclass
 class StepTimes:
-    """Seconds per training step, summed over the run, and the Gaussian count at the end."""
+    """Seconds spent per part of a training step, summed over the run."""
 
     render: float = 0.0
     backward: float = 0.0
@@ -50,14 +50,6 @@ def view_camera(cams: Cameras, i: int, device: torch.device) -> Camera:
     R = c2w[:3, :3].T.contiguous()
     return Camera(R, -R @ c2w[:3, 3], float(cams.fx[i]), float(cams.fy[i]), float(cams.cx[i]), float(cams.cy[i]),
                   cams.width, cams.height)
-
-
-def modelled_box(roi: ROI, scale: float, below: float) -> tuple[np.ndarray, np.ndarray]:
-    """The ROI grown by `scale` sideways and down by `below` ROI heights (the ground under the tree)."""
-    half = roi.size / 2 * scale
-    lo, hi = roi.centre - half, roi.centre + half
-    lo[2] = min(lo[2], roi.lo[2] - below * roi.size[2])
-    return lo, hi
 
 
 def initial_colours(points: np.ndarray, cap: Capture, views: int, rng: np.random.Generator) -> np.ndarray:
@@ -139,18 +131,7 @@ class SplatBackend:
 
     def evaluate(self, capture: Capture, limit: int | None = None) -> dict[str, float]:
         """Mean PSNR and fruit-mask IoU over (up to `limit`) views of a capture in the input world frame."""
-        cap = capture.transformed(capture.to_input)
-        views = range(len(cap)) if limit is None else range(min(limit, len(cap)))
-        ps, ious = [], []
-        for i in views:
-            r = self.render(cap.cameras, i)
-            ps.append(psnr(torch.from_numpy(r["rgb"]), torch.from_numpy(cap.images[i])))
-            if cap.masks is not None:
-                ious.append(mask_iou(torch.from_numpy(r["fruit"]), torch.from_numpy(cap.masks[i])))
-        out = {"psnr": float(np.mean(ps))}
-        if ious:
-            out["fruit_iou"] = float(np.mean(ious))
-        return out
+        return evaluate_views(self.render, capture, limit)
 
     # --- training ----------------------------------------------------------------------------------
     def fit(self, capture: Capture, recorder: Recorder | None = None, eval_capture: Capture | None = None,
