@@ -35,7 +35,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--tag", default="")
     args = ap.parse_args()
-    conf = compose("config", ["backend=nerf", "export=nerf", *args.overrides])
+    conf = compose("config", ["backend=nerf", *args.overrides])
     torch.set_num_threads(2)
     capture = load_capture(conf.data, conf.scene, conf.cameras, conf.render)
     test_idx = np.arange(0, len(capture), 10)

@@ -28,7 +28,8 @@ from fruitsplat.io.images import write_bytes_atomic
 
 
 class DensityMode(str, Enum):
-    alpha = "alpha"  # threshold on 1 - exp(-σ · voxel): the opacity of one voxel step, scale-free
+    radius = "radius"  # threshold on 1 - exp(-σ · r): the opacity of one fruit radius of this density
+    alpha = "alpha"  # threshold on 1 - exp(-σ · voxel): the opacity of one voxel step
     raw = "raw"  # threshold on σ itself (FruitNeRF's σ ≥ 70; changes meaning with scene scale)
 
 
@@ -38,7 +39,7 @@ class ExportConfig:
 
     voxel_size: float = 0.0  # 0: fruit radius / voxels_per_radius
     voxels_per_radius: float = 8.0
-    density_mode: DensityMode = DensityMode.alpha
+    density_mode: DensityMode = DensityMode.radius
     density_threshold: float = 0.5
     fruit_threshold: float = 0.9  # FruitNeRF's sigmoid(logit) > 0.9
     chunk_points: int = 262144  # grid points per field query: bounds peak memory
@@ -108,6 +109,9 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     else:
         raise ConfigError("export.voxel_size is 0 and the fruit radius is unknown; set export.voxel_size or fruit.radius")
     voxel = voxel_world / to_world.scale  # in the field's frame
+    # the length over which `radius` mode measures opacity, in the field's frame
+    radius = (fruit_radius or voxel_world * cfg.voxels_per_radius) / to_world.scale
+    step = {DensityMode.radius: radius, DensityMode.alpha: voxel}.get(cfg.density_mode)
     if hasattr(field, "prefiltered"):  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
         field = field.prefiltered(voxel)
     # a field that knows where fruit_prob cannot reach the threshold is queried only elsewhere
@@ -140,7 +144,7 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
             continue
         density, fruit_prob, rgb = field.query(pts.to(device))
         density, fruit_prob, rgb = density.float().cpu(), fruit_prob.float().cpu(), rgb.float().cpu()
-        measure = 1 - torch.exp(-density * voxel) if cfg.density_mode == DensityMode.alpha else density
+        measure = density if step is None else 1 - torch.exp(-density * step)
         dense = measure >= cfg.density_threshold
         kept = dense & (fruit_prob >= cfg.fruit_threshold)
         n_dense += int(dense.sum())
@@ -170,7 +174,8 @@ def warn_if_sparse(stats: ExportStats, cfg: ExportConfig, min_points: int = 100)
     """Say which threshold removed (nearly) everything, with the value distribution to pick a better one."""
     if stats.n_kept >= min_points:
         return
-    name = "alpha (1-exp(-σ·voxel))" if cfg.density_mode == DensityMode.alpha else "σ"
+    name = {DensityMode.radius: "alpha over one fruit radius (1-exp(-σ·r))",
+            DensityMode.alpha: "alpha (1-exp(-σ·voxel))"}.get(cfg.density_mode, "σ")
     sampled = stats.n_grid if stats.n_evaluated < 0 else stats.n_evaluated
     where = "grid points" if stats.n_evaluated < 0 else "grid points near fruit-labelled parts of the field"
     if stats.n_evaluated == 0:
