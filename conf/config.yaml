@@ -10,6 +10,7 @@ defaults:
   - count: default
   - export: default
   - backend: splat
+  - segment: files
   - _self_
 
 device: auto

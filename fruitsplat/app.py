@@ -50,7 +50,7 @@ def run(cfg: DictConfig, out_dir: Path | None = None) -> dict:
     """Run the configured stages into `out_dir` (default: the Hydra run directory)."""
     import torch
 
-    from fruitsplat.pipeline import load_stage, run_pipeline, summary
+    from fruitsplat.pipeline import load_stage, mask_agreement, run_pipeline, segment_stage, summary
 
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -58,6 +58,14 @@ def run(cfg: DictConfig, out_dir: Path | None = None) -> dict:
     if conf.stop_after is not None and conf.stop_after.value == "data":
         capture = load_stage(conf)
         print(summarize(capture))
+        return {"capture": capture}
+    if conf.stop_after is not None and conf.stop_after.value == "segment":
+        dataset = load_stage(conf)
+        capture = segment_stage(dataset, conf)
+        print(summarize(capture))
+        if dataset.masks is not None and capture.masks is not dataset.masks:
+            scores = mask_agreement(capture.masks, dataset.masks)
+            print("mask IoU     " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + " (vs the dataset's masks)")
         return {"capture": capture}
     if out_dir is None:
         from hydra.core.hydra_config import HydraConfig

@@ -16,11 +16,13 @@ from fruitsplat.count.config import CountConfig, FruitConfig
 from fruitsplat.export import ExportConfig
 from fruitsplat.io.nerfstudio import LoadOptions
 from fruitsplat.io.sfm import SfMOptions
+from fruitsplat.segment.config import SEGMENTERS
 from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
 
 
 class StopAfter(str, Enum):
     data = "data"
+    segment = "segment"  # load the data, compute (and cache) the masks, report them, stop
 
 
 @dataclass
@@ -72,13 +74,14 @@ class FruitsplatConfig:
     count: CountConfig = MISSING
     export: ExportConfig = MISSING
     backend: Any = MISSING  # a backend config (conf/backend/*.yaml: NerfConfig, ...); its schema types it
+    segment: Any = MISSING  # a segmenter config (conf/segment/*.yaml): where the fruit masks come from
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     holdout_every: int = 10  # every n-th view is held out of training for PSNR / fruit IoU (0: none)
     reuse: bool = True  # reuse a finished fit of the same data + backend config (and resume an interrupted one)
     fit_cache_dir: str = "~/.cache/fruitsplat/fits"  # where finished fits are kept ('' : no cache)
     record: bool = True  # write run.rrd (rerun); false never imports rerun
     record_images: int = 4  # camera images shown in the recording
-    stop_after: Optional[StopAfter] = None  # data: load the data, print its summary and stop
+    stop_after: Optional[StopAfter] = None  # data | segment: stop after that stage, printing its summary
     threads: int = 0  # torch CPU threads; 0 keeps torch's default
     seed: int = 0
 
@@ -110,6 +113,8 @@ def register_configs() -> None:
     cs.store(group="export", name="export_schema", node=ExportConfig)
     cs.store(group="backend", name="nerf_schema", node=NerfConfig)
     cs.store(group="backend", name="splat_schema", node=SplatConfig)
+    for name, node in SEGMENTERS.items():
+        cs.store(group="segment", name=f"{name}_schema", node=node)
 
 
 def compose(config_name: str = "config", overrides: list[str] | None = None):

@@ -51,6 +51,7 @@ class RunResult:
     heldout: dict = field(default_factory=dict)  # PSNR / fruit IoU on held-out views
     out_dir: Path | None = None
     warnings: list[str] = field(default_factory=list)
+    masks: dict = field(default_factory=dict)  # the segmenter's masks against the dataset's (when both exist)
 
 
 def peak_rss_mb() -> float:
@@ -76,7 +77,8 @@ def plain(obj):
 
 def fit_key(conf) -> str:
     """Hash of everything a fit depends on (data, synthetic scene, backend, seed): the fit cache key."""
-    parts = {k: plain(getattr(conf, k)) for k in ("data", "scene", "cameras", "render", "backend", "seed", "holdout_every")}
+    parts = {k: plain(getattr(conf, k)) for k in ("data", "scene", "cameras", "render", "segment", "backend", "seed",
+                                                   "holdout_every")}
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -87,6 +89,44 @@ def load_stage(conf) -> Capture:
     return load_capture(conf.data, conf.scene, conf.cameras, conf.render)
 
 
+def segment_stage(capture: Capture, conf, progress: bool = True) -> Capture:
+    """The capture with the configured segmenter's masks (conf.segment; `files` keeps the dataset's)."""
+    from fruitsplat.backends.base import resolve_device
+    from fruitsplat.segment import UnetSegmentConfig, segment_capture
+    from fruitsplat.segment.stage import folder_training_data, synthetic_training_data
+
+    training = weights_cache = None
+    seg = conf.segment
+    if isinstance(seg, UnetSegmentConfig) and not seg.weights:
+        if seg.train.source == "synthetic":
+            if conf.data.kind != "synthetic" and not seg.train.seeds:
+                raise ConfigError("segment.train.seeds is empty: give synthetic seeds or segment.train.source=folder")
+            seed = conf.scene.seed if conf.data.kind == "synthetic" else None
+            cache_dir = getattr(conf.data, "cache_dir", "") or str(Path(conf.fit_cache_dir).expanduser().parent / "synthetic")
+            training = synthetic_training_data(seg.train, conf.scene, conf.cameras, conf.render, cache_dir, seed)
+        elif seg.train.source == "folder":
+            training = folder_training_data(seg.train.path)
+        else:
+            raise ConfigError(f"segment.train.source={seg.train.source!r}; expected synthetic or folder")
+        weights_cache = Path(conf.fit_cache_dir).expanduser().parent / "segmenters" if conf.fit_cache_dir else None
+    own = getattr(seg, "device", "auto")  # a segmenter may run elsewhere than the backend
+    device = str(resolve_device(conf.device if own == "auto" else own))
+    return segment_capture(capture, seg, conf.fruit, device, training, weights_cache, progress)
+
+
+def mask_agreement(pred: np.ndarray, truth: np.ndarray) -> dict:
+    """The segmenter's masks against the dataset's (ground truth on synthetic scenes): mean per-image IoU and
+    the paper's class-weighted IoU (fruit and background IoU weighted by their pixel shares)."""
+    p, t = pred > 0.5, truth > 0.5
+    inter, union = (p & t).sum((1, 2)), (p | t).sum((1, 2))
+    iou = np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+    bg_inter, bg_union = (~p & ~t).sum((1, 2)), (~p | ~t).sum((1, 2))
+    bg_iou = np.where(bg_union > 0, bg_inter / np.maximum(bg_union, 1), 1.0)
+    share = t.mean((1, 2))
+    weighted = share * iou + (1 - share) * bg_iou
+    return {"fruit_iou": float(iou.mean()), "weighted_iou": float(weighted.mean())}
+
+
 def split_views(capture: Capture, holdout_every: int) -> tuple[Capture, Capture | None]:
     """Every `holdout_every`-th view held out for PSNR / IoU (0: none, everything trains)."""
     if holdout_every <= 0 or len(capture) < 2 * holdout_every:
@@ -95,13 +135,20 @@ def split_views(capture: Capture, holdout_every: int) -> tuple[Capture, Capture 
     return capture.subset(np.setdiff1d(np.arange(len(capture)), test)), capture.subset(test)
 
 
-def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, progress: bool = True):
+def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, progress: bool = True,
+              eval_masks: np.ndarray | None = None):
     """Fit the configured backend, or load it from the fit cache when this exact fit finished before;
-    an interrupted fit resumes from its last checkpoint. Returns (backend, held-out metrics, reused)."""
+    an interrupted fit resumes from its last checkpoint. Held-out views are judged against `eval_masks`
+    (N, H, W) when given (the dataset's own masks, while training uses a segmenter's).
+    Returns (backend, held-out metrics, reused)."""
+    from dataclasses import replace
+
     from fruitsplat.backends import make_backend
 
     backend = make_backend(conf.backend, conf.device)
     train, test = split_views(capture, conf.holdout_every)
+    if test is not None and eval_masks is not None:
+        test = replace(test, masks=split_views(replace(capture, masks=eval_masks), conf.holdout_every)[1].masks)
     done = partial = None
     if cache_dir is not None:
         key_dir = cache_dir / fit_key(conf)
@@ -227,6 +274,7 @@ def metrics_record(result: RunResult, conf) -> dict:
         "f1": h["f1"] if h else None,
         "metrics": result.metrics,
         "heldout": result.heldout,
+        "segment": {"name": conf.segment.name, **result.masks},
         "kinds": result.count.kinds(),
         "count_params": plain(result.count.params),
         "export": plain(result.export_stats),
@@ -267,10 +315,15 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
         return value
 
     capture = timed("data", load_stage, conf)
+    dataset_masks = capture.masks
+    capture = timed("segment", segment_stage, capture, conf, progress)
+    segmented = capture.masks is not dataset_masks
+    mask_scores = mask_agreement(capture.masks, dataset_masks) if segmented and dataset_masks is not None else {}
     if recorder is not None:
         recorder.capture(capture)
     cache = Path(conf.fit_cache_dir).expanduser() if conf.fit_cache_dir else None
-    backend, heldout, reused = timed("fit", fit_stage, capture, conf, cache, recorder, progress)
+    backend, heldout, reused = timed("fit", fit_stage, capture, conf, cache, recorder, progress,
+                                     dataset_masks if segmented else None)
     stages["fit"].reused = reused
     backend.save(out_dir / "model.pt")
     if hasattr(backend, "save_ply"):  # splatting: the Gaussians for any 3DGS viewer
@@ -278,7 +331,7 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
     cloud, stats = timed("export", export_stage, backend, capture, conf)
     count = timed("count", count_stage, cloud, capture, conf)
     metrics = timed("evaluate", evaluate_stage, count, capture, conf)
-    result = RunResult(capture, backend, cloud, stats, count, metrics, stages, heldout, out_dir, caught)
+    result = RunResult(capture, backend, cloud, stats, count, metrics, stages, heldout, out_dir, caught, mask_scores)
 
     save_points(out_dir / "fruit_points.ply", cloud.points, cloud.colors, fruit_prob=cloud.fruit_prob)
     write_clusters(out_dir / "clusters.ply", cloud, count)
@@ -301,6 +354,9 @@ def summary(result: RunResult) -> str:
                      f"recall {m['recall']:.3f}, F1 {m['f1']:.3f}")
     else:
         lines.append(f"count        {result.count.count} (no ground truth)")
+    if result.masks:
+        lines.append("masks        " + ", ".join(f"{k} {v:.3f}" for k, v in result.masks.items())
+                     + " (segmenter vs the dataset's masks)")
     if result.heldout:
         lines.append("held-out     " + ", ".join(f"{k} {v:.3f}" for k, v in result.heldout.items()))
     lines.append("stages       " + ", ".join(f"{k} {v.seconds:.1f} s" + (" (reused)" if v.reused else "")

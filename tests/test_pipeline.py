@@ -43,7 +43,8 @@ def test_default_command_runs_every_stage_and_writes_all_outputs(first_run):
         assert (run / name).is_file(), name
     m = json.loads((run / "metrics.json").read_text())
     assert m["truth"] == 20 and m["backend"] == "splat_tiny"
-    assert set(m["stages"]) == {"data", "fit", "export", "count", "evaluate"}
+    assert set(m["stages"]) == {"data", "segment", "fit", "export", "count", "evaluate"}
+    assert m["segment"] == {"name": "files"}  # the dataset's own masks: no agreement score to give
     assert all(s["seconds"] >= 0 and s["peak_rss_mb"] > 0 for s in m["stages"].values())
     assert 0 <= m["f1"] <= 1 and m["metrics"]["hungarian"]["count"] == m["count"]
     assert "psnr" in m["heldout"] and m["versions"]["torch"]
@@ -114,3 +115,15 @@ def test_unknown_backend_lists_the_valid_ones(tmp_path):
     out = fruitsplat("backend=nerfz", cwd=tmp_path, cache=tmp_path / "cache")
     assert out.returncode != 0
     assert all(name in out.stderr for name in ("nerf", "nerf_big", "splat", "splat_big", "backend"))
+
+
+def test_segment_stage_from_the_command_line_caches_masks_and_scores_them(first_run):
+    work, _ = first_run
+    out = fruitsplat(*TINY, "segment=color", "stop_after=segment", cwd=work, cache=work / "cache")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "mask IoU     fruit_iou" in out.stdout
+    cached = list((work / "cache" / "synthetic").glob("*/semantics_color_*/segmenter.json"))
+    assert len(cached) == 1
+    bad = fruitsplat(*TINY, "segment=colour", "stop_after=segment", cwd=work, cache=work / "cache")
+    assert bad.returncode != 0
+    assert all(name in bad.stderr for name in ("color", "unet", "grounded_sam", "files", "gt"))

@@ -10,3 +10,8 @@ axes: [1.0, 1.0, 1.0]
 size_spread: 0.2
 template_ply: null
 fill: surface
+prompt: apple            # open-vocabulary segmenters: a singular noun
+colour:                  # segment=color: HSV range, hue in degrees (lo > hi wraps through red)
+  hue: [[340.0, 30.0]]
+  saturation: [0.45, 1.0]
+  value: [0.1, 1.0]

@@ -10,3 +10,8 @@ axes: [0.7, 0.6, 1.0]
 size_spread: 0.2
 template_ply: null
 fill: surface
+prompt: mango            # open-vocabulary segmenters: a singular noun
+colour:                  # segment=color: HSV range, hue in degrees (lo > hi wraps through red)
+  hue: [[20.0, 80.0]]
+  saturation: [0.55, 1.0]
+  value: [0.1, 1.0]

@@ -10,3 +10,8 @@ axes: [0.62, 0.62, 1.0]
 size_spread: 0.2
 template_ply: null
 fill: surface
+prompt: pear            # open-vocabulary segmenters: a singular noun
+colour:                  # segment=color: HSV range, hue in degrees (lo > hi wraps through red)
+  hue: [[50.0, 88.0]]
+  saturation: [0.5, 1.0]
+  value: [0.12, 1.0]

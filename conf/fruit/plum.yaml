@@ -10,3 +10,8 @@ axes: [0.9, 0.9, 1.0]
 size_spread: 0.2
 template_ply: null
 fill: surface
+prompt: plum            # open-vocabulary segmenters: a singular noun
+colour:                  # segment=color: HSV range, hue in degrees (lo > hi wraps through red)
+  hue: [[260.0, 345.0]]
+  saturation: [0.2, 1.0]
+  value: [0.05, 0.6]

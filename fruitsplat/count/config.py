@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import List, Optional
 
+from fruitsplat.segment.config import HsvRange
+
 
 class Fill(str, Enum):
     surface = "surface"  # the exporter keeps a shell (splats, sharp NeRF surfaces)
@@ -32,6 +34,8 @@ class FruitConfig:
     size_spread: float = 0.2  # expected relative size variation between fruit
     template_ply: Optional[str] = None  # a fruit scan (PLY, any scale: normalised to `radius`) instead of `shape`
     fill: Fill = Fill.surface  # how the exporter samples fruit: the template is sampled the same way
+    prompt: str = "apple"  # text prompt of open-vocabulary segmenters: a singular noun (the paper found it better)
+    colour: HsvRange = field(default_factory=HsvRange)  # colour range of the `color` segmenter
 
 
 @dataclass

@@ -1,0 +1,220 @@
+"""The segmentation stage: a Capture and a segmenter config -> the Capture with that segmenter's masks.
+
+Computed masks are written once per dataset, next to it, in the FruitNeRF layout
+(`<dataset>/semantics_<name>_<key>/<image stem>.png` plus `segmenter.json` with the config), and
+reused when the same segmenter config meets the same images again. `segment=files
+segment.path=<that folder>` reads them back anywhere.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import warnings
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from fruitsplat.capture import Capture
+from fruitsplat.errors import ConfigError, DatasetError
+from fruitsplat.io.images import match_mask_size, read_mask, write_json, write_mask
+from fruitsplat.segment.config import (
+    SEGMENTERS,
+    ColorSegmentConfig,
+    FilesSegmentConfig,
+    GroundedSamSegmentConfig,
+    GtSegmentConfig,
+    SegmentConfig,
+    UnetSegmentConfig,
+)
+
+MASK_SUFFIXES = (".png", ".jpg", ".jpeg")
+TrainingData = Callable[[], tuple[np.ndarray, np.ndarray]]  # -> images (N, H, W, 3), masks (N, H, W)
+
+
+def _plain(cfg) -> dict:
+    d = asdict(cfg)
+    return json.loads(json.dumps(d, default=str))
+
+
+def mask_stem(name: str) -> str:
+    """The image's name relative to its folder, without suffix: masks are <stem>.png in the mask folder."""
+    return str(Path(name).with_suffix(""))
+
+
+def make_segmenter(cfg: SegmentConfig, fruit=None, device: str = "cpu", training_data: TrainingData | None = None,
+                   weights_cache: Path | None = None, progress: bool = True):
+    """A segmenter object with `segment_one(image (H, W, 3)) -> (H, W)` for the computing segmenters."""
+    if isinstance(cfg, ColorSegmentConfig):
+        from fruitsplat.segment.color import ColorSegmenter
+
+        if fruit is None:
+            raise ConfigError("segment=color needs the fruit preset (fruit.colour)")
+        return ColorSegmenter(cfg, fruit.colour)
+    if isinstance(cfg, UnetSegmentConfig):
+        from fruitsplat.segment.unet import UnetSegmenter
+
+        seg = UnetSegmenter(cfg, device)
+        if cfg.weights:
+            return seg.load(cfg.weights)
+        key = hashlib.sha256(json.dumps({k: v for k, v in _plain(cfg).items() if k not in ("weights", "cache")},
+                                        sort_keys=True).encode()).hexdigest()[:12]
+        cached = weights_cache / f"unet-{key}.pt" if weights_cache is not None else None
+        if cached is not None and cached.is_file():
+            return seg.load(cached)
+        if training_data is None:
+            raise ConfigError("segment=unet has no segment.weights and no training data: set segment.weights=FILE.pt "
+                              "or segment.train.source=synthetic|folder")
+        images, masks = training_data()
+        losses = seg.fit(images, masks, progress=progress)
+        if not np.isfinite(losses[-1]):
+            raise FloatingPointError(f"U-Net training diverged (loss {losses[-1]}); lower segment.train.lr")
+        if cached is not None:
+            seg.save(cached)
+        return seg
+    if isinstance(cfg, GroundedSamSegmentConfig):
+        from fruitsplat.segment.grounded_sam import GroundedSamSegmenter
+
+        return GroundedSamSegmenter(cfg, getattr(fruit, "prompt", ""), device)
+    raise ConfigError(f"segment.name={cfg.name!r} has no segmenter; valid: {', '.join(SEGMENTERS)}")
+
+
+def read_mask_folder(folder: Path, capture: Capture) -> np.ndarray:
+    """(N, H, W) masks `<stem>.png|jpg` for every image of the capture; names every image without one."""
+    if not folder.is_dir():
+        raise DatasetError(f"segment.path={folder}: mask folder not found")
+    masks, missing = [], []
+    for name in capture.names:
+        stem = mask_stem(name)
+        found = next((folder / (stem + s) for s in MASK_SUFFIXES if (folder / (stem + s)).is_file()), None)
+        if found is None:
+            found = next((folder / (Path(stem).name + s) for s in MASK_SUFFIXES
+                          if (folder / (Path(stem).name + s)).is_file()), None)
+        if found is None:
+            missing.append(name)
+            continue
+        mask, note = match_mask_size(read_mask(found), (capture.height, capture.width), found)
+        if note:
+            warnings.warn(note, stacklevel=2)
+        masks.append(mask)
+    if missing:
+        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise DatasetError(f"{folder}: {len(missing)} of {len(capture)} images have no mask "
+                           f"(<image stem>.png or .jpg): {shown}")
+    return np.stack(masks).astype(np.float32)
+
+
+def cache_folder(capture: Capture, cfg: SegmentConfig, fruit) -> Path | None:
+    """Where this segmenter's masks of these images live: next to the dataset, keyed by config and images."""
+    root = capture.source.get("path")
+    if not root:
+        return None
+    parts = {"segment": _plain(cfg), "names": list(capture.names), "shape": list(capture.images.shape),
+             # a cheap fingerprint of the pixels: a changed or re-rendered image gives another key
+             "pixels": np.round(capture.images.reshape(len(capture), -1, 3).mean(1), 5).tolist()}
+    if isinstance(cfg, ColorSegmentConfig) and fruit is not None:
+        parts["colour"] = _plain(fruit.colour)
+    if isinstance(cfg, GroundedSamSegmentConfig):
+        parts["prompt"] = cfg.prompt or getattr(fruit, "prompt", "")
+    key = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:10]
+    return Path(root) / f"semantics_{cfg.name}_{key}"
+
+
+def write_mask_folder(folder: Path, capture: Capture, masks: np.ndarray, cfg: SegmentConfig) -> None:
+    """All masks into a temporary sibling folder, then one rename: a crash leaves no half-written cache."""
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
+    try:
+        for name, mask in zip(capture.names, masks):
+            write_mask(tmp / (mask_stem(name) + ".png"), mask)
+        write_json(tmp / "segmenter.json", {"segment": _plain(cfg), "images": list(capture.names)})
+        os.replace(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def compute_masks(segmenter, capture: Capture, progress: bool = True, desc: str = "segment") -> np.ndarray:
+    out = np.zeros(capture.images.shape[:3], dtype=np.float32)
+    for i in tqdm(range(len(capture)), desc=desc, unit="img", disable=not progress):
+        mask = np.asarray(segmenter.segment_one(capture.images[i]), dtype=np.float32)
+        if mask.shape != out.shape[1:]:
+            raise RuntimeError(f"segmenter returned a {mask.shape} mask for a {out.shape[1:]} image")
+        out[i] = np.clip(mask, 0, 1)
+    return out
+
+
+def segment_capture(capture: Capture, cfg: SegmentConfig, fruit=None, device: str = "cpu",
+                    training_data: TrainingData | None = None, weights_cache: Path | None = None,
+                    progress: bool = True) -> Capture:
+    """The capture with masks (N, H, W) in [0, 1] from the configured segmenter."""
+    if isinstance(cfg, GtSegmentConfig):
+        if capture.source.get("format") != "synthetic" or capture.masks is None:
+            raise ConfigError(f"segment=gt takes a synthetic scene's exact masks, but {capture.source.get('path')} "
+                              "is not a synthetic dataset with masks; use segment=files|color|unet|grounded_sam")
+        return capture
+    if isinstance(cfg, FilesSegmentConfig):
+        if cfg.path is None:
+            if capture.masks is None:
+                raise DatasetError(f"segment=files: the dataset at {capture.source.get('path')} has no masks "
+                                   "(semantics/ folder or frames' semantic_path); give segment.path=FOLDER or "
+                                   "compute masks with segment=color|unet|grounded_sam")
+            return capture
+        folder = Path(cfg.path).expanduser()
+        if not folder.is_absolute() and capture.source.get("path"):
+            folder = Path(capture.source["path"]) / folder
+        return replace(capture, masks=read_mask_folder(folder, capture))
+    folder = cache_folder(capture, cfg, fruit) if cfg.cache else None
+    if folder is not None and (folder / "segmenter.json").is_file():
+        return replace(capture, masks=read_mask_folder(folder, capture))
+    segmenter = make_segmenter(cfg, fruit, device, training_data, weights_cache, progress)
+    masks = compute_masks(segmenter, capture, progress, desc=f"segment ({cfg.name})")
+    if folder is not None:
+        try:
+            write_mask_folder(folder, capture, masks, cfg)
+        except OSError as e:  # a read-only dataset still segments; it just is not cached
+            warnings.warn(f"segment: could not cache masks in {folder}: {e}", stacklevel=2)
+    return replace(capture, masks=masks)
+
+
+def synthetic_training_data(train, scene, cameras, render, cache_dir: str, evaluated_seed: int | None) -> TrainingData:
+    """Views of other seeds of the scene preset (never the evaluated scene) as U-Net training pairs."""
+    if evaluated_seed is not None and evaluated_seed in train.seeds:
+        raise ConfigError(f"segment.train.seeds={train.seeds} contains the evaluated scene's seed {evaluated_seed}: "
+                          "the U-Net would be trained on the scene it is judged on")
+
+    def load() -> tuple[np.ndarray, np.ndarray]:
+        from fruitsplat.io import load_capture
+        from fruitsplat.config import SyntheticDataConfig
+
+        images, masks = [], []
+        for seed in train.seeds:
+            cap = load_capture(SyntheticDataConfig(cache_dir=cache_dir), replace(scene, seed=seed),
+                               replace(cameras, n_views=train.n_views), render)
+            images.append(cap.images)
+            masks.append(cap.masks)
+        return np.concatenate(images), np.concatenate(masks)
+
+    return load
+
+
+def folder_training_data(path: str | None) -> TrainingData:
+    """A FruitNeRF-layout folder (images/ + semantics/) as U-Net training pairs."""
+    if not path:
+        raise ConfigError("segment.train.source=folder needs segment.train.path=DIR (images/ and semantics/)")
+
+    def load() -> tuple[np.ndarray, np.ndarray]:
+        from fruitsplat.io.nerfstudio import read_nerfstudio
+
+        cap = read_nerfstudio(Path(path).expanduser())
+        if cap.masks is None:
+            raise DatasetError(f"segment.train.path={path}: no masks (semantics/) to train the U-Net on")
+        return cap.images, cap.masks
+
+    return load
