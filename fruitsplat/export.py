@@ -131,17 +131,29 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     dens_sample, prob_sample = [], []
     per_chunk_sample = max(1, 200_000 // max(1, math.ceil(n_grid / cfg.chunk_points)))
     bar = tqdm(total=n_grid, desc="export", unit="pt", unit_scale=True, disable=not cfg.progress)
-    for start in range(0, n_grid, cfg.chunk_points):
-        idx = torch.arange(start, min(start + cfg.chunk_points, n_grid))
-        ix, rem = idx // (shape[1] * shape[2]), idx % (shape[1] * shape[2])
-        iy, iz = rem // shape[2], rem % shape[2]
-        pts = torch.stack([ax[0][ix], ax[1][iy], ax[2][iz]], 1)
-        if support is not None:
-            pts = pts[support(pts.to(device), cfg.fruit_threshold).cpu()]
-        n_evaluated += len(pts)
-        if len(pts) == 0:
+
+    def batches():
+        """Grid points in chunks; with a support test, the surviving points regrouped into full chunks,
+        since a field query costs the same per point but has a fixed cost per call."""
+        held, n_held = [], 0
+        for start in range(0, n_grid, cfg.chunk_points):
+            idx = torch.arange(start, min(start + cfg.chunk_points, n_grid))
+            ix, rem = idx // (shape[1] * shape[2]), idx % (shape[1] * shape[2])
+            iy, iz = rem // shape[2], rem % shape[2]
+            pts = torch.stack([ax[0][ix], ax[1][iy], ax[2][iz]], 1)
+            if support is not None:
+                pts = pts[support(pts.to(device), cfg.fruit_threshold).cpu()]
             bar.update(len(idx))
-            continue
+            held.append(pts)
+            n_held += len(pts)
+            if n_held >= cfg.chunk_points:
+                yield torch.cat(held)
+                held, n_held = [], 0
+        if n_held:
+            yield torch.cat(held)
+
+    for pts in batches():
+        n_evaluated += len(pts)
         density, fruit_prob, rgb = field.query(pts.to(device))
         density, fruit_prob, rgb = density.float().cpu(), fruit_prob.float().cpu(), rgb.float().cpu()
         measure = density if step is None else 1 - torch.exp(-density * step)
@@ -156,7 +168,6 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         if dense.any():
             d = fruit_prob[dense].numpy()
             prob_sample.append(d[rng.choice(len(d), size=min(per_chunk_sample, len(d)), replace=False)])
-        bar.update(len(idx))
     bar.close()
     empty = torch.zeros(0, 3)
     points = torch.cat([empty, *keep_pts]).double().numpy()

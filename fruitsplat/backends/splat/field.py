@@ -56,10 +56,15 @@ class SplatField:
         lo_b, hi_b = (torch.tensor(v, dtype=means.dtype, device=means.device) for v in (bounds.lo, bounds.hi))
         meets = (d2max > 0) & torch.all((means + half > lo_b) & (means - half < hi_b), 1)
         keep = torch.nonzero(meets).squeeze(1)
-        self.means, self.precision = means[keep], torch.linalg.inv(cov[keep])
-        self.peak, self.d2max = peak[keep], d2max[keep]
-        self.fruit, self.rgb = fruit_prob[keep], rgb[keep]
-        self.half = half[keep]
+        self.means, self.fruit, self.half = means[keep], fruit_prob[keep], half[keep]
+        prec = torch.linalg.inv(cov[keep])
+        iu = torch.triu_indices(3, 3, device=means.device)
+        # what a (point, Gaussian) pair reads, packed so one gather serves each pass of _accumulate:
+        # the geometry [μ (3), upper-triangle precision (6) with off-diagonals doubled, d²max], then
+        # the values [peak σ, fruit, rgb (3)] only for pairs inside the cutoff
+        upper = prec[:, iu[0], iu[1]] * torch.where(iu[0] == iu[1], 1.0, 2.0).to(prec)
+        self._geom = torch.cat([self.means, upper, d2max[keep, None]], 1)  # (G, 10)
+        self._values = torch.cat([peak[keep, None], self.fruit[:, None], rgb[keep]], 1)  # (G, 5)
         self.lo, self.hi = lo_b, hi_b
         self.levels = self._build_levels(torch.ones(len(keep), dtype=torch.bool, device=means.device))
         self._support: dict[float, list[_Level]] = {}
@@ -109,9 +114,7 @@ class SplatField:
         """points (M, 3) -> density (M,) in 1 / model units, fruit_prob (M,), rgb (M, 3)."""
         pts = points.to(self.means)
         m = len(pts)
-        density = torch.zeros(m, dtype=pts.dtype, device=pts.device)
-        fruit = torch.zeros_like(density)
-        rgb = torch.zeros(m, 3, dtype=pts.dtype, device=pts.device)
+        acc = torch.zeros(m, 5, dtype=pts.dtype, device=pts.device)  # Σw, Σw·fruit, Σw·rgb
         if self.levels:
             ranges = [level.ranges(pts, self.lo) for level in self.levels]  # (start, count) per level, (M,) each
             load = torch.cumsum(sum(c for _, c in ranges), 0)
@@ -122,26 +125,28 @@ class SplatField:
                 e = min(m, max(s + 1, int(torch.searchsorted(load, base + self.settings.chunk_pairs, right=True))))
                 pairs = [level.pairs(start[s:e], count[s:e]) for level, (start, count) in zip(self.levels, ranges)]
                 p, g = torch.cat([p for p, _ in pairs]), torch.cat([g for _, g in pairs])
-                self._accumulate(pts[s:e], p, g, density[s:e], fruit[s:e], rgb[s:e])
+                self._accumulate(pts[s:e], p, g, acc[s:e])
                 s = e
+        density, fruit, rgb = acc[:, 0], acc[:, 1], acc[:, 2:]
         safe = density.clamp_min(1e-30)
         has = density > 0
         fruit = torch.where(has, fruit / safe, torch.zeros_like(fruit))
         rgb = torch.where(has[:, None], rgb / safe[:, None], torch.zeros_like(rgb))
         return density, fruit.clamp(0, 1), rgb.clamp(0, 1)
 
-    def _accumulate(self, pts, p, g, density, fruit, rgb) -> None:
-        """Add the contributions of the (point, Gaussian) pairs p, g (Q,) to the outputs of pts."""
+    def _accumulate(self, pts, p, g, acc) -> None:
+        """Add the contributions of the (point, Gaussian) pairs p, g (Q,) to acc (M, 5) of pts."""
         if len(p) == 0:
             return
-        d = pts.index_select(0, p) - self.means.index_select(0, g)
-        prec = self.precision.index_select(0, g)
-        m2 = (d.unsqueeze(-1) * prec).sum(-2).mul(d).sum(-1)  # dᵀ P d
-        w = self.peak.index_select(0, g) * torch.exp(-0.5 * m2)
-        w = torch.where(m2 <= self.d2max.index_select(0, g), w, torch.zeros_like(w))
-        density.index_add_(0, p, w)
-        fruit.index_add_(0, p, w * self.fruit.index_select(0, g))
-        rgb.index_add_(0, p, w[:, None] * self.rgb.index_select(0, g))
+        geom = self._geom.index_select(0, g)  # (Q, 10)
+        dx, dy, dz = (pts.index_select(0, p) - geom[:, :3]).unbind(1)
+        c = geom[:, 3:9].unbind(1)  # packed upper triangle: xx, 2xy, 2xz, yy, 2yz, zz
+        m2 = dx * (c[0] * dx + c[1] * dy + c[2] * dz) + dy * (c[3] * dy + c[4] * dz) + c[5] * dz * dz  # dᵀ P d
+        inside = torch.nonzero(m2 <= geom[:, 9]).squeeze(1)
+        p, g, m2 = p[inside], g[inside], m2[inside]
+        values = self._values.index_select(0, g)  # (Q', 5)
+        w = values[:, 0] * torch.exp(-0.5 * m2)
+        acc.index_add_(0, p, torch.cat([w[:, None], w[:, None] * values[:, 1:]], 1))
 
 
 @dataclass
