@@ -166,3 +166,25 @@ def test_grounded_sam_missing_checkpoint_says_where_to_put_it(apple, tmp_path):
     cfg = GroundedSamSegmentConfig(dino=str(tmp_path / "nowhere"), sam=str(tmp_path / "nowhere"), cache=False)
     with pytest.raises(ConfigError, match="segment.dino=.*nowhere.*no Grounding DINO checkpoint"):
         segment_capture(apple, cfg, fruit())
+
+
+def test_unet_weights_are_cached_per_training_source(apple, tmp_path):
+    from fruitsplat.segment import make_segmenter
+    from fruitsplat.segment.stage import TrainingData
+
+    loads = []
+
+    def source(key):
+        def load():
+            loads.append(key)
+            return apple.images[:2], apple.masks[:2]
+        return TrainingData(key, load)
+
+    cfg = UnetSegmentConfig(base_channels=4, depth=2)
+    cfg.train = replace(cfg.train, steps=2, batch=2, crop=32)
+    first = make_segmenter(cfg, None, "cpu", source("apple"), tmp_path, progress=False)
+    again = make_segmenter(cfg, None, "cpu", source("apple"), tmp_path, progress=False)
+    assert loads == ["apple"]  # the second call loaded the cached weights instead of training
+    assert np.array_equal(first.predict(apple.images[0]), again.predict(apple.images[0]))
+    make_segmenter(cfg, None, "cpu", source("pear"), tmp_path, progress=False)
+    assert loads == ["apple", "pear"] and len(list(tmp_path.glob("unet-*.pt"))) == 2

@@ -14,7 +14,7 @@ import os
 import shutil
 import tempfile
 import warnings
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -35,7 +35,15 @@ from fruitsplat.segment.config import (
 )
 
 MASK_SUFFIXES = (".png", ".jpg", ".jpeg")
-TrainingData = Callable[[], tuple[np.ndarray, np.ndarray]]  # -> images (N, H, W, 3), masks (N, H, W)
+
+
+@dataclass
+class TrainingData:
+    """Where a U-Net's training pairs come from: `load()` -> images (N, H, W, 3), masks (N, H, W); `key`
+    names that source in the weights cache (another scene preset or folder trains another U-Net)."""
+
+    key: str
+    load: Callable[[], tuple[np.ndarray, np.ndarray]]
 
 
 def _plain(cfg) -> dict:
@@ -63,15 +71,15 @@ def make_segmenter(cfg: SegmentConfig, fruit=None, device: str = "cpu", training
         seg = UnetSegmenter(cfg, device)
         if cfg.weights:
             return seg.load(cfg.weights)
-        key = hashlib.sha256(json.dumps({k: v for k, v in _plain(cfg).items() if k not in ("weights", "cache")},
-                                        sort_keys=True).encode()).hexdigest()[:12]
-        cached = weights_cache / f"unet-{key}.pt" if weights_cache is not None else None
-        if cached is not None and cached.is_file():
-            return seg.load(cached)
         if training_data is None:
             raise ConfigError("segment=unet has no segment.weights and no training data: set segment.weights=FILE.pt "
                               "or segment.train.source=synthetic|folder")
-        images, masks = training_data()
+        trained_on = {k: v for k, v in _plain(cfg).items() if k not in ("weights", "cache")}
+        key = hashlib.sha256(json.dumps([trained_on, training_data.key], sort_keys=True).encode()).hexdigest()[:12]
+        cached = weights_cache / f"unet-{key}.pt" if weights_cache is not None else None
+        if cached is not None and cached.is_file():
+            return seg.load(cached)
+        images, masks = training_data.load()
         losses = seg.fit(images, masks, progress=progress)
         if not np.isfinite(losses[-1]):
             raise FloatingPointError(f"U-Net training diverged (loss {losses[-1]}); lower segment.train.lr")
@@ -201,7 +209,9 @@ def synthetic_training_data(train, scene, cameras, render, cache_dir: str, evalu
             masks.append(cap.masks)
         return np.concatenate(images), np.concatenate(masks)
 
-    return load
+    key = json.dumps([_plain(replace(scene, seed=0)), _plain(replace(cameras, n_views=train.n_views)), _plain(render)],
+                     sort_keys=True)
+    return TrainingData(key, load)
 
 
 def folder_training_data(path: str | None) -> TrainingData:
@@ -217,4 +227,4 @@ def folder_training_data(path: str | None) -> TrainingData:
             raise DatasetError(f"segment.train.path={path}: no masks (semantics/) to train the U-Net on")
         return cap.images, cap.masks
 
-    return load
+    return TrainingData(str(Path(path).expanduser().resolve()), load)
