@@ -103,3 +103,17 @@ def test_bad_masks_train_rgb_and_warn(capture, case):
     assert np.isfinite(report.final_loss)
     r = backend.render(cap.cameras, 0)
     assert np.isfinite(r["rgb"]).all() and np.isfinite(r["fruit"]).all()
+
+
+def test_sfm_points_seed_a_solid_start_only_where_they_are():
+    cfg = NerfConfig(density_res=16, color_res=8, fruit_res=8, samples_per_ray=32, init_alpha=1e-3)
+    field = NerfField(cfg, torch.tensor([-1.0, -1, -1]), torch.tensor([1.0, 1, 1]))
+    step = float(torch.tensor([2.0, 2, 2]).norm()) / cfg.samples_per_ray
+    point = torch.tensor([[0.2, -0.3, 0.5]])
+    far = torch.tensor([[-0.8, 0.8, -0.8]])
+    before = field.sigma(field.normalise(far))
+    seeded = field.seed_density(point, alpha=0.5, dilate=1)
+    assert seeded == 27  # the nearest vertex and its 26 neighbours
+    alpha_at = lambda p: float(1 - torch.exp(-field.sigma(field.normalise(p)) * step))  # noqa: E731
+    assert alpha_at(point) == pytest.approx(0.5, rel=1e-4)
+    assert torch.equal(field.sigma(field.normalise(far)), before)

@@ -14,6 +14,8 @@ fruit_channels: 4
 hidden: 64
 fruit_hidden: 32
 init_alpha: 0.01
+sfm_init_alpha: 0.0
+sfm_init_dilate: 1
 samples_per_ray: 96
 rays_per_step: 2048
 steps: 1500

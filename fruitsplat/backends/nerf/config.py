@@ -19,6 +19,8 @@ class NerfConfig:
     hidden: int = 64  # colour MLP width (view_dependent only)
     fruit_hidden: int = 32
     init_alpha: float = 1e-2  # alpha of one sample step at initialisation: a faint fog that gradients can shape
+    sfm_init_alpha: float = 0.0  # > 0: grid vertices next to the capture's SfM points start at this alpha per step
+    sfm_init_dilate: int = 1  # ... and so do vertices within this many cells of them
     samples_per_ray: int = 96  # stratified samples between the ray's box entry and exit
     rays_per_step: int = 2048
     steps: int = 1500

@@ -59,6 +59,26 @@ class NerfField(nn.Module):
                 self.color_mlp[-1].weight.zero_()
                 self.color_mlp[-1].bias.zero_()
 
+    @torch.no_grad()
+    def seed_density(self, points: torch.Tensor, alpha: float, dilate: int) -> int:
+        """Start the density grid solid near SfM points (P, 3) in the model frame: vertices within `dilate`
+        cells of a point get `alpha` per sample step. A sharp start where matter surely is, so training
+        carves detail instead of condensing fog. Returns the number of seeded vertices."""
+        r = self.cfg.density_res
+        x = self.normalise(points.to(self.box_lo))
+        x = x[(x.abs() <= 1).all(-1)]
+        if len(x) == 0:
+            return 0
+        v = ((x + 1) * 0.5 * (r - 1)).round().long()
+        hit = torch.zeros(r, r, r, device=x.device)
+        hit[v[:, 0], v[:, 1], v[:, 2]] = 1
+        if dilate > 0:
+            hit = F.max_pool3d(hit[None, None], 2 * dilate + 1, stride=1, padding=dilate)[0, 0]
+        step = float((self.box_hi - self.box_lo).norm()) / self.cfg.samples_per_ray
+        raw = math.log(math.expm1(-math.log(1 - alpha) / step * self.cell)) - self.density_shift
+        self.density.table[hit.reshape(-1) > 0, 0] = raw
+        return int(hit.sum())
+
     # --- point queries -------------------------------------------------------------------------
     def normalise(self, points: torch.Tensor) -> torch.Tensor:
         return (points - self.box_lo) / (self.box_hi - self.box_lo) * 2 - 1

@@ -96,6 +96,10 @@ class NerfBackend:
             self.load(resume, optimizer=True)
         else:
             self._build(capture.roi.transformed(capture.to_input))
+            if cfg.sfm_init_alpha > 0 and capture.points is not None and len(capture.points):
+                world = capture.to_input.apply_points(capture.points)
+                pts = torch.from_numpy(self.to_model.apply_points(world)).float()
+                self.field.seed_density(pts, cfg.sfm_init_alpha, cfg.sfm_init_dilate)
         opt = self._optimizer()
         if resume is not None and getattr(self, "_opt_state", None):
             opt.load_state_dict(self._opt_state)
