@@ -114,6 +114,6 @@ def test_sfm_points_seed_a_solid_start_only_where_they_are():
     before = field.sigma(field.normalise(far))
     seeded = field.seed_density(point, alpha=0.5, dilate=1)
     assert seeded == 27  # the nearest vertex and its 26 neighbours
-    alpha_at = lambda p: float(1 - torch.exp(-field.sigma(field.normalise(p)) * step))  # noqa: E731
+    alpha_at = lambda p: float(1 - torch.exp(-field.sigma(field.normalise(p)).detach() * step))  # noqa: E731
     assert alpha_at(point) == pytest.approx(0.5, rel=1e-4)
     assert torch.equal(field.sigma(field.normalise(far)), before)
