@@ -50,7 +50,7 @@ def run(cfg: DictConfig, out_dir: Path | None = None) -> dict:
     """Run the configured stages into `out_dir` (default: the Hydra run directory)."""
     import torch
 
-    from fruitsplat.pipeline import load_stage, mask_agreement, run_pipeline, segment_stage, summary
+    from fruitsplat.pipeline import load_stage, run_pipeline, segment_scores, segment_stage, summary
 
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -63,8 +63,8 @@ def run(cfg: DictConfig, out_dir: Path | None = None) -> dict:
         dataset = load_stage(conf)
         capture = segment_stage(dataset, conf)
         print(summarize(capture))
-        if dataset.masks is not None and capture.masks is not dataset.masks:
-            scores = mask_agreement(capture.masks, dataset.masks)
+        scores = segment_scores(dataset, capture)
+        if scores:
             print("mask IoU     " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + " (vs the dataset's masks)")
         return {"capture": capture}
     if out_dir is None:

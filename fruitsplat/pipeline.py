@@ -99,8 +99,6 @@ def segment_stage(capture: Capture, conf, progress: bool = True) -> Capture:
     seg = conf.segment
     if isinstance(seg, UnetSegmentConfig) and not seg.weights:
         if seg.train.source == "synthetic":
-            if conf.data.kind != "synthetic" and not seg.train.seeds:
-                raise ConfigError("segment.train.seeds is empty: give synthetic seeds or segment.train.source=folder")
             seed = conf.scene.seed if conf.data.kind == "synthetic" else None
             cache_dir = getattr(conf.data, "cache_dir", "") or str(Path(conf.fit_cache_dir).expanduser().parent / "synthetic")
             training = synthetic_training_data(seg.train, conf.scene, conf.cameras, conf.render, cache_dir, seed)
@@ -117,9 +115,13 @@ def segment_stage(capture: Capture, conf, progress: bool = True) -> Capture:
 def mask_agreement(pred: np.ndarray, truth: np.ndarray) -> dict:
     """The segmenter's masks against the dataset's (ground truth on synthetic scenes): mean per-image IoU and
     the paper's class-weighted IoU (fruit and background IoU weighted by their pixel shares)."""
+    import torch
+
+    from fruitsplat.backends.base import mask_iou
+
+    # the same fruit IoU as the held-out views' (backends.base.mask_iou), image by image
+    iou = np.array([mask_iou(torch.from_numpy(pi), torch.from_numpy(ti)) for pi, ti in zip(pred, truth)])
     p, t = pred > 0.5, truth > 0.5
-    inter, union = (p & t).sum((1, 2)), (p | t).sum((1, 2))
-    iou = np.where(union > 0, inter / np.maximum(union, 1), 1.0)
     bg_inter, bg_union = (~p & ~t).sum((1, 2)), (~p | ~t).sum((1, 2))
     bg_iou = np.where(bg_union > 0, bg_inter / np.maximum(bg_union, 1), 1.0)
     share = t.mean((1, 2))
@@ -127,11 +129,26 @@ def mask_agreement(pred: np.ndarray, truth: np.ndarray) -> dict:
     return {"fruit_iou": float(iou.mean()), "weighted_iou": float(weighted.mean())}
 
 
+def segment_scores(dataset: Capture, segmented: Capture) -> dict:
+    """mask_agreement of the segmenter's masks with the dataset's own, when the segmenter replaced them
+    and the dataset has masks; {} otherwise."""
+    if dataset.masks is None or segmented.masks is dataset.masks:
+        return {}
+    return mask_agreement(segmented.masks, dataset.masks)
+
+
+def heldout_views(n: int, holdout_every: int) -> np.ndarray | None:
+    """Indices of every `holdout_every`-th of n views, held out for PSNR / IoU; None: everything trains."""
+    if holdout_every <= 0 or n < 2 * holdout_every:
+        return None
+    return np.arange(0, n, holdout_every)
+
+
 def split_views(capture: Capture, holdout_every: int) -> tuple[Capture, Capture | None]:
     """Every `holdout_every`-th view held out for PSNR / IoU (0: none, everything trains)."""
-    if holdout_every <= 0 or len(capture) < 2 * holdout_every:
+    test = heldout_views(len(capture), holdout_every)
+    if test is None:
         return capture, None
-    test = np.arange(0, len(capture), holdout_every)
     return capture.subset(np.setdiff1d(np.arange(len(capture)), test)), capture.subset(test)
 
 
@@ -148,7 +165,7 @@ def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, pro
     backend = make_backend(conf.backend, conf.device)
     train, test = split_views(capture, conf.holdout_every)
     if test is not None and eval_masks is not None:
-        test = replace(test, masks=split_views(replace(capture, masks=eval_masks), conf.holdout_every)[1].masks)
+        test = replace(test, masks=eval_masks[heldout_views(len(capture), conf.holdout_every)])
     done = partial = None
     if cache_dir is not None:
         key_dir = cache_dir / fit_key(conf)
@@ -314,16 +331,15 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
         stages[name] = StageRecord(time.perf_counter() - t0, peak_rss_mb())
         return value
 
-    capture = timed("data", load_stage, conf)
-    dataset_masks = capture.masks
-    capture = timed("segment", segment_stage, capture, conf, progress)
-    segmented = capture.masks is not dataset_masks
-    mask_scores = mask_agreement(capture.masks, dataset_masks) if segmented and dataset_masks is not None else {}
+    dataset = timed("data", load_stage, conf)
+    capture = timed("segment", segment_stage, dataset, conf, progress)
+    segmented = capture.masks is not dataset.masks
+    mask_scores = segment_scores(dataset, capture)
     if recorder is not None:
         recorder.capture(capture)
     cache = Path(conf.fit_cache_dir).expanduser() if conf.fit_cache_dir else None
     backend, heldout, reused = timed("fit", fit_stage, capture, conf, cache, recorder, progress,
-                                     dataset_masks if segmented else None)
+                                     dataset.masks if segmented else None)
     stages["fit"].reused = reused
     backend.save(out_dir / "model.pt")
     if hasattr(backend, "save_ply"):  # splatting: the Gaussians for any 3DGS viewer

@@ -13,7 +13,7 @@ from fruitsplat.pipeline import mask_agreement
 from fruitsplat.segment import (ColorSegmentConfig, FilesSegmentConfig, GroundedSamSegmentConfig, GtSegmentConfig,
                                 UnetSegmentConfig, segment_capture)
 from fruitsplat.segment.color import ColorSegmenter
-from fruitsplat.segment.stage import cache_folder
+from fruitsplat.segment.stage import cache_folder, compute_masks
 from fruitsplat.segment.unet import UnetSegmenter
 from fruitsplat.synth.dataset import generate
 
@@ -40,7 +40,7 @@ def fruit(preset="apple"):
 
 
 def test_color_segmenter_finds_the_apples_of_a_synthetic_view(apple):
-    masks = ColorSegmenter(ColorSegmentConfig(), fruit().colour)(apple.images, apple.names)
+    masks = compute_masks(ColorSegmenter(ColorSegmentConfig(), fruit().colour), apple, progress=False)
     assert masks.shape == apple.masks.shape and masks.dtype == np.float32
     assert set(np.unique(masks)) <= {0.0, 1.0}
     scores = mask_agreement(masks, apple.masks)

@@ -74,6 +74,3 @@ class ColorSegmenter:
             small = np.nonzero(stats[:, cv2.CC_STAT_AREA] < min_area)[0]
             mask[np.isin(labels, small[small > 0])] = 0
         return mask.astype(np.float32)
-
-    def __call__(self, images: np.ndarray, names: list[str]) -> np.ndarray:
-        return np.stack([self.segment_one(im) for im in images])

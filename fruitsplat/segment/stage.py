@@ -100,10 +100,9 @@ def read_mask_folder(folder: Path, capture: Capture) -> np.ndarray:
     masks, missing = [], []
     for name in capture.names:
         stem = mask_stem(name)
-        found = next((folder / (stem + s) for s in MASK_SUFFIXES if (folder / (stem + s)).is_file()), None)
-        if found is None:
-            found = next((folder / (Path(stem).name + s) for s in MASK_SUFFIXES
-                          if (folder / (Path(stem).name + s)).is_file()), None)
+        # the image's relative path first, then its bare file name (a flat mask folder)
+        candidates = [folder / (base + suffix) for base in (stem, Path(stem).name) for suffix in MASK_SUFFIXES]
+        found = next((c for c in candidates if c.is_file()), None)
         if found is None:
             missing.append(name)
             continue
@@ -193,6 +192,8 @@ def segment_capture(capture: Capture, cfg: SegmentConfig, fruit=None, device: st
 
 def synthetic_training_data(train, scene, cameras, render, cache_dir: str, evaluated_seed: int | None) -> TrainingData:
     """Views of other seeds of the scene preset (never the evaluated scene) as U-Net training pairs."""
+    if not train.seeds:
+        raise ConfigError("segment.train.seeds is empty: give synthetic seeds or segment.train.source=folder")
     if evaluated_seed is not None and evaluated_seed in train.seeds:
         raise ConfigError(f"segment.train.seeds={train.seeds} contains the evaluated scene's seed {evaluated_seed}: "
                           "the U-Net would be trained on the scene it is judged on")

@@ -8,7 +8,7 @@ tiles so a 12-megapixel photo needs no more memory than a 256² render.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +76,7 @@ def positive_weight(masks: np.ndarray, cfg: UnetTrainConfig) -> float:
 
 class UnetSegmenter:
     def __init__(self, cfg: UnetSegmentConfig, device: str | torch.device = "cpu"):
-        self.cfg = cfg
+        self.cfg = replace(cfg)  # load() adopts the file's architecture: never write that into the caller's config
         self.device = torch.device(device)
         self.model = UNet(cfg.base_channels, cfg.depth).to(self.device)
 
