@@ -43,6 +43,7 @@ class ExportConfig:
     density_threshold: float = 0.5
     fruit_threshold: float = 0.9  # FruitNeRF's sigmoid(logit) > 0.9
     chunk_points: int = 262144  # grid points per field query: bounds peak memory
+    diagnostic_points: int = 200000  # random grid points whose density distribution the stats report
     max_grid_points: int = 1_000_000_000  # refuse grids larger than this (a voxel size far too small)
     progress: bool = True
 
@@ -112,6 +113,11 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     # the length over which `radius` mode measures opacity, in the field's frame
     radius = (fruit_radius or voxel_world * cfg.voxels_per_radius) / to_world.scale
     step = {DensityMode.radius: radius, DensityMode.alpha: voxel}.get(cfg.density_mode)
+    # the density a point needs to pass the density test, for fields that can skip the rest cheaply
+    if step is None:
+        min_density = cfg.density_threshold
+    else:
+        min_density = -math.log1p(-min(cfg.density_threshold, 1 - 1e-12)) / step
     if hasattr(field, "prefiltered"):  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
         field = field.prefiltered(voxel)
     # a field that knows where fruit_prob cannot reach the threshold is queried only elsewhere
@@ -126,10 +132,15 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     ax = [torch.as_tensor(a, dtype=torch.float32) for a in axes]
     keep_pts, keep_rgb, keep_prob = [], [], []
     n_dense = 0
-    # a bounded reservoir of values for the diagnostics, so they do not grow with the grid
     rng = np.random.default_rng(0)
-    dens_sample, prob_sample = [], []
-    per_chunk_sample = max(1, 200_000 // max(1, math.ceil(n_grid / cfg.chunk_points)))
+    # the density distribution for the diagnostics, from random grid points (the support test would bias it)
+    pick = torch.from_numpy(rng.choice(n_grid, size=min(cfg.diagnostic_points, n_grid), replace=False))
+    ix, rem = pick // (shape[1] * shape[2]), pick % (shape[1] * shape[2])
+    sample_density = field.query(torch.stack([ax[0][ix], ax[1][rem // shape[2]], ax[2][rem % shape[2]]], 1).to(device))[0]
+    sample_measure = sample_density.float().cpu() if step is None else 1 - torch.exp(-sample_density.float().cpu() * step)
+    # a bounded reservoir of the dense points' fruit probabilities, so it does not grow with the grid
+    prob_sample = []
+    per_chunk_sample = max(1, cfg.diagnostic_points // max(1, math.ceil(n_grid / cfg.chunk_points)))
     bar = tqdm(total=n_grid, desc="export", unit="pt", unit_scale=True, disable=not cfg.progress)
 
     def batches():
@@ -142,7 +153,7 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
             iy, iz = rem // shape[2], rem % shape[2]
             pts = torch.stack([ax[0][ix], ax[1][iy], ax[2][iz]], 1)
             if support is not None:
-                pts = pts[support(pts.to(device), cfg.fruit_threshold).cpu()]
+                pts = pts[support(pts.to(device), cfg.fruit_threshold, min_density).cpu()]
             bar.update(len(idx))
             held.append(pts)
             n_held += len(pts)
@@ -163,8 +174,6 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         keep_pts.append(pts[kept])
         keep_rgb.append(rgb[kept])
         keep_prob.append(fruit_prob[kept])
-        pick = rng.choice(len(pts), size=min(per_chunk_sample, len(pts)), replace=False)
-        dens_sample.append(measure.numpy()[pick])
         if dense.any():
             d = fruit_prob[dense].numpy()
             prob_sample.append(d[rng.choice(len(d), size=min(per_chunk_sample, len(d)), replace=False)])
@@ -174,7 +183,7 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     cloud = FruitCloud(to_world.apply_points(points), torch.cat([empty, *keep_rgb]).numpy(),
                        torch.cat([torch.zeros(0), *keep_prob]).numpy(), voxel_world)
     stats = ExportStats(shape, n_grid, n_dense, len(points),
-                        _quantiles(np.concatenate(dens_sample)) if dens_sample else {},
+                        _quantiles(sample_measure.numpy()) if len(sample_measure) else {},
                         _quantiles(np.concatenate(prob_sample)) if prob_sample else {},
                         n_evaluated if support is not None else -1)
     warn_if_sparse(stats, cfg)
@@ -188,14 +197,16 @@ def warn_if_sparse(stats: ExportStats, cfg: ExportConfig, min_points: int = 100)
     name = {DensityMode.radius: "alpha over one fruit radius (1-exp(-σ·r))",
             DensityMode.alpha: "alpha (1-exp(-σ·voxel))"}.get(cfg.density_mode, "σ")
     sampled = stats.n_grid if stats.n_evaluated < 0 else stats.n_evaluated
-    where = "grid points" if stats.n_evaluated < 0 else "grid points near fruit-labelled parts of the field"
+    where = "grid points" if stats.n_evaluated < 0 else "grid points the field could not rule out"
     if stats.n_evaluated == 0:
-        why = (f"no part of the field reaches fruit_prob >= export.fruit_threshold={cfg.fruit_threshold} at all "
-               "(the fruit head learned no fruit: check the masks, or lower the threshold)")
+        why = (f"the field rules out every grid point: nowhere does it reach both fruit_prob >= "
+               f"export.fruit_threshold={cfg.fruit_threshold} and {name} >= export.density_threshold="
+               f"{cfg.density_threshold} (check the masks and the fit, or lower a threshold); {name} quantiles "
+               f"over random grid points: {stats.density_quantiles}")
     elif stats.n_dense < min_points:
         why = (f"the density threshold removed nearly everything: only {stats.n_dense} of {sampled} {where} "
-               f"have {name} >= export.density_threshold={cfg.density_threshold}; {name} quantiles over them: "
-               f"{stats.density_quantiles}")
+               f"have {name} >= export.density_threshold={cfg.density_threshold}; {name} quantiles over random "
+               f"grid points: {stats.density_quantiles}")
     else:
         why = (f"the fruit threshold removed nearly everything: {stats.n_dense} points are dense but only "
                f"{stats.n_kept} have fruit_prob >= export.fruit_threshold={cfg.fruit_threshold}; fruit_prob quantiles "

@@ -1,4 +1,5 @@
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -47,7 +48,7 @@ def test_semantic_loss_never_reaches_density_or_colour():
     target = (torch.rand(128) > 0.5).float()
     F.binary_cross_entropy_with_logits(out["fruit_logit"], target).backward()
     for name, p in field.named_parameters():
-        if name.startswith(("density", "color", "background")):
+        if not name.startswith("fruit"):
             assert p.grad is None or torch.count_nonzero(p.grad) == 0, name
     assert torch.count_nonzero(field.fruit.table.grad) > 0
     assert torch.count_nonzero(field.fruit_mlp[0].weight.grad) > 0
@@ -117,3 +118,70 @@ def test_sfm_points_seed_a_solid_start_only_where_they_are():
     alpha_at = lambda p: float(1 - torch.exp(-field.sigma(field.normalise(p)).detach() * step))  # noqa: E731
     assert alpha_at(point) == pytest.approx(0.5, rel=1e-4)
     assert torch.equal(field.sigma(field.normalise(far)), before)
+
+
+def test_fruit_support_keeps_exactly_the_dense_points():
+    """The exporter queries only points in fruit_support, so it must hold wherever the density reaches the
+    exporter's min_density, whether or not the occupancy shortcut applies, and drop every other point."""
+    cfg = NerfConfig(density_res=32, color_res=8, fruit_res=8, occupancy_res=16, init_alpha=1e-6,
+                     occupancy_threshold=1e-2)
+    field = NerfField(cfg, torch.tensor([-1.0, -1, -1]), torch.tensor([1.0, 1, 1]))
+    field.seed_density(torch.tensor([[0.2, -0.3, 0.5], [-0.6, 0.1, 0.0]]), alpha=0.5, dilate=1)
+    points = torch.rand(50_000, 3, generator=torch.Generator().manual_seed(0)) * 2.2 - 1.1
+    with torch.no_grad():
+        sigma = field.sigma(field.normalise(points))
+    inside = field.inside(points)
+    occupied_density = -math.log1p(-cfg.occupancy_threshold) / field.cell
+    for min_density in (0.5 * occupied_density, 2 * occupied_density, float(sigma[inside].max()) / 3):
+        dense = inside & (sigma >= min_density)
+        assert dense.sum() > 30
+        assert torch.equal(field.fruit_support(points, 0.5, min_density), dense)
+    # a later edit of the density is seen (the cached occupancy is rebuilt)
+    with torch.no_grad():
+        field.density.table.fill_(20.0)
+    assert torch.equal(field.fruit_support(points, 0.5, 2 * occupied_density), inside)
+
+
+def test_outer_shell_models_what_lies_beyond_the_box():
+    """Rays that miss the box are shaded by the contracted outer grids: an opaque outer shell of one colour
+    is what they render, and a ray through the box sees the box's matter in front of the shell."""
+    cfg = dataclasses.replace(TINY, outer_res=16, outer_samples=16, init_alpha=1e-4)
+    field = NerfField(cfg, torch.full((3,), -1.0), torch.full((3,), 1.0))
+    contracted = field.contract(torch.tensor([[0.5, 0.0, 0.0], [3.0, 0.0, 0.0], [1e6, 0.0, 0.0]]))
+    assert torch.allclose(contracted[:, 0], torch.tensor([0.5, 2 - 1 / 3, 2.0]), atol=1e-5)
+    with torch.no_grad():
+        field.outer_density.table.fill_(10.0)
+        field.outer_rgb.table[:, 0] = 5.0  # red outside
+        field.outer_rgb.table[:, 1:] = -5.0
+        field.density.table.fill_(-30.0)
+        field.density.table.view(16 * 2, 16 * 2, 16 * 2)[12:20, 12:20, 12:20] = 30.0  # a solid core
+        field.base_rgb.table.fill_(-5.0)  # black inside
+    origins = torch.tensor([[0.0, 0.0, -5.0], [0.0, 0.0, -5.0]])
+    dirs = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # misses the box; goes through its core
+    out = field.render(origins, dirs, None, randomise=False)
+    assert out["rgb"][0, 0] > 0.9 and out["rgb"][0, 1:].max() < 0.1 and out["alpha"][0] < 1e-3
+    assert out["rgb"][1].max() < 0.05 and out["alpha"][1] > 0.99
+    assert out["fruit_prob"][0] < 1e-3
+
+
+def test_export_with_the_support_test_keeps_the_same_cloud():
+    """Skipping the points fruit_support rejects is only a speed-up: the cloud equals a full query's."""
+    from fruitsplat.capture import ROI
+    from fruitsplat.export import ExportConfig, export_fruit_cloud
+
+    cfg = NerfConfig(density_res=32, color_res=8, fruit_res=8, occupancy_res=16, init_alpha=1e-6)
+    field = NerfField(cfg, torch.tensor([-1.0, -1, -1]), torch.tensor([1.0, 1, 1]))
+    field.seed_density(torch.tensor([[0.2, -0.3, 0.5], [-0.6, 0.1, 0.0]]), alpha=0.9, dilate=2)
+
+    class QueryOnly:  # the same field without the support test
+        def query(self, points):
+            return field.query(points)
+
+    roi = ROI((-0.9, -0.9, -0.9), (0.9, 0.9, 0.9))
+    export = ExportConfig(voxel_size=0.02, fruit_threshold=0.0, progress=False, chunk_points=20_000)
+    fast, fast_stats = export_fruit_cloud(field, roi, export, fruit_radius=0.1)
+    full, full_stats = export_fruit_cloud(QueryOnly(), roi, export, fruit_radius=0.1)
+    assert len(full) > 100
+    assert 0 < fast_stats.n_evaluated < full_stats.n_grid / 10
+    np.testing.assert_array_equal(fast.points, full.points)
+    np.testing.assert_array_equal(fast.fruit_prob, full.fruit_prob)

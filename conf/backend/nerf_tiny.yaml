@@ -7,6 +7,7 @@ steps: 150
 density_res: 48
 color_res: 32
 fruit_res: 24
+outer_res: 16
 samples_per_ray: 48
 rays_per_step: 1024
 occupancy_warmup: 60

@@ -11,5 +11,6 @@ density_mode: radius       # radius: 1 - exp(-sigma * r) | alpha: 1 - exp(-sigma
 density_threshold: 0.5
 fruit_threshold: 0.9
 chunk_points: 262144       # grid points per field query: bounds peak memory
+diagnostic_points: 200000  # random grid points whose density distribution the stats report
 max_grid_points: 1000000000
 progress: true

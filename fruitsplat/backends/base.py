@@ -24,6 +24,10 @@ class Field(Protocol):
     A field may also offer `prefiltered(spacing) -> Field`: the field to sample on a grid of that spacing
     (training-frame units). The exporter uses it when present, so fields of discrete primitives
     (Gaussians thinner than a voxel) are not missed between grid points.
+
+    A field may also offer `fruit_support(points, fruit_threshold, min_density) -> (M,) bool`: False only
+    where fruit_prob < fruit_threshold or density < min_density for sure. The exporter then queries only
+    the points it marks, so the test must never drop a point the exporter would keep.
     """
 
     def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -47,8 +47,17 @@ class NerfField(nn.Module):
         self.fruit = DenseGrid(cfg.fruit_res, cfg.fruit_channels)
         self.fruit_mlp = nn.Sequential(nn.Linear(cfg.fruit_channels + 3 + self.feat_channels, cfg.fruit_hidden), nn.ReLU(),
                                        nn.Linear(cfg.fruit_hidden, 1))
-        # Whatever lies outside the box (sky, far ground) is a colour per view direction. A small MLP: with
-        # enough capacity it could paint a blurred tree onto the sky from 100 viewpoints instead of growing density.
+        # The world outside the box (ground, neighbouring trees) lives on coarse grids over a contracted
+        # space: box coordinates x in [-1, 1]³ stay, farther points map into the shell 1 < |c|∞ < 2
+        # (c = (2 - 1/|x|∞) x/|x|∞), so the whole ground fits in outer_res³ cells. Its density is per
+        # contracted length, so every outer cell starts equally transparent.
+        self.outer_cell = 4.0 / cfg.outer_res if cfg.outer_res else 0.0
+        if cfg.outer_res:
+            self.outer_density = DenseGrid(cfg.outer_res, 1)
+            self.outer_rgb = DenseGrid(cfg.outer_res, 3)
+            self.outer_shift = math.log(math.expm1(-math.log(1 - cfg.init_alpha)))
+        # What is left (the sky) is a colour per view direction. A small MLP: with enough capacity it could
+        # paint a blurred tree onto the sky from 100 viewpoints instead of growing density.
         self.background = nn.Sequential(nn.Linear(3, 16), nn.ReLU(), nn.Linear(16, 3))
         with torch.no_grad():
             self.fruit.table.normal_(0, 0.1)  # symmetric start: zero features would give the fruit MLP no gradient
@@ -83,6 +92,12 @@ class NerfField(nn.Module):
     def normalise(self, points: torch.Tensor) -> torch.Tensor:
         return (points - self.box_lo) / (self.box_hi - self.box_lo) * 2 - 1
 
+    def contract(self, points: torch.Tensor) -> torch.Tensor:
+        """Model-frame points (..., 3) -> contracted coordinates (..., 3) in [-2, 2]³, identity inside the box."""
+        x = self.normalise(points)
+        n = x.abs().amax(-1, keepdim=True).clamp_min(1e-9)
+        return torch.where(n <= 1, x, (2 - 1 / n) * x / n)
+
     def inside(self, points: torch.Tensor) -> torch.Tensor:
         return ((points >= self.box_lo) & (points <= self.box_hi)).all(-1)
 
@@ -103,6 +118,28 @@ class NerfField(nn.Module):
 
     def fruit_logit(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         return self.fruit_mlp(torch.cat([self.fruit(x), features.detach()], -1))[:, 0]
+
+    @torch.no_grad()
+    def fruit_support(self, points: torch.Tensor, threshold: float, min_density: float = 0.0) -> torch.Tensor:
+        """(M,) bool: points inside the box whose density reaches `min_density`; the exporter queries
+        only these. Cells the occupancy test marks empty are rejected without a lookup when min_density is
+        above the occupancy threshold's density, which holds for every export test in use. (fruit_prob
+        comes from an MLP and has no cheap bound, so `threshold` is not used.)"""
+        pts = points.to(self.box_lo)
+        keep = self.inside(pts)
+        occupied_density = -math.log1p(-self.cfg.occupancy_threshold) / self.cell
+        if min_density > occupied_density:
+            version = self.density.table._version
+            if getattr(self, "_support", (None,))[0] != version:
+                self._support = (version, self.occupancy_grid())
+            occupancy = self._support[1]
+            res = occupancy.shape[0]
+            cell = ((self.normalise(pts) + 1) * 0.5 * res).long().clamp(0, res - 1)
+            keep &= occupancy[cell[:, 0], cell[:, 1], cell[:, 2]]
+        idx = keep.nonzero()[:, 0]
+        if len(idx):
+            keep[idx] = self.sigma(self.normalise(pts[idx])) >= min_density
+        return keep
 
     @torch.no_grad()
     def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -128,6 +165,30 @@ class NerfField(nn.Module):
         near = torch.minimum(t0, t1).amax(-1).clamp_min(0)
         far = torch.maximum(t0, t1).amin(-1)
         return near, far
+
+    def outer_samples(self, origins: torch.Tensor, dirs: torch.Tensor, far: torch.Tensor, hit: torch.Tensor,
+                      randomise: bool, generator: torch.Generator | None) -> tuple[torch.Tensor, ...]:
+        """cfg.outer_samples stratified samples per ray (R rays) beyond the box exit, or from the camera where
+        the ray misses the box, out to cfg.outer_far. Spaced evenly in u = t (t < 1) and 2 - 1/t (t >= 1),
+        t in box half-extents, i.e. linearly near the camera and in disparity far away, so the contracted
+        space is sampled about evenly. -> contracted points (R, K, 3), contracted lengths (R, K), distances (R, K)."""
+        k = self.cfg.outer_samples
+        half = float((self.box_hi - self.box_lo).max()) / 2
+        t0 = torch.where(hit, far, torch.zeros_like(far)) / half
+        u0 = torch.where(t0 < 1, t0, 2 - 1 / t0.clamp_min(1))
+        u1 = torch.full_like(u0, 2 - half / self.cfg.outer_far).maximum(u0 + 1e-6)
+        edges = u0[:, None] + (u1 - u0)[:, None] * torch.linspace(0, 1, k + 1, device=origins.device)[None]
+        offsets = torch.rand(len(origins), k, generator=generator, device=origins.device) if randomise \
+            else torch.full((len(origins), k), 0.5, device=origins.device)
+        u = edges[:, :-1] + (edges[:, 1:] - edges[:, :-1]) * offsets
+
+        def to_t(v: torch.Tensor) -> torch.Tensor:
+            return torch.where(v < 1, v, 1 / (2 - v).clamp_min(1e-6)) * half
+
+        t, t_edges = to_t(u), to_t(edges)
+        c = self.contract(origins[:, None] + dirs[:, None] * t[..., None])
+        c_edges = self.contract(origins[:, None] + dirs[:, None] * t_edges[..., None])
+        return c, (c_edges[:, 1:] - c_edges[:, :-1]).norm(dim=-1), t
 
     def render(self, origins: torch.Tensor, dirs: torch.Tensor, occupancy: torch.Tensor | None,
                randomise: bool, generator: torch.Generator | None = None,
@@ -158,9 +219,17 @@ class NerfField(nn.Module):
                 trans = self._transmittance(self._scatter(valid, self.sigma, x, t) * delta)
                 valid &= trans > cfg.min_transmittance
         sigma = self._scatter(valid, self.sigma, x, t)
-        alpha = 1 - torch.exp(-sigma * delta)
-        weights = alpha * self._transmittance(sigma * delta)
-        acc = weights.sum(1)
+        optical = sigma * delta
+        if cfg.outer_res:  # the outer samples lie behind the box's, so they composite after them
+            c, delta_c, t_out = self.outer_samples(origins, dirs, far, hit, randomise, generator)
+            g = (c / 2).reshape(-1, 3)
+            optical_out = F.softplus(self.outer_density(g)[:, 0] + self.outer_shift).view_as(delta_c) \
+                / self.outer_cell * delta_c
+            optical = torch.cat([optical, optical_out], 1)
+        weights = (1 - torch.exp(-optical)) * self._transmittance(optical)
+        if cfg.outer_res:
+            weights, weights_out = weights[:, :n], weights[:, n:]
+        acc = weights.sum(1)  # opacity of the box alone
         threshold = cfg.weight_threshold if weight_threshold is None else weight_threshold
         # colour: the cheap base grid at every shaded sample, the MLP residual and fruit head where it matters
         base = valid.nonzero(as_tuple=True)
@@ -177,11 +246,19 @@ class NerfField(nn.Module):
             logit_pts = logit_pts.index_put(busy, self.fruit_logit(x[busy], feat))
         rgb_pts = torch.sigmoid(rgb_pts)
         background = torch.sigmoid(self.background(dirs))
-        rgb = (weights[..., None] * rgb_pts).sum(1) + (1 - acc)[:, None] * background
+        rgb = (weights[..., None] * rgb_pts).sum(1)
+        depth = (weights * t).sum(1)
+        acc_all = acc
+        if cfg.outer_res:
+            rgb_out = torch.sigmoid(self.outer_rgb(g)).view(*delta_c.shape, 3)
+            rgb = rgb + (weights_out[..., None] * rgb_out).sum(1)
+            depth = depth + (weights_out * t_out).sum(1)
+            acc_all = acc + weights_out.sum(1)
+        rgb = rgb + (1 - acc_all)[:, None] * background
         w_d, acc_d = weights.detach(), acc.detach()
+        # everything outside the box (outer shell and sky) is never fruit
         fruit_logit = (w_d * logit_pts).sum(1) + (1 - acc_d) * cfg.background_logit
         fruit_prob = (w_d * torch.sigmoid(logit_pts)).sum(1)  # empty space renders "no fruit"
-        depth = (weights * t).sum(1)
         # O(N) distortion loss (Mip-NeRF 360) on normalised ray positions
         mid = frac
         w_cum = torch.cumsum(weights, 1) - weights

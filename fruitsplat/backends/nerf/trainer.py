@@ -6,6 +6,7 @@ The model frame puts the ROI's centre at the origin and its largest half-extent 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
@@ -64,7 +65,8 @@ class NerfBackend:
 
     def _optimizer(self) -> torch.optim.Optimizer:
         f = self.field
-        grids = [f.density.table, f.base_rgb.table, f.fruit.table] + ([f.color.table] if f.feat_channels else [])
+        grids = [f.density.table, f.base_rgb.table, f.fruit.table] + ([f.color.table] if f.feat_channels else []) \
+            + ([f.outer_density.table, f.outer_rgb.table] if self.cfg.outer_res else [])
         heads = (f.color_mlp, f.fruit_mlp, f.background) if f.feat_channels else (f.fruit_mlp, f.background)
         mlps = [p for m in heads for p in m.parameters()]
         groups = [{"params": grids, "lr": self.cfg.lr_grid}, {"params": mlps, "lr": self.cfg.lr_mlp}]
@@ -95,8 +97,11 @@ class NerfBackend:
         if resume is not None:
             self.load(resume, optimizer=True)
         else:
+            seeded = cfg.sfm_init_alpha > 0 and capture.points is not None and len(capture.points) > 0
+            if not seeded:  # nothing marks where matter is: start from fog (the saved config keeps the choice)
+                self.cfg = cfg = dataclasses.replace(cfg, init_alpha=cfg.init_alpha_unseeded)
             self._build(capture.roi.transformed(capture.to_input))
-            if cfg.sfm_init_alpha > 0 and capture.points is not None and len(capture.points):
+            if seeded:
                 world = capture.to_input.apply_points(capture.points)
                 pts = torch.from_numpy(self.to_model.apply_points(world)).float()
                 self.field.seed_density(pts, cfg.sfm_init_alpha, cfg.sfm_init_dilate)

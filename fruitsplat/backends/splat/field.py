@@ -90,10 +90,10 @@ class SplatField:
             cell *= self.settings.level_factor
         return levels
 
-    def fruit_support(self, points: torch.Tensor, threshold: float) -> torch.Tensor:
+    def fruit_support(self, points: torch.Tensor, threshold: float, min_density: float = 0.0) -> torch.Tensor:
         """(M,) bool: where fruit_prob can reach `threshold` at all. fruit_prob is a weighted mean of the
         Gaussians' probabilities, so it needs a Gaussian with probability >= threshold nearby; the
-        exporter samples only these points."""
+        exporter samples only these points. (min_density is not used: the density needs the full query.)"""
         if threshold not in self._support:
             self._support[threshold] = self._build_levels(self.fruit >= threshold)
         pts = points.to(self.means)
