@@ -4,7 +4,7 @@ defaults:
   - splat_schema
 
 name: splat
-steps: 1200
+steps: 1500
 sh_degree: 0
 sh_every: 1000
 init:
