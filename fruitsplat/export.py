@@ -130,14 +130,19 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         raise ConfigError(f"export grid {shape} has {n_grid:.3g} points > export.max_grid_points={cfg.max_grid_points:.3g}; "
                           "raise export.voxel_size or lower export.voxels_per_radius")
     ax = [torch.as_tensor(a, dtype=torch.float32) for a in axes]
+
+    def grid_points(idx: torch.Tensor) -> torch.Tensor:
+        """Flat grid indices (K,) -> points (K, 3), x slowest."""
+        ix, rem = idx // (shape[1] * shape[2]), idx % (shape[1] * shape[2])
+        return torch.stack([ax[0][ix], ax[1][rem // shape[2]], ax[2][rem % shape[2]]], 1)
+
     keep_pts, keep_rgb, keep_prob = [], [], []
     n_dense = 0
     rng = np.random.default_rng(0)
     # the density distribution for the diagnostics, from random grid points (the support test would bias it)
     pick = torch.from_numpy(rng.choice(n_grid, size=min(cfg.diagnostic_points, n_grid), replace=False))
-    ix, rem = pick // (shape[1] * shape[2]), pick % (shape[1] * shape[2])
-    sample_density = field.query(torch.stack([ax[0][ix], ax[1][rem // shape[2]], ax[2][rem % shape[2]]], 1).to(device))[0]
-    sample_measure = sample_density.float().cpu() if step is None else 1 - torch.exp(-sample_density.float().cpu() * step)
+    sample_density = field.query(grid_points(pick).to(device))[0].float().cpu()
+    sample_measure = sample_density if step is None else 1 - torch.exp(-sample_density * step)
     # a bounded reservoir of the dense points' fruit probabilities, so it does not grow with the grid
     prob_sample = []
     per_chunk_sample = max(1, cfg.diagnostic_points // max(1, math.ceil(n_grid / cfg.chunk_points)))
@@ -149,9 +154,7 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         held, n_held = [], 0
         for start in range(0, n_grid, cfg.chunk_points):
             idx = torch.arange(start, min(start + cfg.chunk_points, n_grid))
-            ix, rem = idx // (shape[1] * shape[2]), idx % (shape[1] * shape[2])
-            iy, iz = rem // shape[2], rem % shape[2]
-            pts = torch.stack([ax[0][ix], ax[1][iy], ax[2][iz]], 1)
+            pts = grid_points(idx)
             if support is not None:
                 pts = pts[support(pts.to(device), cfg.fruit_threshold, min_density).cpu()]
             bar.update(len(idx))

@@ -31,9 +31,9 @@ class NerfField(nn.Module):
         # Density is parameterised per grid cell (σ = softplus(raw + shift) / cell): a raw value of a few
         # units already makes a cell opaque, so Adam's bounded steps reach solid surfaces in tens of
         # steps instead of hundreds. The shift makes the initial alpha of one sample step init_alpha.
-        step = float((box_hi - box_lo).norm()) / cfg.samples_per_ray
+        self.sample_step = float((box_hi - box_lo).norm()) / cfg.samples_per_ray  # the training samples' spacing
         self.cell = float((box_hi - box_lo).max()) / cfg.density_res
-        sigma0 = -math.log(1 - cfg.init_alpha) / step
+        sigma0 = -math.log(1 - cfg.init_alpha) / self.sample_step
         self.density_shift = math.log(math.expm1(sigma0 * self.cell))
         self.density = DenseGrid(cfg.density_res, 1)
         self.base_rgb = DenseGrid(cfg.color_res, 3)  # colour logits, view-independent
@@ -83,8 +83,7 @@ class NerfField(nn.Module):
         hit[v[:, 0], v[:, 1], v[:, 2]] = 1
         if dilate > 0:
             hit = F.max_pool3d(hit[None, None], 2 * dilate + 1, stride=1, padding=dilate)[0, 0]
-        step = float((self.box_hi - self.box_lo).norm()) / self.cfg.samples_per_ray
-        raw = math.log(math.expm1(-math.log(1 - alpha) / step * self.cell)) - self.density_shift
+        raw = math.log(math.expm1(-math.log(1 - alpha) / self.sample_step * self.cell)) - self.density_shift
         self.density.table[hit.reshape(-1) > 0, 0] = raw
         return int(hit.sum())
 
@@ -126,19 +125,17 @@ class NerfField(nn.Module):
         above the occupancy threshold's density, which holds for every export test in use. (fruit_prob
         comes from an MLP and has no cheap bound, so `threshold` is not used.)"""
         pts = points.to(self.box_lo)
+        x = self.normalise(pts)
         keep = self.inside(pts)
         occupied_density = -math.log1p(-self.cfg.occupancy_threshold) / self.cell
         if min_density > occupied_density:
             version = self.density.table._version
             if getattr(self, "_support", (None,))[0] != version:
                 self._support = (version, self.occupancy_grid())
-            occupancy = self._support[1]
-            res = occupancy.shape[0]
-            cell = ((self.normalise(pts) + 1) * 0.5 * res).long().clamp(0, res - 1)
-            keep &= occupancy[cell[:, 0], cell[:, 1], cell[:, 2]]
+            keep &= self.occupied(self._support[1], x)
         idx = keep.nonzero()[:, 0]
         if len(idx):
-            keep[idx] = self.sigma(self.normalise(pts[idx])) >= min_density
+            keep[idx] = self.sigma(x[idx]) >= min_density
         return keep
 
     @torch.no_grad()
@@ -210,9 +207,7 @@ class NerfField(nn.Module):
         x = self.normalise(pts)
         valid = hit[:, None] & (x.abs() <= 1).all(-1)
         if occupancy is not None:
-            res = occupancy.shape[0]
-            cell = ((x + 1) * 0.5 * res).long().clamp(0, res - 1)
-            valid &= occupancy[cell[..., 0], cell[..., 1], cell[..., 2]]
+            valid &= self.occupied(occupancy, x)
         if cfg.min_transmittance > 0:
             # gradient-free pre-pass: samples hidden behind opaque matter change nothing and are dropped
             with torch.no_grad():
@@ -279,6 +274,13 @@ class NerfField(nn.Module):
         """(R, N) per-sample σ·δ -> transmittance before each sample (R, N)."""
         before = torch.cumsum(optical_depth, 1) - optical_depth
         return torch.exp(-before)
+
+    @staticmethod
+    def occupied(occupancy: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Occupancy grid (R, R, R) looked up at normalised points (..., 3) -> (...) bool."""
+        res = occupancy.shape[0]
+        cell = ((x + 1) * 0.5 * res).long().clamp(0, res - 1)
+        return occupancy[cell[..., 0], cell[..., 1], cell[..., 2]]
 
     @torch.no_grad()
     def occupancy_grid(self) -> torch.Tensor:
