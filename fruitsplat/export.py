@@ -113,11 +113,11 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     # the length over which `radius` mode measures opacity, in the field's frame
     radius = (fruit_radius or voxel_world * cfg.voxels_per_radius) / to_world.scale
     step = {DensityMode.radius: radius, DensityMode.alpha: voxel}.get(cfg.density_mode)
-    # the density a point needs to pass the density test, for fields that can skip the rest cheaply
-    if step is None:
-        min_density = cfg.density_threshold
-    else:
-        min_density = -math.log1p(-min(cfg.density_threshold, 1 - 1e-12)) / step
+    # the density a point needs to pass the density test, for fields that can skip the rest cheaply; taken a
+    # hair low (and the threshold capped below 1), since the test itself runs in float32, where
+    # 1 - exp(-σ·step) rounds up to 1 for large σ
+    exact = cfg.density_threshold if step is None else -math.log1p(-min(cfg.density_threshold, 1 - 1e-6)) / step
+    min_density = exact * (1 - 1e-3)
     if hasattr(field, "prefiltered"):  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
         field = field.prefiltered(voxel)
     # a field that knows where fruit_prob cannot reach the threshold is queried only elsewhere

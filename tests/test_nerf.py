@@ -185,3 +185,26 @@ def test_export_with_the_support_test_keeps_the_same_cloud():
     assert 0 < fast_stats.n_evaluated < full_stats.n_grid / 10
     np.testing.assert_array_equal(fast.points, full.points)
     np.testing.assert_array_equal(fast.fruit_prob, full.fruit_prob)
+
+
+def test_support_test_keeps_points_whose_float32_alpha_rounds_to_one():
+    """With export.density_threshold=1 the exporter keeps points whose float32 1 - exp(-σ·r) rounds to 1;
+    the support test must keep them too."""
+    from fruitsplat.capture import ROI
+    from fruitsplat.export import ExportConfig, export_fruit_cloud
+
+    cfg = NerfConfig(density_res=32, color_res=8, fruit_res=8, occupancy_res=16, init_alpha=1e-6)
+    field = NerfField(cfg, torch.tensor([-1.0, -1, -1]), torch.tensor([1.0, 1, 1]))
+    with torch.no_grad():
+        field.density.table.view(32, 32, 32)[10:20, 10:20, 10:20] = 30.0  # σ·r ≈ 27: float32 alpha is 1
+
+    class QueryOnly:
+        def query(self, points):
+            return field.query(points)
+
+    roi = ROI((-0.9, -0.9, -0.9), (0.9, 0.9, 0.9))
+    export = ExportConfig(voxel_size=0.05, density_threshold=1.0, fruit_threshold=0.0, progress=False)
+    fast, _ = export_fruit_cloud(field, roi, export, fruit_radius=0.1)
+    full, _ = export_fruit_cloud(QueryOnly(), roi, export, fruit_radius=0.1)
+    assert len(full) > 100
+    np.testing.assert_array_equal(fast.points, full.points)
