@@ -147,21 +147,19 @@ def bin_gaussians(proj: Projected, width: int, height: int, block: int) -> Binni
     return Binning(order.index_select(0, g.index_select(0, perm)), blk, nbx, nby)
 
 
-def _segments(block: torch.Tensor, n_blocks: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """For rows sorted by block: (R,) index of each row's first and last row in its block."""
+def _block_starts(block: torch.Tensor, n_blocks: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """For rows sorted by block: (n_blocks,) index of each block's first and last row (clamped into range
+    for empty blocks, whose values nobody reads)."""
     counts = torch.bincount(block, minlength=n_blocks)
     ends = torch.cumsum(counts, 0)
-    return (ends - counts).index_select(0, block), (ends - 1).index_select(0, block)
+    top = max(len(block) - 1, 0)
+    return (ends - counts).clamp_max(top), (ends - 1).clamp(0, top)
 
 
-def _transmittance(alpha: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
-    """(P, R) alphas of rows sorted by block and depth -> (P, R) transmittance in front of each row.
-
-    A segmented exclusive cumsum of log(1 - alpha) along the contiguous row axis, in float64 so long
-    scans keep their precision."""
-    log_t = torch.log1p(-alpha.double())
-    excl = torch.cumsum(log_t, 1) - log_t
-    return torch.exp(excl - excl.index_select(1, first)).to(alpha.dtype)
+def _cols(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (P, K), idx (R,) -> x[:, idx] (P, R). torch.gather with a broadcast index is 1.5-3x faster on a CPU
+    than index_select along dim 1, which is the rasterizer's most frequent operation."""
+    return torch.gather(x, 1, idx.expand(x.shape[0], -1))
 
 
 def _exponent_coefs(means2d, conics, opacities, rows, block, nbx: int, B: int) -> torch.Tensor:
@@ -186,75 +184,86 @@ def _pixel_basis(B: int, dtype, device) -> torch.Tensor:
 
 
 class _Composite(torch.autograd.Function):
-    """C_p = Σ_r α_rp T_rp f_r + T_final,p · bg over the rows r of pixel p's block, T the transmittance,
+    """C_p = Σ_r α_rp T_rp f_r + T_final,p · bg over the live rows r of pixel p's block, T the transmittance,
     α_rp = min(exp(basis_p · coef_r), alpha_max) where the (pixel, row) term is live.
 
-    Only the first `n_geom` feature channels pass gradients to alpha: the others (fruit, depth) are
-    composited with detached weights, so they train their features but never the geometry.
+    The transmittances come from pass 1 (`_live_terms`), which has already scanned the rows front to
+    back, so the forward only weights and sums the features. Only the first `n_geom` feature channels
+    pass gradients to alpha: the others (fruit, depth) are composited with detached weights, so they
+    train their features but never the geometry.
     """
 
     @staticmethod
-    def forward(ctx, coefs, feats, rows, block, live, basis, n_blocks: int, n_geom: int, background, alpha_max: float):
+    def forward(ctx, coefs, feats, rows, block, live, trans, t_final, basis, n_geom: int, background, alpha_max: float):
         raw = torch.exp(basis @ coefs)  # (P, R)
         alpha = raw.clamp_max(alpha_max) * live
-        first, last = _segments(block, n_blocks)
-        trans = _transmittance(alpha, first)
         weights = alpha * trans
         f = feats.index_select(0, rows)  # (R, C)
-        n_pix = alpha.shape[0]
-        out = torch.zeros(feats.shape[1], n_pix, n_blocks, dtype=feats.dtype, device=feats.device)
+        n_blocks = t_final.shape[1]
+        out = torch.zeros(feats.shape[1], alpha.shape[0], n_blocks, dtype=feats.dtype, device=feats.device)
         for c in range(feats.shape[1]):
             out[c].index_add_(1, block, weights * f[:, c])
-        log_final = torch.zeros(n_pix, n_blocks, dtype=torch.float64, device=alpha.device)
-        log_final.index_add_(1, block, torch.log1p(-alpha.double()))
-        t_final = torch.exp(log_final).to(alpha.dtype)
         out = out + t_final * background[:, None, None]
-        ctx.save_for_backward(raw, alpha, trans, f, rows, block, last, t_final, background, live, basis)
+        ctx.save_for_backward(raw, alpha, trans, f, rows, block, t_final, background, live, basis)
         ctx.shapes = (len(feats), feats.shape[1], n_geom, alpha_max)
-        return out, t_final
+        return out, t_final.clone()  # t_final passes gradients to the alphas too (the rendered alpha)
 
     @staticmethod
     def backward(ctx, g_out, g_final):
-        raw, alpha, trans, f, rows, block, last, t_final, background, live, basis = ctx.saved_tensors
+        raw, alpha, trans, f, rows, block, t_final, background, live, basis = ctx.saved_tensors
         n_v, n_ch, k, alpha_max = ctx.shapes
         weights = alpha * trans
         g_feats_rows = torch.empty_like(f)
         dot = torch.zeros_like(alpha)  # dL/dC · f_r over the geometry channels
         for c in range(n_ch):
-            g_rows = g_out[c].index_select(1, block)  # (P, R)
+            g_rows = _cols(g_out[c], block)  # (P, R)
             g_feats_rows[:, c] = (weights * g_rows).sum(0)
             if c < k:
                 dot += g_rows * f[:, c]
         g_feats = torch.zeros(n_v, n_ch, dtype=f.dtype, device=f.device).index_add_(0, rows, g_feats_rows)
         q = (weights * dot).double()
         cq = torch.cumsum(q, 1)
-        behind = cq.index_select(1, last) - cq  # Σ of q over the rows behind r in its block
         g_t = (g_out[:k] * background[:k, None, None]).sum(0)
         if g_final is not None:
             g_t = g_t + g_final
-        behind = behind + (t_final * g_t).double().index_select(1, block)
+        _, last = _block_starts(block, t_final.shape[1])
+        # Σ of q over the rows behind r in its block, plus what the final transmittance passes on: one gather
+        behind = _cols(_cols(cq, last) + (t_final * g_t).double(), block) - cq
         g_alpha = trans * dot - (behind / (1 - alpha.double())).to(alpha.dtype)
         g_exponent = g_alpha * raw * ((raw < alpha_max) & live)  # d raw / d exponent = raw
-        return basis.T @ g_exponent, g_feats, None, None, None, None, None, None, None, None
+        return basis.T @ g_exponent, g_feats, None, None, None, None, None, None, None, None, None
+
+
+@dataclass
+class LiveTerms:
+    """What pass 1 found: the rows that contribute, in block-then-depth order, and their transmittances."""
+
+    rows: torch.Tensor  # (L,) index into the Binning's rows
+    live: torch.Tensor  # (P, L) bool, the (pixel, row) terms that contribute
+    trans: torch.Tensor  # (P, L) transmittance in front of each live term
+    t_final: torch.Tensor  # (P, n_blocks) transmittance behind all rows: 1 - alpha of each pixel
 
 
 @torch.no_grad()
-def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSettings) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pass 1, without gradients: which rows contribute at all, and to which of their pixels.
+def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSettings) -> LiveTerms:
+    """Pass 1, without gradients: which rows contribute at all, to which of their pixels, and through
+    how much transmittance.
 
     A (pixel, row) term is live when its alpha reaches alpha_min and the pixel's transmittance in front
     of it is still >= t_min. Each block's rows are walked front to back in stages of doubling depth
     rank, and blocks whose pixels are all saturated are left out of later stages: behind a dense canopy
-    most rows are never evaluated. Returns live row indices (L,) into `bins` and their masks (P, L).
+    most rows are never evaluated. The scan sums log(1 - alpha) in float64, so long blocks keep their
+    precision; the segmented exclusive cumsum runs along the contiguous row axis.
     """
     n_blocks = bins.nbx * bins.nby
     B = s.block
+    dev = basis.device
     counts = torch.bincount(bins.block, minlength=n_blocks)
-    rank = torch.arange(len(bins.block), device=basis.device) - (torch.cumsum(counts, 0) - counts).index_select(0, bins.block)
-    log_t = torch.zeros(basis.shape[0], n_blocks, dtype=torch.float64, device=basis.device)  # per block pixel
-    open_block = torch.ones(n_blocks, dtype=torch.bool, device=basis.device)
+    rank = torch.arange(len(bins.block), device=dev) - (torch.cumsum(counts, 0) - counts).index_select(0, bins.block)
+    log_t = torch.zeros(basis.shape[0], n_blocks, dtype=torch.float64, device=dev)  # per block pixel
+    open_block = torch.ones(n_blocks, dtype=torch.bool, device=dev)
     log_t_min = math.log(s.t_min)
-    rows_out, live_out = [], []
+    rows_out, live_out, trans_out = [], [], []
     lo, hi = 0, s.depth_stage
     max_rank = int(counts.max()) if len(counts) else 0
     while lo < max_rank:
@@ -266,23 +275,28 @@ def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSe
                                 bins.gaussian.index_select(0, sel), blk, bins.nbx, B)
         a = torch.exp(basis @ coefs).clamp_max_(s.alpha_max)
         a = torch.where(a >= s.alpha_min, a, torch.zeros_like(a))
-        first, _ = _segments(blk, n_blocks)
+        first, _ = _block_starts(blk, n_blocks)
         la = torch.log1p(-a.double())
         excl = torch.cumsum(la, 1) - la
-        entering = log_t.index_select(1, blk)  # what the earlier stages left of each pixel's transmittance
-        live = (a > 0) & (excl - excl.index_select(1, first) + entering >= log_t_min)
+        # the segmented scan: rebase each block at its first row onto what earlier stages left, in one gather
+        log_trans = excl + _cols(log_t - _cols(excl, first), blk)
+        live = (a > 0) & (log_trans >= log_t_min)
         log_t.index_add_(1, blk, la * live)
         keep = torch.nonzero(live.any(0)).squeeze(1)
         rows_out.append(sel.index_select(0, keep))
-        live_out.append(live.index_select(1, keep))
+        live_out.append(_cols(live, keep))
+        trans_out.append(torch.exp(_cols(log_trans, keep)).to(basis.dtype))
         open_block &= ~(log_t < log_t_min).all(0)
         lo, hi = hi, 2 * hi
+    t_final = torch.exp(log_t).to(basis.dtype)
     if not rows_out:
-        return (torch.zeros(0, dtype=torch.long, device=basis.device),
-                torch.zeros(basis.shape[0], 0, dtype=torch.bool, device=basis.device))
-    rows, live = torch.cat(rows_out), torch.cat(live_out, 1)
+        return LiveTerms(torch.zeros(0, dtype=torch.long, device=dev),
+                         torch.zeros(basis.shape[0], 0, dtype=torch.bool, device=dev),
+                         torch.zeros(basis.shape[0], 0, dtype=basis.dtype, device=dev), t_final)
+    rows = torch.cat(rows_out)
     order = torch.argsort(rows)  # back to block-then-depth order
-    return rows.index_select(0, order), live.index_select(1, order)
+    return LiveTerms(rows.index_select(0, order), _cols(torch.cat(live_out, 1), order),
+                     _cols(torch.cat(trans_out, 1), order), t_final)
 
 
 def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: RasterSettings, n_geom: int,
@@ -300,11 +314,11 @@ def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: Ra
     n_blocks = bins.nbx * bins.nby
     dev, dt = features.device, features.dtype
     basis = _pixel_basis(B, dt, dev)
-    rows, live = _live_terms(proj, bins, basis, settings)
-    g, blk = bins.gaussian.index_select(0, rows), bins.block.index_select(0, rows)
+    terms = _live_terms(proj, bins, basis, settings)
+    g, blk = bins.gaussian.index_select(0, terms.rows), bins.block.index_select(0, terms.rows)
     coefs = _exponent_coefs(proj.means2d, proj.conics, proj.opacities, g, blk, bins.nbx, B)
-    out, t_final = _Composite.apply(coefs, features, g, blk, live, basis, n_blocks, n_geom, background,
-                                    settings.alpha_max)
+    out, t_final = _Composite.apply(coefs, features, g, blk, terms.live, terms.trans, terms.t_final, basis, n_geom,
+                                    background, settings.alpha_max)
     # (C, P, n_blocks) -> (H, W, C), cropping the blocks' overhang past the image edge
     img = out.reshape(n_ch, B, B, bins.nby, bins.nbx).permute(3, 1, 4, 2, 0).reshape(bins.nby * B, bins.nbx * B, n_ch)
     alpha = 1 - t_final.reshape(B, B, bins.nby, bins.nbx).permute(2, 0, 3, 1).reshape(bins.nby * B, bins.nbx * B)
