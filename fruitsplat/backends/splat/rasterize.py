@@ -196,7 +196,7 @@ class _Composite(torch.autograd.Function):
     @staticmethod
     def forward(ctx, coefs, feats, rows, block, live, trans, t_final, basis, n_geom: int, background, alpha_max: float):
         raw = torch.exp(basis @ coefs)  # (P, R)
-        alpha = raw.clamp_max(alpha_max) * live
+        alpha = raw.clamp_max(alpha_max) * live.to(raw.dtype)  # a float mask: bool * float is 4x slower
         weights = alpha * trans
         f = feats.index_select(0, rows)  # (R, C)
         n_blocks = t_final.shape[1]
@@ -229,8 +229,8 @@ class _Composite(torch.autograd.Function):
         _, last = _block_starts(block, t_final.shape[1])
         # Σ of q over the rows behind r in its block, plus what the final transmittance passes on: one gather
         behind = _cols(_cols(cq, last) + (t_final * g_t).double(), block) - cq
-        g_alpha = trans * dot - (behind / (1 - alpha.double())).to(alpha.dtype)
-        g_exponent = g_alpha * raw * ((raw < alpha_max) & live)  # d raw / d exponent = raw
+        g_alpha = trans * dot - behind.to(alpha.dtype) / (1 - alpha)
+        g_exponent = g_alpha * raw * ((raw < alpha_max) & live).to(raw.dtype)  # d raw / d exponent = raw
         return basis.T @ g_exponent, g_feats, None, None, None, None, None, None, None, None, None
 
 
@@ -274,14 +274,14 @@ def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSe
         coefs = _exponent_coefs(proj.means2d.detach(), proj.conics.detach(), proj.opacities.detach(),
                                 bins.gaussian.index_select(0, sel), blk, bins.nbx, B)
         a = torch.exp(basis @ coefs).clamp_max_(s.alpha_max)
-        a = torch.where(a >= s.alpha_min, a, torch.zeros_like(a))
+        a = a * (a >= s.alpha_min).to(a.dtype)
         first, _ = _block_starts(blk, n_blocks)
-        la = torch.log1p(-a.double())
+        la = torch.log1p(-a).double()  # each term is precise in float32; only their sums need float64
         excl = torch.cumsum(la, 1) - la
         # the segmented scan: rebase each block at its first row onto what earlier stages left, in one gather
         log_trans = excl + _cols(log_t - _cols(excl, first), blk)
         live = (a > 0) & (log_trans >= log_t_min)
-        log_t.index_add_(1, blk, la * live)
+        log_t.index_add_(1, blk, la * live.to(la.dtype))
         keep = torch.nonzero(live.any(0)).squeeze(1)
         rows_out.append(sel.index_select(0, keep))
         live_out.append(_cols(live, keep))
