@@ -58,5 +58,10 @@ eval_views: 2
 checkpoint_every: 1000
 query_cutoff: 3.0
 query_chunk: 4000000
+# the grids that find a point's Gaussians; measured on a trained apple model, 400k export points:
+# (0.5, 64, 4) tested 39 pairs per point for 2.6 inside, (0.25, 512, 3) queries 2-2.7x faster
+query_cell_scale: 0.25
+query_max_cells: 512
+query_level_factor: 3
 threads: 0
 seed: 0

@@ -85,5 +85,8 @@ class SplatConfig:
     checkpoint_every: int = 1000
     query_cutoff: float = 3.0  # the field view evaluates a Gaussian within this many standard deviations
     query_chunk: int = 4_000_000  # (point, Gaussian) pairs per chunk in query()
+    query_cell_scale: float = 0.25  # finest lookup cell / the median Gaussian's box width: smaller tests fewer pairs
+    query_max_cells: int = 512  # a Gaussian is listed on the finest lookup level where its box meets at most this many cells
+    query_level_factor: int = 3  # cell size ratio between lookup levels
     threads: int = 0  # torch CPU threads; 0 keeps the process setting
     seed: int = 0

@@ -5,7 +5,7 @@ along its thinnest axis gathers its opacity: σᵢ·√(2π)·sᵢ,min = −ln(1
 1 / length like the NeRF's, so one export threshold serves both. fruit_prob and rgb are the same weights
 applied to each Gaussian's sigmoid(fruit logit) and colour, divided by the density (DESIGN §8).
 
-Gaussians are found through a hierarchy of uniform grids (cells 4× larger per level): each Gaussian
+Gaussians are found through a hierarchy of uniform grids (cells `level_factor`× larger per level): each Gaussian
 is listed in the cells its cutoff box meets on the finest level where that is at most `max_cells`
 cells, and a point meets only the Gaussians of its own cell on each level. Each point's value depends
 on that point alone, so any chunking gives the same result.
@@ -28,9 +28,9 @@ class FieldSettings:
     alpha_min: float = 1.0 / 255.0  # ... nor where o·exp(−½d²) is below this (the rasterizer's limit)
     alpha_max: float = 0.99
     chunk_pairs: int = 4_000_000  # (point, Gaussian) pairs evaluated at once: bounds memory
-    max_cells: int = 64  # a Gaussian is listed on the finest grid level where its box meets at most this many cells
-    level_factor: int = 4  # cell size ratio between grid levels
-    cell_scale: float = 0.5  # finest cell edge / the median Gaussian box width
+    max_cells: int = 512  # a Gaussian is listed on the finest grid level where its box meets at most this many cells
+    level_factor: int = 3  # cell size ratio between grid levels
+    cell_scale: float = 0.25  # finest cell edge / the median Gaussian box width
 
 
 class SplatField:
