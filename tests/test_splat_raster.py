@@ -131,6 +131,9 @@ def test_fruit_channel_leaves_geometry_gradients_zero():
 def test_empty_pixels_render_no_fruit_and_background():
     means, quats, scales, opacities, feats, cam = random_problem(1)
     bg = torch.tensor([0.3, 0.3, 0.3, 0.0, 0.0])
-    img, alpha = fast_render(means[:1], quats[:1], scales[:1], opacities[:1], feats[:1], cam, RasterSettings(), 3, bg)
-    assert float(alpha.max()) == 0.0  # the only Gaussian is behind the camera
+    leaves = [t[:1].clone().requires_grad_(True) for t in (means, quats, scales, opacities, feats)]
+    img, alpha = fast_render(*leaves, cam, RasterSettings(), 3, bg)
+    assert float(alpha.detach().max()) == 0.0  # the only Gaussian is behind the camera
     assert torch.all(img[..., 3] == 0) and torch.allclose(img[..., :3], bg[:3].expand_as(img[..., :3]))
+    (img.sum() + alpha.sum()).backward()  # a view with nothing in it still trains: zero gradients, no error
+    assert all(t.grad is None or float(t.grad.abs().max()) == 0.0 for t in leaves)

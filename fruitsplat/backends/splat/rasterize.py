@@ -226,9 +226,11 @@ class _Composite(torch.autograd.Function):
         g_t = (g_out[:k] * background[:k, None, None]).sum(0)
         if g_final is not None:
             g_t = g_t + g_final
-        _, last = _block_starts(block, t_final.shape[1])
-        # Σ of q over the rows behind r in its block, plus what the final transmittance passes on: one gather
-        behind = _cols(_cols(cq, last) + (t_final * g_t).double(), block) - cq
+        behind = cq  # (P, 0) when nothing is live
+        if len(block):
+            _, last = _block_starts(block, t_final.shape[1])
+            # Σ of q over the rows behind r in its block, plus what the final transmittance passes on: one gather
+            behind = _cols(_cols(cq, last) + (t_final * g_t).double(), block) - cq
         g_alpha = trans * dot - behind.to(alpha.dtype) / (1 - alpha)
         g_exponent = g_alpha * raw * ((raw < alpha_max) & live).to(raw.dtype)  # d raw / d exponent = raw
         return basis.T @ g_exponent, g_feats, None, None, None, None, None, None, None, None, None
