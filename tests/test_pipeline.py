@@ -93,6 +93,33 @@ def test_empty_fruit_cloud_still_writes_metrics_saying_why(first_run):
     assert (work / "run3" / "fruit_points.ply").is_file()
 
 
+def test_interrupted_run_leaves_no_outputs_and_resumes_its_fit(first_run):
+    """Ctrl-C during the fit (a KeyboardInterrupt at step 60 of 150): no result file is written, the
+    fit's checkpoint is, and the same command then continues from step 60 and finishes the run."""
+    code = ("import sys; sys.argv = ['fruitsplat', *sys.argv[1:]]\n"
+            "from fruitsplat.backends.splat import gaussians\n"
+            "refine = gaussians.Densifier.refine\n"
+            "def interrupt(self, g, step, gen):\n"
+            "    if step == 60:\n        raise KeyboardInterrupt\n"
+            "    return refine(self, g, step, gen)\n"
+            "gaussians.Densifier.refine = interrupt\n"
+            "from fruitsplat.app import main\nmain()")
+    work, _ = first_run
+    cache = work / "cache"  # its data is reused; backend.seed=1 makes a fit of its own
+    args = [*TINY, "backend.seed=1", "record=false", "hydra.run.dir=run_interrupted"]
+    out = fruitsplat(*args, cwd=work, cache=cache, code=code)
+    assert out.returncode != 0
+    run = work / "run_interrupted"
+    assert not [f for f in OUTPUTS if f != "config.yaml" and (run / f).exists()]
+    assert not list(run.glob(".*.tmp")) and not list(run.glob(".*.ply"))  # no half-written temporaries either
+    assert len(list(cache.rglob("model.partial.pt"))) == 1
+    out = fruitsplat(*args, cwd=work, cache=cache)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "60/150" in out.stderr and " 0/150" not in out.stderr  # tqdm starts where the fit stopped
+    assert json.loads((run / "metrics.json").read_text())["truth"] == 20
+    assert not list(cache.rglob("model.partial.pt"))
+
+
 def test_backend_sweep_and_collect(first_run, tmp_path):
     """`fruitsplat -m backend=...` over both backends, collected into one table and one comparison recording."""
     from fruitsplat.collect import collect
