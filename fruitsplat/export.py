@@ -43,6 +43,8 @@ class ExportConfig:
     density_threshold: float = 0.5
     fruit_threshold: float = 0.9  # FruitNeRF's sigmoid(logit) > 0.9
     chunk_points: int = 262144  # grid points per field query: bounds peak memory
+    brick_voxels: int = 16  # the grid is walked in bricks of this many voxels a side, skipping those the
+    # field's support boxes miss (0: walk every point)
     diagnostic_points: int = 200000  # random grid points whose density distribution the stats report
     max_grid_points: int = 1_000_000_000  # refuse grids larger than this (a voxel size far too small)
     progress: bool = True
@@ -75,6 +77,7 @@ class ExportStats:
     density_quantiles: dict  # of the thresholded density quantity (alpha or σ) over the grid
     fruit_quantiles_dense: dict  # of fruit_prob among dense points
     n_evaluated: int = -1  # grid points the field was queried at (the rest cannot be fruit; -1: all)
+    n_walked: int = -1  # grid points in the bricks the field's support boxes meet (-1: all)
 
 
 def grid_axes(roi: ROI, voxel: float) -> list[np.ndarray]:
@@ -85,6 +88,45 @@ def grid_axes(roi: ROI, voxel: float) -> list[np.ndarray]:
         centre = (lo + hi) / 2
         axes.append(centre + (np.arange(n) - (n - 1) / 2) * voxel)
     return axes
+
+
+def occupied_bricks(box_lo: torch.Tensor, box_hi: torch.Tensor, axes: list[np.ndarray], brick: int) -> torch.Tensor:
+    """(B, 3) long: the bricks (`brick` grid points a side, x slowest order) holding a grid point inside
+    one of the boxes box_lo .. box_hi, (K, 3) each, in the grid's frame; `axes` are the grid's voxel centres."""
+    shape = torch.tensor([len(a) for a in axes])
+    start = torch.tensor([a[0] for a in axes], dtype=torch.float64)
+    voxel = torch.tensor([a[1] - a[0] if len(a) > 1 else 1.0 for a in axes], dtype=torch.float64)
+    # grid indices each box covers, taken one wider each way: a point on a box face must not be lost to rounding
+    i0 = torch.floor((box_lo.double().cpu() - start) / voxel).long().clamp_min(0)
+    i1 = torch.minimum(torch.ceil((box_hi.double().cpu() - start) / voxel).long(), shape - 1)
+    meets = torch.all(i0 <= i1, 1)
+    b0, b1 = i0[meets] // brick, i1[meets] // brick + 1  # brick ranges [b0, b1)
+    dims = (shape + brick - 1) // brick
+    # a 3D difference array: +1 / -1 at the eight corners of each range, prefix-summed, counts boxes per brick
+    diff = torch.zeros(*(dims + 1).tolist(), dtype=torch.int32)
+    for corner in range(8):
+        pick = [(corner >> axis) & 1 for axis in range(3)]
+        idx = tuple(b1[:, a] if pick[a] else b0[:, a] for a in range(3))
+        sign = -1 if sum(pick) % 2 else 1
+        diff.index_put_(idx, torch.full((len(b0),), sign, dtype=torch.int32), accumulate=True)
+    for axis in range(3):
+        diff = diff.cumsum(axis)
+    return torch.nonzero(diff[: dims[0], : dims[1], : dims[2]] > 0)
+
+
+def brick_indices(bricks: torch.Tensor, brick: int, shape: tuple[int, int, int]) -> torch.Tensor:
+    """Flat grid indices (x slowest) of the grid points in bricks (B, 3), brick by brick."""
+    r = torch.arange(brick)
+    offsets = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)  # (brick³, 3)
+    ijk = (bricks[:, None, :] * brick + offsets[None]).reshape(-1, 3)
+    ijk = ijk[torch.all(ijk < torch.tensor(shape), 1)]
+    return (ijk[:, 0] * shape[1] + ijk[:, 1]) * shape[2] + ijk[:, 2]
+
+
+def brick_points(bricks: torch.Tensor, brick: int, shape: tuple[int, int, int]) -> int:
+    """How many grid points the bricks (B, 3) hold (those on the grid's far faces are cut short)."""
+    sides = torch.clamp(torch.tensor(shape) - bricks * brick, max=brick)
+    return int(sides.prod(1).sum())
 
 
 def _quantiles(values: np.ndarray) -> dict:
@@ -136,7 +178,12 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         ix, rem = idx // (shape[1] * shape[2]), idx % (shape[1] * shape[2])
         return torch.stack([ax[0][ix], ax[1][rem // shape[2]], ax[2][rem % shape[2]]], 1)
 
-    keep_pts, keep_rgb, keep_prob = [], [], []
+    # a field that can box in where fruit may be has the grid walked brick by brick, skipping the rest
+    boxes = getattr(field, "support_boxes", None)
+    bricks = None
+    if boxes is not None and cfg.brick_voxels > 0:
+        bricks = occupied_bricks(*boxes(cfg.fruit_threshold, min_density), axes, cfg.brick_voxels)
+    keep_idx, keep_rgb, keep_prob = [], [], []
     n_dense = 0
     rng = np.random.default_rng(0)
     # the density distribution for the diagnostics, from random grid points (the support test would bias it)
@@ -146,27 +193,39 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     # a bounded reservoir of the dense points' fruit probabilities, so it does not grow with the grid
     prob_sample = []
     per_chunk_sample = max(1, cfg.diagnostic_points // max(1, math.ceil(n_grid / cfg.chunk_points)))
-    bar = tqdm(total=n_grid, desc="export", unit="pt", unit_scale=True, disable=not cfg.progress)
+    n_to_walk = n_grid if bricks is None else brick_points(bricks, cfg.brick_voxels, shape)
+    bar = tqdm(total=n_to_walk, desc="export", unit="pt", unit_scale=True, disable=not cfg.progress)
+
+    def walk():
+        """Flat grid indices in chunks of about chunk_points: the whole grid, or the occupied bricks."""
+        if bricks is None:
+            chunks = (torch.arange(s, min(s + cfg.chunk_points, n_grid)) for s in range(0, n_grid, cfg.chunk_points))
+        else:
+            per_batch = max(1, cfg.chunk_points // cfg.brick_voxels**3)
+            chunks = (brick_indices(bricks[b: b + per_batch], cfg.brick_voxels, shape)
+                      for b in range(0, len(bricks), per_batch))
+        for idx in chunks:
+            bar.update(len(idx))
+            yield idx
 
     def batches():
-        """Grid points in chunks; with a support test, the surviving points regrouped into full chunks,
-        since a field query costs the same per point but has a fixed cost per call."""
+        """(flat indices, points) in chunks; with a support test, the surviving points regrouped into full
+        chunks, since a field query costs the same per point but has a fixed cost per call."""
         held, n_held = [], 0
-        for start in range(0, n_grid, cfg.chunk_points):
-            idx = torch.arange(start, min(start + cfg.chunk_points, n_grid))
+        for idx in walk():
             pts = grid_points(idx)
             if support is not None:
-                pts = pts[support(pts.to(device), cfg.fruit_threshold, min_density).cpu()]
-            bar.update(len(idx))
-            held.append(pts)
+                near = support(pts.to(device), cfg.fruit_threshold, min_density).cpu()
+                idx, pts = idx[near], pts[near]
+            held.append((idx, pts))
             n_held += len(pts)
             if n_held >= cfg.chunk_points:
-                yield torch.cat(held)
+                yield torch.cat([i for i, _ in held]), torch.cat([p for _, p in held])
                 held, n_held = [], 0
         if n_held:
-            yield torch.cat(held)
+            yield torch.cat([i for i, _ in held]), torch.cat([p for _, p in held])
 
-    for pts in batches():
+    for idx, pts in batches():
         n_evaluated += len(pts)
         density, fruit_prob, rgb = field.query(pts.to(device))
         density, fruit_prob, rgb = density.float().cpu(), fruit_prob.float().cpu(), rgb.float().cpu()
@@ -174,21 +233,25 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         dense = measure >= cfg.density_threshold
         kept = dense & (fruit_prob >= cfg.fruit_threshold)
         n_dense += int(dense.sum())
-        keep_pts.append(pts[kept])
+        keep_idx.append(idx[kept])
         keep_rgb.append(rgb[kept])
         keep_prob.append(fruit_prob[kept])
         if dense.any():
             d = fruit_prob[dense].numpy()
             prob_sample.append(d[rng.choice(len(d), size=min(per_chunk_sample, len(d)), replace=False)])
     bar.close()
-    empty = torch.zeros(0, 3)
-    points = torch.cat([empty, *keep_pts]).double().numpy()
-    cloud = FruitCloud(to_world.apply_points(points), torch.cat([empty, *keep_rgb]).numpy(),
-                       torch.cat([torch.zeros(0), *keep_prob]).numpy(), voxel_world)
+    # back into grid order (bricks walk it out of order), so a cloud does not depend on how it was walked
+    idx = torch.cat([torch.zeros(0, dtype=torch.long), *keep_idx])
+    order = torch.argsort(idx)
+    points = grid_points(idx[order]).double().numpy()
+    rgb = torch.cat([torch.zeros(0, 3), *keep_rgb])[order].numpy()
+    prob = torch.cat([torch.zeros(0), *keep_prob])[order].numpy()
+    cloud = FruitCloud(to_world.apply_points(points), rgb, prob, voxel_world)
     stats = ExportStats(shape, n_grid, n_dense, len(points),
                         _quantiles(sample_measure.numpy()) if len(sample_measure) else {},
                         _quantiles(np.concatenate(prob_sample)) if prob_sample else {},
-                        n_evaluated if support is not None else -1)
+                        n_evaluated if support is not None or bricks is not None else -1,
+                        n_to_walk if bricks is not None else -1)
     warn_if_sparse(stats, cfg)
     return cloud, stats
 

@@ -5,7 +5,8 @@ import torch
 from fruitsplat.capture import ROI
 from fruitsplat.count import CountConfig, Fill, FruitConfig, count_fruit, estimate_radius
 from fruitsplat.evaluate import match_hungarian
-from fruitsplat.export import ExportConfig, FruitCloud, export_fruit_cloud, load_cloud, save_cloud
+from fruitsplat.export import (ExportConfig, FruitCloud, export_fruit_cloud, grid_axes, load_cloud, occupied_bricks,
+                               save_cloud)
 from fruitsplat.frames import Similarity
 from fruitsplat.synth.clouds import cloud_from_fruit, uniform_outliers, with_points
 from fruit_layouts import layout
@@ -58,6 +59,50 @@ def test_export_maps_back_to_world_and_chunks_do_not_matter():
     assert a.voxel_size == pytest.approx(R / 8)
     np.testing.assert_allclose(a.points.mean(0), centres[0], atol=0.2 * R)  # back in the world frame
     assert np.linalg.norm(a.points - centres[0], axis=1).max() <= R + a.voxel_size
+
+
+class BoxedSpheresField(SpheresField):
+    """The same field, telling the exporter where fruit can be: each sphere's bounding box."""
+
+    def support_boxes(self, threshold, min_density):
+        return self.c - self.r[:, None], self.c + self.r[:, None]
+
+
+def test_occupied_bricks_are_the_bricks_with_a_grid_point_in_a_box():
+    rng = np.random.default_rng(3)
+    roi = ROI((-1.0, -0.7, -0.5), (1.0, 0.7, 0.5))
+    axes = grid_axes(roi, 0.05)  # 40 x 28 x 20 points: the last bricks along y and z are cut short
+    brick = 6
+    lo = torch.from_numpy(rng.uniform(-1.2, 1.0, (12, 3)))
+    hi = lo + torch.from_numpy(rng.uniform(0.0, 0.3, (12, 3)))
+    hi[0] = lo[0]  # a zero-size box still claims the brick its point lies in
+    got = {tuple(b) for b in occupied_bricks(lo, hi, axes, brick).tolist()}
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)  # (X, Y, Z, 3)
+    ijk = np.stack(np.meshgrid(*[np.arange(len(a)) for a in axes], indexing="ij"), -1)
+
+    def bricks_meeting(lo, hi):
+        inside = np.zeros(grid.shape[:3], bool)
+        for a, b in zip(lo.numpy(), hi.numpy()):
+            inside |= np.all((grid >= a) & (grid <= b), -1)
+        return {tuple(b) for b in np.unique(ijk[inside] // brick, axis=0).tolist()}
+
+    voxel = 0.05
+    assert bricks_meeting(lo, hi) <= got <= bricks_meeting(lo - voxel, hi + voxel)
+    assert len(got) > 0 and len(occupied_bricks(lo[:0], hi[:0], axes, brick)) == 0
+
+
+def test_walking_bricks_keeps_the_same_cloud():
+    """Skipping the bricks no support box meets is only a speed-up: the same points in the same order."""
+    rng = np.random.default_rng(1)
+    centres = rng.uniform(-0.3, 0.3, (5, 3))
+    roi = ROI((-0.4,) * 3, (0.4,) * 3)
+    cfg = ExportConfig(progress=False, chunk_points=30_000, brick_voxels=8)
+    fast, fast_stats = export_fruit_cloud(BoxedSpheresField(centres, [R] * 5), roi, cfg, R)
+    full, full_stats = export_fruit_cloud(SpheresField(centres, [R] * 5), roi, cfg, R)
+    assert len(full) > 1000 and full_stats.n_walked == -1
+    assert 0 < fast_stats.n_walked < full_stats.n_grid / 20
+    np.testing.assert_array_equal(fast.points, full.points)
+    np.testing.assert_array_equal(fast.fruit_prob, full.fruit_prob)
 
 
 def test_empty_export_warns_with_the_threshold_and_distribution():

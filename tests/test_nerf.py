@@ -165,7 +165,8 @@ def test_outer_shell_models_what_lies_beyond_the_box():
 
 
 def test_export_with_the_support_test_keeps_the_same_cloud():
-    """Skipping the points fruit_support rejects is only a speed-up: the cloud equals a full query's."""
+    """Skipping the points fruit_support rejects (and the bricks support_boxes miss) is only a speed-up:
+    the cloud equals a full query's."""
     from fruitsplat.capture import ROI
     from fruitsplat.export import ExportConfig, export_fruit_cloud
 
@@ -183,6 +184,7 @@ def test_export_with_the_support_test_keeps_the_same_cloud():
     full, full_stats = export_fruit_cloud(QueryOnly(), roi, export, fruit_radius=0.1)
     assert len(full) > 100
     assert 0 < fast_stats.n_evaluated < full_stats.n_grid / 10
+    assert 0 < fast_stats.n_walked < full_stats.n_grid  # only the bricks of occupied cells were walked
     np.testing.assert_array_equal(fast.points, full.points)
     np.testing.assert_array_equal(fast.fruit_prob, full.fruit_prob)
 

@@ -210,3 +210,22 @@ def test_export_inputs_give_a_field_the_shared_exporter_samples(trained, capture
                                       to_world=to_world)
     assert stats.n_dense > 0 and len(cloud) > 0
     assert capture.roi.contains(cloud.points).all()
+
+
+def test_export_walking_bricks_keeps_the_same_cloud():
+    """The fruit Gaussians' boxes bound where fruit_prob reaches the threshold: skipping the grid bricks
+    they miss leaves the cloud unchanged."""
+    from fruitsplat.export import ExportConfig, export_fruit_cloud
+
+    g = random_gaussians(400, seed=2)
+    field = SplatField(g.means.detach(), g.params["quats"].detach(), g.scales.detach() / 3, g.opacities.detach(),
+                       g.fruit_prob.detach(), torch.rand(400, 3), ROI((-1, -1, -1), (1, 1, 1)), FieldSettings())
+    threshold = float(torch.quantile(g.fruit_prob.detach(), 0.9))  # a tenth of the Gaussians are fruit
+    clouds = [export_fruit_cloud(field, ROI((-1, -1, -1), (1, 1, 1)),
+                                 ExportConfig(voxel_size=0.02, density_threshold=0.01, fruit_threshold=threshold,
+                                              brick_voxels=b, progress=False)) for b in (0, 8)]
+    (full, full_stats), (fast, fast_stats) = clouds
+    assert len(full) > 100 and full_stats.n_walked == -1
+    assert 0 < fast_stats.n_walked < full_stats.n_grid / 2
+    np.testing.assert_array_equal(fast.points, full.points)
+    np.testing.assert_array_equal(fast.fruit_prob, full.fruit_prob)

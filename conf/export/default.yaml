@@ -11,6 +11,7 @@ density_mode: radius       # radius: 1 - exp(-sigma * r) | alpha: 1 - exp(-sigma
 density_threshold: 0.5
 fruit_threshold: 0.9
 chunk_points: 262144       # grid points per field query: bounds peak memory
+brick_voxels: 16           # walk the grid in bricks this many voxels a side, skipping those no fruit can reach (0: all)
 diagnostic_points: 200000  # random grid points whose density distribution the stats report
 max_grid_points: 1000000000
 progress: true

@@ -28,6 +28,9 @@ class Field(Protocol):
     A field may also offer `fruit_support(points, fruit_threshold, min_density) -> (M,) bool`: False only
     where fruit_prob < fruit_threshold or density < min_density for sure. The exporter then queries only
     the points it marks, so the test must never drop a point the exporter would keep.
+
+    And `support_boxes(fruit_threshold, min_density) -> (lo, hi)`, (K, 3) each: boxes outside whose union
+    no point passes both tests. The exporter then walks only the grid bricks the boxes meet.
     """
 
     def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

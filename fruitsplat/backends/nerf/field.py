@@ -118,6 +118,17 @@ class NerfField(nn.Module):
     def fruit_logit(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         return self.fruit_mlp(torch.cat([self.fruit(x), features.detach()], -1))[:, 0]
 
+    def _occupied_density(self) -> float:
+        """The density below which the occupancy grid marks a cell empty (1 / model-frame length)."""
+        return -math.log1p(-self.cfg.occupancy_threshold) / self.cell
+
+    def _export_occupancy(self) -> torch.Tensor:
+        """The occupancy grid of the current density, rebuilt only when the density has changed."""
+        version = self.density.table._version
+        if getattr(self, "_support", (None,))[0] != version:
+            self._support = (version, self.occupancy_grid())
+        return self._support[1]
+
     @torch.no_grad()
     def fruit_support(self, points: torch.Tensor, threshold: float, min_density: float = 0.0) -> torch.Tensor:
         """(M,) bool: points inside the box whose density reaches `min_density`; the exporter queries
@@ -127,16 +138,23 @@ class NerfField(nn.Module):
         pts = points.to(self.box_lo)
         x = self.normalise(pts)
         keep = self.inside(pts)
-        occupied_density = -math.log1p(-self.cfg.occupancy_threshold) / self.cell
-        if min_density > occupied_density:
-            version = self.density.table._version
-            if getattr(self, "_support", (None,))[0] != version:
-                self._support = (version, self.occupancy_grid())
-            keep &= self.occupied(self._support[1], x)
+        if min_density > self._occupied_density():
+            keep &= self.occupied(self._export_occupancy(), x)
         idx = keep.nonzero()[:, 0]
         if len(idx):
             keep[idx] = self.sigma(x[idx]) >= min_density
         return keep
+
+    @torch.no_grad()
+    def support_boxes(self, threshold: float, min_density: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """(lo, hi), (K, 3) each, model frame: nothing outside these boxes reaches `min_density`. The
+        occupied cells of the occupancy grid when min_density is above its threshold's density, else the box."""
+        if min_density <= self._occupied_density():
+            return self.box_lo[None], self.box_hi[None]
+        occupancy = self._export_occupancy()
+        cell = (self.box_hi - self.box_lo) / occupancy.shape[0]
+        lo = self.box_lo + torch.nonzero(occupancy).to(cell) * cell
+        return lo, lo + cell
 
     @torch.no_grad()
     def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
