@@ -15,6 +15,7 @@ import json
 import statistics
 import sys
 import time
+from dataclasses import replace
 from datetime import date
 from pathlib import Path
 
@@ -29,9 +30,17 @@ from fruitsplat.pipeline import export_stage, load_stage
 
 
 def run_conf(run_dir: Path):
-    """The run's own config, recomposed so every dataclass schema applies."""
+    """The run's typed config: its scene preset and backend recomposed, checked against what it saved."""
     saved = OmegaConf.load(run_dir / "config.yaml")
-    return OmegaConf.merge(compose("config", [f"backend={saved.backend.name}"]), saved)
+    conf = compose("config", [f"scene={saved.scene.fruit.name}", f"backend={saved.backend.name}",
+                              f"data.cache_dir={saved.data.cache_dir}"])
+    for key in ("scene", "cameras", "render", "backend", "export"):
+        ours = OmegaConf.to_container(OmegaConf.structured(getattr(conf, key)), resolve=True)
+        theirs = OmegaConf.to_container(saved[key], resolve=True)
+        differ = [k for k in theirs if ours.get(k) != theirs[k]]  # keys added since the run keep their defaults
+        if differ:
+            raise SystemExit(f"{run_dir}: its {key}.{differ} differ from the preset's; this benchmark recomposes presets only")
+    return conf
 
 
 def bench(run_dir: Path, bricks: list[int], repeats: int) -> dict:
@@ -42,7 +51,7 @@ def bench(run_dir: Path, bricks: list[int], repeats: int) -> dict:
     clouds, stats = {}, {}
     for _ in range(repeats):
         for b in bricks:
-            c = OmegaConf.merge(conf, {"export": {"brick_voxels": b, "progress": False}})
+            c = replace(conf, export=replace(conf.export, brick_voxels=b, progress=False))
             t0 = time.perf_counter()
             clouds[b], stats[b] = export_stage(backend, capture, c)
             seconds[b].append(time.perf_counter() - t0)
