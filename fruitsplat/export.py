@@ -90,12 +90,13 @@ def grid_axes(roi: ROI, voxel: float) -> list[np.ndarray]:
     return axes
 
 
-def occupied_bricks(box_lo: torch.Tensor, box_hi: torch.Tensor, axes: list[np.ndarray], brick: int) -> torch.Tensor:
+def occupied_bricks(box_lo: torch.Tensor, box_hi: torch.Tensor, axes: list[np.ndarray], voxel: float,
+                    brick: int) -> torch.Tensor:
     """(B, 3) long: the bricks (`brick` grid points a side, x slowest order) holding a grid point inside
-    one of the boxes box_lo .. box_hi, (K, 3) each, in the grid's frame; `axes` are the grid's voxel centres."""
+    one of the boxes box_lo .. box_hi, (K, 3) each, in the grid's frame; `axes` are the grid's voxel
+    centres (`grid_axes`), `voxel` apart."""
     shape = torch.tensor([len(a) for a in axes])
     start = torch.tensor([a[0] for a in axes], dtype=torch.float64)
-    voxel = torch.tensor([a[1] - a[0] if len(a) > 1 else 1.0 for a in axes], dtype=torch.float64)
     # grid indices each box covers, taken one wider each way: a point on a box face must not be lost to rounding
     i0 = torch.floor((box_lo.double().cpu() - start) / voxel).long().clamp_min(0)
     i1 = torch.minimum(torch.ceil((box_hi.double().cpu() - start) / voxel).long(), shape - 1)
@@ -162,8 +163,10 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     min_density = exact * (1 - 1e-3)
     if hasattr(field, "prefiltered"):  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
         field = field.prefiltered(voxel)
-    # a field that knows where fruit_prob cannot reach the threshold is queried only elsewhere
-    support = getattr(field, "fruit_support", None)
+    # a field that knows where fruit_prob cannot reach the threshold is queried only elsewhere, and walked
+    # only in the bricks its support boxes meet; unless the thresholds let even empty space pass
+    everywhere = cfg.fruit_threshold <= 0 and min_density <= 0
+    support = None if everywhere else getattr(field, "fruit_support", None)
     n_evaluated = 0
     axes = grid_axes(roi, voxel)
     shape = tuple(len(a) for a in axes)
@@ -179,10 +182,10 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         return torch.stack([ax[0][ix], ax[1][rem // shape[2]], ax[2][rem % shape[2]]], 1)
 
     # a field that can box in where fruit may be has the grid walked brick by brick, skipping the rest
-    boxes = getattr(field, "support_boxes", None)
+    boxes = None if everywhere else getattr(field, "support_boxes", None)
     bricks = None
     if boxes is not None and cfg.brick_voxels > 0:
-        bricks = occupied_bricks(*boxes(cfg.fruit_threshold, min_density), axes, cfg.brick_voxels)
+        bricks = occupied_bricks(*boxes(cfg.fruit_threshold, min_density), axes, voxel, cfg.brick_voxels)
     keep_idx, keep_rgb, keep_prob = [], [], []
     n_dense = 0
     rng = np.random.default_rng(0)

@@ -71,12 +71,13 @@ class BoxedSpheresField(SpheresField):
 def test_occupied_bricks_are_the_bricks_with_a_grid_point_in_a_box():
     rng = np.random.default_rng(3)
     roi = ROI((-1.0, -0.7, -0.5), (1.0, 0.7, 0.5))
-    axes = grid_axes(roi, 0.05)  # 40 x 28 x 20 points: the last bricks along y and z are cut short
+    voxel = 0.05
+    axes = grid_axes(roi, voxel)  # 40 x 28 x 20 points: the last bricks along y and z are cut short
     brick = 6
     lo = torch.from_numpy(rng.uniform(-1.2, 1.0, (12, 3)))
     hi = lo + torch.from_numpy(rng.uniform(0.0, 0.3, (12, 3)))
     hi[0] = lo[0]  # a zero-size box still claims the brick its point lies in
-    got = {tuple(b) for b in occupied_bricks(lo, hi, axes, brick).tolist()}
+    got = {tuple(b) for b in occupied_bricks(lo, hi, axes, voxel, brick).tolist()}
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1)  # (X, Y, Z, 3)
     ijk = np.stack(np.meshgrid(*[np.arange(len(a)) for a in axes], indexing="ij"), -1)
 
@@ -86,9 +87,8 @@ def test_occupied_bricks_are_the_bricks_with_a_grid_point_in_a_box():
             inside |= np.all((grid >= a) & (grid <= b), -1)
         return {tuple(b) for b in np.unique(ijk[inside] // brick, axis=0).tolist()}
 
-    voxel = 0.05
     assert bricks_meeting(lo, hi) <= got <= bricks_meeting(lo - voxel, hi + voxel)
-    assert len(got) > 0 and len(occupied_bricks(lo[:0], hi[:0], axes, brick)) == 0
+    assert len(got) > 0 and len(occupied_bricks(lo[:0], hi[:0], axes, voxel, brick)) == 0
 
 
 def test_walking_bricks_keeps_the_same_cloud():
@@ -103,6 +103,14 @@ def test_walking_bricks_keeps_the_same_cloud():
     assert 0 < fast_stats.n_walked < full_stats.n_grid / 20
     np.testing.assert_array_equal(fast.points, full.points)
     np.testing.assert_array_equal(fast.fruit_prob, full.fruit_prob)
+
+
+def test_thresholds_that_pass_empty_space_walk_the_whole_grid():
+    """With both thresholds at 0 every grid point is kept, so support boxes must not skip any."""
+    roi = ROI((-0.2,) * 3, (0.2,) * 3)
+    cfg = ExportConfig(progress=False, brick_voxels=4, density_mode="raw", density_threshold=0.0, fruit_threshold=0.0)
+    cloud, stats = export_fruit_cloud(BoxedSpheresField(np.zeros((1, 3)), [R]), roi, cfg, R)
+    assert len(cloud) == stats.n_grid and stats.n_walked == -1
 
 
 def test_empty_export_warns_with_the_threshold_and_distribution():

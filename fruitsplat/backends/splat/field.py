@@ -94,11 +94,9 @@ class SplatField:
         """(M,) bool: where fruit_prob can reach `threshold` at all. fruit_prob is a weighted mean of the
         Gaussians' probabilities, so it needs a Gaussian with probability >= threshold nearby; the
         exporter samples only these points. (min_density is not used: the density needs the full query.)"""
-        pts = points.to(self.means)
-        if threshold <= 0 and min_density <= 0:  # then even empty space passes the export's tests
-            return torch.ones(len(pts), dtype=torch.bool, device=pts.device)
         if threshold not in self._support:
             self._support[threshold] = self._build_levels(self.fruit >= threshold)
+        pts = points.to(self.means)
         near = torch.zeros(len(pts), dtype=torch.bool, device=pts.device)
         for level in self._support[threshold]:
             near |= level.ranges(pts, self.lo)[1] > 0
@@ -107,8 +105,6 @@ class SplatField:
     def support_boxes(self, threshold: float, min_density: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
         """(lo, hi), (K, 3) each, model frame: fruit_prob < threshold outside these boxes, the boxes of the
         Gaussians whose own probability reaches it (the exporter walks only the grid bricks they meet)."""
-        if threshold <= 0 and min_density <= 0:
-            return self.lo[None], self.hi[None]
         fruit = self.fruit >= threshold
         return self.means[fruit] - self.half[fruit], self.means[fruit] + self.half[fruit]
 
