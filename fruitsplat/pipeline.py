@@ -14,8 +14,7 @@ import platform
 import resource
 import time
 import warnings
-from dataclasses import asdict, dataclass, field, is_dataclass
-from enum import Enum
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +24,7 @@ from fruitsplat.count import CountResult, count_fruit
 from fruitsplat.errors import ConfigError
 from fruitsplat.evaluate import evaluate
 from fruitsplat.export import ExportStats, FruitCloud, export_fruit_cloud, save_points
-from fruitsplat.io.images import write_bytes_atomic, write_json
+from fruitsplat.io.images import plain, write_bytes_atomic, write_json
 
 CLUSTER_COLOURS = {"single": (0.2, 0.8, 0.2), "multi": (0.95, 0.6, 0.1), "merged": (0.2, 0.5, 1.0),
                    "pruned": (0.5, 0.5, 0.5)}
@@ -56,23 +55,6 @@ class RunResult:
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def plain(obj):
-    """Dataclasses / enums / numpy -> JSON-ready values."""
-    if is_dataclass(obj):
-        return plain(asdict(obj))
-    if isinstance(obj, dict):
-        return {str(k): plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [plain(v) for v in obj]
-    if isinstance(obj, Enum):
-        return obj.value
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
 
 
 def fit_key(conf) -> str:

@@ -1,4 +1,4 @@
-"""Image and mask files -> float arrays (and back), lens undistortion, atomic writes.
+"""Image and mask files -> float arrays (and back), lens undistortion, atomic writes, JSON-ready values.
 
 Mask rules (FruitNeRF layout): PNG masks may be 0/255 or 0/1 (anything > 1 is read as /255, 16-bit
 as /65535); JPG masks are binarised at > 125 because compression smears their edges; RGB masks use
@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from dataclasses import asdict, is_dataclass
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
@@ -108,6 +110,25 @@ def write_mask(path: Path, mask: np.ndarray) -> None:
     if not ok:
         raise DatasetError(f"{path}: could not encode mask")
     write_bytes_atomic(path, buf.tobytes())
+
+
+def plain(obj: Any) -> Any:
+    """Dataclasses / enums / numpy / paths -> JSON-ready values (for files and for cache keys)."""
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return plain(asdict(obj))
+    if isinstance(obj, dict):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v) for v in obj]
+    if isinstance(obj, Enum):
+        return obj.value
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
 
 
 def write_json(path: Path, obj: Any) -> None:

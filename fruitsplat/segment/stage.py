@@ -14,7 +14,7 @@ import os
 import shutil
 import tempfile
 import warnings
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from fruitsplat.capture import Capture
 from fruitsplat.errors import ConfigError, DatasetError
-from fruitsplat.io.images import match_mask_size, read_mask, write_json, write_mask
+from fruitsplat.io.images import match_mask_size, plain, read_mask, write_json, write_mask
 from fruitsplat.segment.config import (
     SEGMENTERS,
     ColorSegmentConfig,
@@ -44,11 +44,6 @@ class TrainingData:
 
     key: str
     load: Callable[[], tuple[np.ndarray, np.ndarray]]
-
-
-def _plain(cfg) -> dict:
-    d = asdict(cfg)
-    return json.loads(json.dumps(d, default=str))
 
 
 def mask_stem(name: str) -> str:
@@ -74,7 +69,7 @@ def make_segmenter(cfg: SegmentConfig, fruit=None, device: str = "cpu", training
         if training_data is None:
             raise ConfigError("segment=unet has no segment.weights and no training data: set segment.weights=FILE.pt "
                               "or segment.train.source=synthetic|folder")
-        trained_on = {k: v for k, v in _plain(cfg).items() if k not in ("weights", "cache")}
+        trained_on = {k: v for k, v in plain(cfg).items() if k not in ("weights", "cache")}
         key = hashlib.sha256(json.dumps([trained_on, training_data.key], sort_keys=True).encode()).hexdigest()[:12]
         cached = weights_cache / f"unet-{key}.pt" if weights_cache is not None else None
         if cached is not None and cached.is_file():
@@ -122,11 +117,11 @@ def cache_folder(capture: Capture, cfg: SegmentConfig, fruit) -> Path | None:
     root = capture.source.get("path")
     if not root:
         return None
-    parts = {"segment": _plain(cfg), "names": list(capture.names), "shape": list(capture.images.shape),
+    parts = {"segment": plain(cfg), "names": list(capture.names), "shape": list(capture.images.shape),
              # a cheap fingerprint of the pixels: a changed or re-rendered image gives another key
              "pixels": np.round(capture.images.reshape(len(capture), -1, 3).mean(1), 5).tolist()}
     if isinstance(cfg, ColorSegmentConfig) and fruit is not None:
-        parts["colour"] = _plain(fruit.colour)
+        parts["colour"] = plain(fruit.colour)
     if isinstance(cfg, GroundedSamSegmentConfig):
         parts["prompt"] = cfg.prompt or getattr(fruit, "prompt", "")
     key = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:10]
@@ -140,7 +135,7 @@ def write_mask_folder(folder: Path, capture: Capture, masks: np.ndarray, cfg: Se
     try:
         for name, mask in zip(capture.names, masks):
             write_mask(tmp / (mask_stem(name) + ".png"), mask)
-        write_json(tmp / "segmenter.json", {"segment": _plain(cfg), "images": list(capture.names)})
+        write_json(tmp / "segmenter.json", {"segment": plain(cfg), "images": list(capture.names)})
         os.replace(tmp, folder)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -210,7 +205,7 @@ def synthetic_training_data(train, scene, cameras, render, cache_dir: str, evalu
             masks.append(cap.masks)
         return np.concatenate(images), np.concatenate(masks)
 
-    key = json.dumps([_plain(replace(scene, seed=0)), _plain(replace(cameras, n_views=train.n_views)), _plain(render)],
+    key = json.dumps([plain(replace(scene, seed=0)), plain(replace(cameras, n_views=train.n_views)), plain(render)],
                      sort_keys=True)
     return TrainingData(key, load)
 

@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from fruitsplat.capture import Capture, FruitSpec
 from fruitsplat.export import save_points
-from fruitsplat.io.images import write_bytes_atomic, write_image, write_json
+from fruitsplat.io.images import plain, write_bytes_atomic, write_image, write_json
 from fruitsplat.io.nerfstudio import FRUITS, SCENE, TRANSFORMS, write_nerfstudio
 from fruitsplat.synth.cameras import place_cameras
 from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
@@ -38,18 +38,8 @@ CONTACT_SHEET = "contact_sheet.png"
 SPARSE = "sparse_pc.ply"
 
 
-def _jsonable(obj):
-    if isinstance(obj, Enum):
-        return obj.value
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    return obj
-
-
 def params_dict(scene: SceneParams, cameras: CameraParams, render: RenderParams) -> dict:
-    return _jsonable({"version": GENERATOR_VERSION, "scene": asdict(scene), "cameras": asdict(cameras),
+    return plain({"version": GENERATOR_VERSION, "scene": asdict(scene), "cameras": asdict(cameras),
                       "render": asdict(render)})
 
 
