@@ -1,6 +1,7 @@
-"""A Hydra multirun directory -> one table (Markdown + CSV), a plot (PNG) and a side-by-side recording.
+"""A Hydra multirun directory -> one table (Markdown + CSV), a plot (PNG) and a side-by-side recording;
+optionally a grid of F1 over two swept keys (the paper's views x resolution figure).
 
-    fruitsplat-collect multirun/2026-12-14/10-00-00 [--out DIR] [--no-record]
+    fruitsplat-collect multirun/2026-12-14/10-00-00 [--out DIR] [--no-record] [--grid ROW_KEY COL_KEY]
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ import numpy as np
 
 from fruitsplat.io.images import write_bytes_atomic, write_image
 
-COLUMNS = ["run", "overrides", "backend", "count", "truth", "precision", "recall", "f1", "fit_s", "export_s",
-           "count_s", "total_s", "peak_rss_mb"]
+COLUMNS = ["run", "overrides", "backend", "count", "truth", "precision", "recall", "f1", "heldout_psnr",
+           "heldout_fruit_iou", "fit_s", "export_s", "count_s", "total_s", "peak_rss_mb"]
 
 
 def run_dirs(root: Path) -> list[Path]:
@@ -34,12 +35,24 @@ def overrides_of(run: Path) -> str:
     return " ".join(lines)
 
 
+def override_values(overrides: str) -> dict[str, str]:
+    """"a.b=1 +experiment=x" -> {"a.b": "1", "experiment": "x"} (Hydra's +/++/~ prefixes dropped)."""
+    out = {}
+    for item in overrides.split():
+        key, sep, value = item.partition("=")
+        if sep:
+            out[key.lstrip("+~")] = value
+    return out
+
+
 def row_of(run: Path, root: Path) -> dict:
     m = json.loads((run / "metrics.json").read_text())
     stages = m.get("stages", {})
+    heldout = m.get("heldout") or {}  # empty when the run held out no views (fewer than holdout_every)
     return {"run": str(run.relative_to(root)), "overrides": overrides_of(run), "backend": m.get("backend"),
             "count": m.get("count"), "truth": m.get("truth"), "precision": m.get("precision"),
             "recall": m.get("recall"), "f1": m.get("f1"),
+            "heldout_psnr": heldout.get("psnr"), "heldout_fruit_iou": heldout.get("fruit_iou"),
             "fit_s": stages.get("fit", {}).get("seconds"), "export_s": stages.get("export", {}).get("seconds"),
             "count_s": stages.get("count", {}).get("seconds"), "total_s": m.get("seconds_total"),
             "peak_rss_mb": m.get("peak_rss_mb")}
@@ -54,6 +67,33 @@ def _fmt(v) -> str:
 def markdown(rows: list[dict], title: str) -> str:
     out = [f"# {title}", "", "| " + " | ".join(COLUMNS) + " |", "|" + " --- |" * len(COLUMNS)]
     out += ["| " + " | ".join(_fmt(r[c]) for c in COLUMNS) + " |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def _sort_key(value: str):
+    try:
+        return (0, float(value), value)
+    except ValueError:
+        return (1, 0.0, value)
+
+
+def grid(rows: list[dict], row_key: str, col_key: str, title: str) -> str:
+    """Markdown table of F1 (count / truth) with one row per value of the override `row_key` and one column
+    per value of `col_key`; runs that differ in other overrides share a cell, one line each."""
+    cells: dict[tuple[str, str], list[str]] = {}
+    for r in rows:
+        values = override_values(r["overrides"])
+        if row_key not in values or col_key not in values:
+            raise SystemExit(f"fruitsplat-collect --grid: run {r['run']} has no override {row_key!r} and "
+                             f"{col_key!r} (its overrides: {r['overrides'] or 'none'})")
+        text = "–" if r["f1"] is None else f"{r['f1']:.3f} ({r['count']} / {r['truth']})"
+        cells.setdefault((values[row_key], values[col_key]), []).append(text)
+    row_vals = sorted({k[0] for k in cells}, key=_sort_key)
+    col_vals = sorted({k[1] for k in cells}, key=_sort_key)
+    out = [f"# {title}", "", f"F1 (count / truth) by {row_key} (rows) and {col_key} (columns).", "",
+           f"| {row_key} | " + " | ".join(f"{col_key}={c}" for c in col_vals) + " |", "|" + " --- |" * (len(col_vals) + 1)]
+    for rv in row_vals:
+        out.append(f"| {rv} | " + " | ".join("<br>".join(cells.get((rv, c), ["–"])) for c in col_vals) + " |")
     return "\n".join(out) + "\n"
 
 
@@ -82,7 +122,8 @@ def plot(rows: list[dict], path: Path, width: int = 900, bar_h: int = 28) -> Non
     write_image(path, img.astype(np.float32) / 255.0)
 
 
-def collect(root: Path, out: Path | None = None, record: bool = True) -> list[dict]:
+def collect(root: Path, out: Path | None = None, record: bool = True,
+            grid_keys: tuple[str, str] | None = None) -> list[dict]:
     root = Path(root)
     out = Path(out) if out else root
     runs = run_dirs(root)
@@ -96,6 +137,8 @@ def collect(root: Path, out: Path | None = None, record: bool = True) -> list[di
     writer.writerows(rows)
     write_bytes_atomic(out / "collect.csv", buf.getvalue().encode())
     plot(rows, out / "collect.png")
+    if grid_keys is not None:
+        write_bytes_atomic(out / "collect_grid.md", grid(rows, *grid_keys, f"Runs under {root}").encode())
     if record:
         from fruitsplat.record import write_comparison
 
@@ -108,8 +151,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("root", type=Path, help="a multirun directory (or any folder holding run directories)")
     ap.add_argument("--out", type=Path, default=None, help="where the table, plot and recording go (default: root)")
     ap.add_argument("--no-record", action="store_true", help="skip the side-by-side rerun recording")
+    ap.add_argument("--grid", nargs=2, metavar=("ROW_KEY", "COL_KEY"), default=None,
+                    help="also write collect_grid.md: F1 over two swept keys, e.g. cameras.n_views cameras.resolution")
     args = ap.parse_args(argv)
-    rows = collect(args.root, args.out, record=not args.no_record)
+    rows = collect(args.root, args.out, record=not args.no_record, grid_keys=tuple(args.grid) if args.grid else None)
     sys.stdout.write(markdown(rows, f"Runs under {args.root}"))
 
 

@@ -138,6 +138,22 @@ def test_backend_sweep_and_collect(first_run, tmp_path):
     assert sum(p.endswith("/centres") for p in entity_paths(tmp_path / "sweep" / "compare.rrd")) == 2
 
 
+def test_collect_grid_puts_each_run_in_its_cell_in_numeric_order():
+    from fruitsplat.collect import grid
+
+    def row(views, res, f1, count):
+        return {"run": f"{views}-{res}", "overrides": f"cameras.n_views={views} +experiment=vr cameras.resolution={res}",
+                "f1": f1, "count": count, "truth": 10}
+
+    rows = [row(100, 256, 0.9, 9), row(5, 256, 0.5, 4), row(20, 128, 0.7, 7), row(5, 128, 0.4, 3)]
+    lines = grid(rows, "cameras.n_views", "cameras.resolution", "t").splitlines()
+    assert lines[4] == "| cameras.n_views | cameras.resolution=128 | cameras.resolution=256 |"
+    assert lines[6:] == ["| 5 | 0.400 (3 / 10) | 0.500 (4 / 10) |", "| 20 | 0.700 (7 / 10) | – |",
+                    "| 100 | – | 0.900 (9 / 10) |"]  # 5 < 20 < 100, not "100" < "20" < "5"
+    with pytest.raises(SystemExit, match="backend"):
+        grid(rows, "cameras.n_views", "backend", "t")
+
+
 def test_unknown_backend_lists_the_valid_ones(tmp_path):
     out = fruitsplat("backend=nerfz", cwd=tmp_path, cache=tmp_path / "cache")
     assert out.returncode != 0
