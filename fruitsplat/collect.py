@@ -48,7 +48,7 @@ def override_values(overrides: str) -> dict[str, str]:
 def row_of(run: Path, root: Path) -> dict:
     m = json.loads((run / "metrics.json").read_text())
     stages = m.get("stages", {})
-    heldout = m.get("heldout") or {}  # empty when the run held out no views (fewer than holdout_every)
+    heldout = m.get("heldout") or {}  # empty when the run held out no views
     return {"run": str(run.relative_to(root)), "overrides": overrides_of(run), "backend": m.get("backend"),
             "count": m.get("count"), "truth": m.get("truth"), "precision": m.get("precision"),
             "recall": m.get("recall"), "f1": m.get("f1"),
@@ -83,9 +83,10 @@ def grid(rows: list[dict], row_key: str, col_key: str, title: str) -> str:
     cells: dict[tuple[str, str], list[str]] = {}
     for r in rows:
         values = override_values(r["overrides"])
-        if row_key not in values or col_key not in values:
-            raise SystemExit(f"fruitsplat-collect --grid: run {r['run']} has no override {row_key!r} and "
-                             f"{col_key!r} (its overrides: {r['overrides'] or 'none'})")
+        missing = [k for k in (row_key, col_key) if k not in values]
+        if missing:
+            raise SystemExit(f"fruitsplat-collect --grid: run {r['run']} has no override {' or '.join(missing)} "
+                             f"(its overrides: {r['overrides'] or 'none'})")
         text = "–" if r["f1"] is None else f"{r['f1']:.3f} ({r['count']} / {r['truth']})"
         cells.setdefault((values[row_key], values[col_key]), []).append(text)
     row_vals = sorted({k[0] for k in cells}, key=_sort_key)

@@ -149,8 +149,8 @@ def test_collect_grid_puts_each_run_in_its_cell_in_numeric_order():
     lines = grid(rows, "cameras.n_views", "cameras.resolution", "t").splitlines()
     assert lines[4] == "| cameras.n_views | cameras.resolution=128 | cameras.resolution=256 |"
     assert lines[6:] == ["| 5 | 0.400 (3 / 10) | 0.500 (4 / 10) |", "| 20 | 0.700 (7 / 10) | – |",
-                    "| 100 | – | 0.900 (9 / 10) |"]  # 5 < 20 < 100, not "100" < "20" < "5"
-    with pytest.raises(SystemExit, match="backend"):
+                         "| 100 | – | 0.900 (9 / 10) |"]  # 5 < 20 < 100, not "100" < "20" < "5"
+    with pytest.raises(SystemExit, match="no override backend "):
         grid(rows, "cameras.n_views", "backend", "t")
 
 

@@ -14,7 +14,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 
@@ -39,8 +39,7 @@ SPARSE = "sparse_pc.ply"
 
 
 def params_dict(scene: SceneParams, cameras: CameraParams, render: RenderParams) -> dict:
-    return plain({"version": GENERATOR_VERSION, "scene": asdict(scene), "cameras": asdict(cameras),
-                      "render": asdict(render)})
+    return plain({"version": GENERATOR_VERSION, "scene": scene, "cameras": cameras, "render": render})
 
 
 def cache_key(scene: SceneParams, cameras: CameraParams, render: RenderParams) -> str:
