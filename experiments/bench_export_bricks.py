@@ -26,7 +26,7 @@ from omegaconf import OmegaConf
 import fruitsplat  # noqa: F401  (import-order guard)
 from fruitsplat.backends import make_backend
 from fruitsplat.config import compose
-from fruitsplat.pipeline import export_stage, load_stage
+from fruitsplat.pipeline import export_stage, known_size, load_stage
 
 
 def run_conf(run_dir: Path):
@@ -47,13 +47,14 @@ def bench(run_dir: Path, bricks: list[int], repeats: int) -> dict:
     conf = run_conf(run_dir)
     capture = load_stage(conf)
     backend = make_backend(conf.backend, "cpu").load(run_dir / "model.pt")
+    size = known_size(conf, capture)  # the synthetic scenes know their fruit radius
     seconds = {b: [] for b in bricks}
     clouds, stats = {}, {}
     for _ in range(repeats):
         for b in bricks:
             c = replace(conf, export=replace(conf.export, brick_voxels=b, progress=False))
             t0 = time.perf_counter()
-            clouds[b], stats[b] = export_stage(backend, capture, c)
+            clouds[b], stats[b] = export_stage(backend, capture, c, size)
             seconds[b].append(time.perf_counter() - t0)
     ref = clouds[bricks[0]]
     same = all(np.array_equal(clouds[b].points, ref.points) and np.array_equal(clouds[b].fruit_prob, ref.fruit_prob)

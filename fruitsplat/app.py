@@ -36,6 +36,14 @@ def summarize(capture: Capture) -> str:
         f"roi          [{lo[0]:.3g}, {lo[1]:.3g}, {lo[2]:.3g}] .. [{hi[0]:.3g}, {hi[1]:.3g}, {hi[2]:.3g}]"
         f" (from {capture.source.get('roi', 'estimate')})",
     ]
+    frame = capture.source.get("frame")
+    if frame is not None:
+        angle = frame["ground_angle_deg"]
+        lines.append(f"frame        canonical: z up from the {frame['up_from']}"
+                     + ("" if angle is None else f" ({angle:.1f}° from the cameras' mean up)")
+                     + ", origin at the look-at point, unit = median camera distance")
+    else:
+        lines.append("frame        the input's")
     if capture.points is not None:
         lines.append(f"sparse pts   {len(capture.points)}")
     if capture.fruit is not None:

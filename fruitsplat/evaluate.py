@@ -15,6 +15,8 @@ from scipy.spatial.distance import cdist
 
 from fruitsplat.capture import Truth
 
+PAPER_GATE = 0.15  # the FruitNeRF code's greedy gate, in the dataset's own (input-frame) units
+
 
 @dataclass
 class Metrics:
@@ -62,7 +64,7 @@ def match_hungarian(pred: np.ndarray, truth: np.ndarray, gate: float) -> Metrics
     return _metrics(len(pred), len(truth), pairs, d, gate, "hungarian")
 
 
-def match_greedy(pred: np.ndarray, truth: np.ndarray, gate: float = 0.15) -> Metrics:
+def match_greedy(pred: np.ndarray, truth: np.ndarray, gate: float = PAPER_GATE) -> Metrics:
     """The paper's matching: each prediction in turn takes its nearest unmatched truth within `gate`."""
     pred, truth = np.asarray(pred).reshape(-1, 3), np.asarray(truth).reshape(-1, 3)
     d = cdist(pred, truth) if len(pred) and len(truth) else np.empty((len(pred), len(truth)))
@@ -86,7 +88,7 @@ def truth_centres(truth: Truth, min_views: int = 0) -> np.ndarray:
 
 
 def evaluate(pred: np.ndarray, truth: Truth, fruit_radius: float, gate_diameters: float = 1.0,
-             visible_min_views: int = 3, paper_gate: float = 0.15) -> dict[str, dict]:
+             visible_min_views: int = 3, paper_gate: float = PAPER_GATE) -> dict[str, dict]:
     """All metrics of a run: Hungarian vs all truth and vs visible truth, and the paper's greedy matching."""
     gate = gate_diameters * 2 * fruit_radius
     all_truth = truth_centres(truth)

@@ -10,6 +10,7 @@ import csv
 import hashlib
 import io
 import json
+import math
 import platform
 import resource
 import time
@@ -24,8 +25,11 @@ from fruitsplat.count import CountResult, count_fruit
 from fruitsplat.errors import ConfigError
 from fruitsplat.evaluate import evaluate
 from fruitsplat.export import ExportStats, FruitCloud, export_fruit_cloud, save_points
+from fruitsplat.frames import Similarity, opencv_to_opengl_c2w
 from fruitsplat.io.images import plain, write_bytes_atomic, write_json
+from fruitsplat.size import FruitSize
 
+CAMERAS = "cameras.json"
 CLUSTER_COLOURS = {"single": (0.2, 0.8, 0.2), "multi": (0.95, 0.6, 0.1), "merged": (0.2, 0.5, 1.0),
                    "pruned": (0.5, 0.5, 0.5)}
 NOISE_COLOUR = (0.85, 0.1, 0.1)
@@ -51,6 +55,7 @@ class RunResult:
     out_dir: Path | None = None
     warnings: list[str] = field(default_factory=list)
     masks: dict = field(default_factory=dict)  # the segmenter's masks against the dataset's (when both exist)
+    size: FruitSize | None = None  # the fruit radius used, in the capture's working frame
 
 
 def peak_rss_mb() -> float:
@@ -169,38 +174,115 @@ def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, pro
     return backend, report.eval, False
 
 
-def fruit_radius(conf, capture: Capture) -> float | None:
-    """The configured fruit radius, else the dataset's (synthetic scenes know it), else None (estimated)."""
-    if conf.fruit.radius:
-        return conf.fruit.radius
-    return capture.fruit.radius if capture.fruit is not None else None
+def known_size(conf, capture: Capture) -> FruitSize | None:
+    """The configured fruit radius (input-frame units), else the dataset's (synthetic scenes know it), else None."""
+    r = conf.fruit.radius
+    if r is not None:
+        if not (isinstance(r, (int, float)) and math.isfinite(r) and r > 0):
+            raise ConfigError(f"fruit.radius={r}: expected a length > 0 in the input frame's units, or null to measure it")
+        return FruitSize(r / capture.to_input.scale, "fruit.radius")
+    if capture.fruit is not None and capture.fruit.radius:
+        return FruitSize(capture.fruit.radius, "dataset")
+    return None
 
 
-def export_stage(backend, capture: Capture, conf) -> tuple[FruitCloud, ExportStats]:
+def measure_size(backend, capture: Capture, fruit) -> FruitSize:
+    """The fruit radius (working units) from the capture's masks and the fitted model's depth at them."""
+    from fruitsplat.size import measured_views, radius_from_masks
+
+    if capture.masks is None:
+        raise ConfigError("the fruit radius is unknown and the capture has no masks to measure it from; "
+                          "set fruit.radius (input-frame units) or fruit.size_m")
+    idx = measured_views(len(capture), fruit.estimate.views)
+    cams = capture.transformed(capture.to_input).cameras  # backends render input-frame cameras
+    depths = np.stack([backend.render(cams, int(i))["depth"] for i in idx]) / capture.to_input.scale
+    try:
+        r, blobs, spread = radius_from_masks(capture.masks[idx], depths, capture.cameras.fx[idx], fruit.axes,
+                                             fruit.estimate)
+    except ValueError as e:
+        raise ConfigError(f"fruit size: {e}") from None
+    return FruitSize(r, "masks+depth", blobs, round(spread, 3))
+
+
+def size_stage(backend, capture: Capture, conf) -> FruitSize:
+    """The fruit radius the export and the counter use, in the capture's working frame."""
+    size = known_size(conf, capture) or measure_size(backend, capture, conf.fruit)
+    if conf.fruit.size_m is not None:
+        if not conf.fruit.size_m > 0:
+            raise ConfigError(f"fruit.size_m={conf.fruit.size_m}: expected the fruit's long diameter in metres (> 0)")
+        size.metres_per_unit = conf.fruit.size_m / 2 / size.radius
+    return size
+
+
+def working_lengths(cfg, names: tuple[str, ...], to_input) -> object:
+    """A config whose absolute lengths `names` (input-frame units, 0: derived) are converted to working units."""
+    from dataclasses import replace
+
+    return replace(cfg, **{k: getattr(cfg, k) / to_input.scale for k in names if getattr(cfg, k)})
+
+
+def export_stage(backend, capture: Capture, conf, size: FruitSize) -> tuple[FruitCloud, ExportStats]:
+    """The fruit cloud in the capture's working frame."""
     field_, roi, to_world = backend.export_inputs(capture)
-    radius = fruit_radius(conf, capture)
-    if radius is None and not conf.export.voxel_size:
-        raise ConfigError("export: the fruit radius is unknown; set fruit.radius (world units) or export.voxel_size")
-    # the cloud comes back in the input's world frame, the frame of the capture as loaded
-    return export_fruit_cloud(field_, roi, conf.export, fruit_radius=radius, to_world=to_world)
+    export = working_lengths(conf.export, ("voxel_size",), capture.to_input)
+    return export_fruit_cloud(field_, roi, export, fruit_radius=size.radius, to_world=to_world)
 
 
-def count_stage(cloud: FruitCloud, capture: Capture, conf) -> CountResult:
-    return count_fruit(cloud, conf.fruit, conf.count, radius=fruit_radius(conf, capture))
+def count_stage(cloud: FruitCloud, capture: Capture, conf, size: FruitSize) -> CountResult:
+    count = working_lengths(conf.count, ("outlier_radius", "dbscan_eps", "merge_distance"), capture.to_input)
+    return count_fruit(cloud, conf.fruit, count, radius=size.radius)
+
+
+def cross_check_size(cloud: FruitCloud, conf, size: FruitSize, tolerance: float = 0.35) -> None:
+    """The counter's own reading of the fruit radius from the cloud beside a measured one; a warning when
+    they differ by more than `tolerance` (relative)."""
+    from fruitsplat.count.cascade import estimate_radius, sphere_fit_radius_ratio
+
+    try:
+        size.cloud_radius = estimate_radius(cloud, conf.count) / sphere_fit_radius_ratio(conf.fruit)
+    except ValueError:
+        return
+    ratio = size.cloud_radius / size.radius
+    if size.source == "masks+depth" and abs(ratio - 1) > tolerance:
+        warnings.warn(f"fruit size: the masks and depths give radius {size.radius:.4g}, the exported cloud "
+                      f"{size.cloud_radius:.4g} ({ratio:.2f}x; working units); set fruit.radius or fruit.size_m "
+                      "if the count looks off", stacklevel=2)
 
 
 def evaluate_stage(result: CountResult, capture: Capture, conf) -> dict | None:
+    """Metrics in the working frame; the match gate is the truth's fruit size, never the run's estimate."""
+    from fruitsplat.evaluate import PAPER_GATE
+
     if capture.truth is None:
         return None
-    radius = fruit_radius(conf, capture) or (result.params.radius if result.params else None)
-    return evaluate(result.centres, capture.truth, radius)
+    if capture.fruit is not None and capture.fruit.radius:
+        radius = capture.fruit.radius
+    else:
+        radius = float(np.median(capture.truth.radii.max(1)))
+    return evaluate(result.centres, capture.truth, radius, paper_gate=PAPER_GATE / capture.to_input.scale)
+
+
+def output_frame(capture: Capture, size: FruitSize) -> Similarity:
+    """Working frame -> the frame of the run's files: the input frame, in metres when fruit.size_m was given."""
+    if size.metres_per_unit is None:
+        return capture.to_input
+    return Similarity(size.metres_per_unit / capture.to_input.scale).compose(capture.to_input)
 
 
 # --- outputs -----------------------------------------------------------------------------------
-def write_clusters(path: Path, cloud: FruitCloud, result: CountResult) -> None:
-    """clusters.ply: the fruit cloud coloured by cluster kind, with a per-point `cluster` index (-1: removed)."""
+def write_clusters(path: Path, cloud: FruitCloud, result: CountResult, to_output: Similarity) -> None:
+    """clusters.ply: the fruit cloud (output frame) coloured by cluster kind, with a per-point `cluster` index
+    (-1: removed)."""
     labels, colours = cluster_colours(cloud, result)
-    save_points(path, cloud.points, colours, cluster=labels.astype(np.int32))
+    save_points(path, to_output.apply_points(cloud.points), colours, cluster=labels.astype(np.int32))
+
+
+def cameras_record(capture: Capture, to_output: Similarity) -> dict:
+    """cameras.json: every view's name and camera-to-world (OpenGL, as transforms.json) in the output frame,
+    so a run made in any frame can be aligned to another set of cameras (fruitsplat-evaluate)."""
+    c2w = opencv_to_opengl_c2w(capture.cameras.transformed(to_output).c2w)
+    return {"convention": "opengl camera-to-world, the frame of fruits.csv",
+            "frames": [{"name": n, "transform_matrix": m.tolist()} for n, m in zip(capture.names, c2w)]}
 
 
 def cluster_colours(cloud: FruitCloud, result: CountResult) -> tuple[np.ndarray, np.ndarray]:
@@ -212,14 +294,14 @@ def cluster_colours(cloud: FruitCloud, result: CountResult) -> tuple[np.ndarray,
     return labels, colours
 
 
-def fruits_table(result: CountResult, metrics: dict | None, capture: Capture) -> list[dict]:
-    """One row per counted fruit: centre (input world frame), its cluster's kind, and its truth match."""
+def fruits_table(result: CountResult, metrics: dict | None, capture: Capture, to_output: Similarity) -> list[dict]:
+    """One row per counted fruit: centre (output frame), its cluster's kind, and its truth match."""
     rows = []
     kinds = [c.kind for c in result.clusters for _ in range(c.k)]
     matched = {}
     if metrics is not None and capture.truth is not None:
         matched = match_map(result.centres, capture.truth, metrics["hungarian"]["gate"])
-    for i, (x, y, z) in enumerate(np.asarray(result.centres).reshape(-1, 3)):
+    for i, (x, y, z) in enumerate(to_output.apply_points(np.asarray(result.centres).reshape(-1, 3))):
         row = {"id": i, "x": float(x), "y": float(y), "z": float(z), "kind": kinds[i] if i < len(kinds) else ""}
         if capture.truth is not None:
             row["truth_id"] = matched.get(i, "")
@@ -286,6 +368,12 @@ def metrics_record(result: RunResult, conf) -> dict:
         "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
         "versions": versions(),
         "warnings": result.warnings,
+        # metrics' lengths (gates, match distances) are in the working frame; `to_output` maps it to the files'
+        "frame": {"working": "canonical" if result.capture.source.get("frame") else "input",
+                  "orientation": result.capture.source.get("frame"),
+                  "units": "metres" if result.size and result.size.metres_per_unit else "input",
+                  "to_output": output_frame(result.capture, result.size).matrix().tolist() if result.size else None},
+        "fruit_size": result.size.summary() if result.size else None,
     }
 
 
@@ -310,7 +398,8 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
         for w in seen:  # shown to the user and kept in metrics.json
             caught.append(f"{name}: {w.message}")
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
-        stages[name] = StageRecord(time.perf_counter() - t0, peak_rss_mb())
+        before = stages[name].seconds if name in stages else 0.0  # a stage may run in two parts
+        stages[name] = StageRecord(before + time.perf_counter() - t0, peak_rss_mb())
         return value
 
     dataset = timed("data", load_stage, conf)
@@ -326,16 +415,23 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
     backend.save(out_dir / "model.pt")
     if hasattr(backend, "save_ply"):  # splatting: the Gaussians for any 3DGS viewer
         backend.save_ply(out_dir / "gaussians.ply")
-    cloud, stats = timed("export", export_stage, backend, capture, conf)
-    count = timed("count", count_stage, cloud, capture, conf)
+    size = timed("size", size_stage, backend, capture, conf)
+    cloud, stats = timed("export", export_stage, backend, capture, conf, size)
+    count = timed("count", count_stage, cloud, capture, conf, size)
+    if size.source == "masks+depth":
+        timed("size", cross_check_size, cloud, conf, size)
     metrics = timed("evaluate", evaluate_stage, count, capture, conf)
-    result = RunResult(capture, backend, cloud, stats, count, metrics, stages, heldout, out_dir, caught, mask_scores)
+    result = RunResult(capture, backend, cloud, stats, count, metrics, stages, heldout, out_dir, caught, mask_scores,
+                       size)
 
-    save_points(out_dir / "fruit_points.ply", cloud.points, cloud.colors, fruit_prob=cloud.fruit_prob)
-    write_clusters(out_dir / "clusters.ply", cloud, count)
-    rows = fruits_table(count, metrics, capture)
+    to_output = output_frame(capture, size)
+    save_points(out_dir / "fruit_points.ply", to_output.apply_points(cloud.points), cloud.colors,
+                fruit_prob=cloud.fruit_prob)
+    write_clusters(out_dir / "clusters.ply", cloud, count, to_output)
+    rows = fruits_table(count, metrics, capture, to_output)
     header = ["id", "x", "y", "z", "kind"] + (["truth_id"] if capture.truth is not None else [])
     write_csv(out_dir / "fruits.csv", rows, header)
+    write_json(out_dir / CAMERAS, cameras_record(capture, to_output))
     record = metrics_record(result, conf)
     if recorder is not None:
         recorder.result(result, record)
@@ -355,6 +451,15 @@ def summary(result: RunResult) -> str:
     if result.masks:
         lines.append("masks        " + ", ".join(f"{k} {v:.3f}" for k, v in result.masks.items())
                      + " (segmenter vs the dataset's masks)")
+    if result.size is not None:
+        sz = result.size
+        scale = result.capture.to_input.scale
+        line = f"fruit size   radius {sz.radius * scale:.4g} input units ({sz.source}"
+        if sz.blobs:
+            line += f", {sz.blobs} mask blobs"
+        if sz.cloud_radius is not None:
+            line += f"; the cloud reads {sz.cloud_radius * scale:.4g}"
+        lines.append(line + ")" + ("; outputs in metres" if sz.metres_per_unit else ""))
     if result.heldout:
         lines.append("held-out     " + ", ".join(f"{k} {v:.3f}" for k, v in result.heldout.items()))
     lines.append("stages       " + ", ".join(f"{k} {v.seconds:.1f} s" + (" (reused)" if v.reused else "")

@@ -31,16 +31,23 @@ def dataset(tmp_path) -> tuple[Capture, Path]:
     return cap, tmp_path / "ds"
 
 
+def in_input_frame(cap: Capture) -> Capture:
+    """A capture loaded in its canonical working frame, expressed in the frame of its files."""
+    return cap.transformed(cap.to_input)
+
+
 def test_round_trip_is_lossless(dataset):
     cap, root = dataset
-    back = read_nerfstudio(root)
+    loaded = read_nerfstudio(root)
+    assert loaded.source["frame"]["up_from"] in ("ground", "cameras")  # no ROI given: the canonical frame
+    back = in_input_frame(loaded)
     assert back.names == cap.names
     np.testing.assert_allclose(back.cameras.c2w, cap.cameras.c2w, atol=1e-12)
     for key in ("fx", "fy", "cx", "cy"):
         np.testing.assert_allclose(getattr(back.cameras, key), getattr(cap.cameras, key))
     np.testing.assert_allclose(back.images, cap.images, atol=1e-6)
     np.testing.assert_array_equal(back.masks, cap.masks)
-    assert back.fruit == cap.fruit
+    assert back.fruit.name == cap.fruit.name and back.fruit.radius == pytest.approx(cap.fruit.radius, rel=1e-12)
 
 
 def test_round_trip_per_frame_intrinsics_and_applied_transform(tmp_path):
@@ -204,7 +211,7 @@ def test_read_colmap_model(tmp_path, model):
     write_nerfstudio(cap, tmp_path / "ds")
     write_colmap(cap, tmp_path / "ds" / "sparse" / "0", text=model == "colmap_txt")
     (tmp_path / "ds" / "transforms.json").unlink()
-    back = read_colmap(tmp_path / "ds")
+    back = in_input_frame(read_colmap(tmp_path / "ds"))
     assert back.names == cap.names
     np.testing.assert_allclose(back.cameras.c2w, cap.cameras.c2w, atol=1e-9)
     np.testing.assert_allclose(back.cameras.fx, cap.cameras.fx)

@@ -104,6 +104,17 @@ def model_frame(roi: ROI) -> Similarity:
     return Similarity(scale, np.eye(3), -scale * roi.centre)
 
 
+def model_frame_of(capture) -> Similarity:
+    """Input frame -> model frame for a capture in its working frame: the model frame is centred and scaled on
+    the capture's ROI, which is axis-aligned in the working frame (canonical or input, see fruitsplat.orient)."""
+    return model_frame(capture.roi).compose(capture.to_input.inverse())
+
+
+def working_to_model(to_model: Similarity, capture) -> Similarity:
+    """The capture's working frame -> the model frame, for a backend whose `to_model` maps the input frame."""
+    return to_model.compose(capture.to_input)
+
+
 def psnr(pred: torch.Tensor, target: torch.Tensor) -> float:
     mse = float(((pred - target) ** 2).mean())
     return 10 * math.log10(1.0 / max(mse, 1e-12))

@@ -11,6 +11,7 @@ from enum import Enum
 from typing import List, Optional
 
 from fruitsplat.segment.config import HsvRange
+from fruitsplat.size import SizeOptions
 
 
 class Fill(str, Enum):
@@ -29,7 +30,9 @@ class FruitConfig:
 
     name: str = "apple"
     shape: str = "sphere"  # sphere | ellipsoid | pear
-    radius: Optional[float] = None  # long semi-axis, world units
+    radius: Optional[float] = None  # long semi-axis, input-frame units; null: the dataset's, else measured
+    size_m: Optional[float] = None  # long diameter in metres, a hint that makes outputs metric (input frame in metres)
+    estimate: SizeOptions = field(default_factory=SizeOptions)  # measuring the radius from masks and depths
     axes: List[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])  # semi-axes relative to radius
     size_spread: float = 0.2  # expected relative size variation between fruit
     template_ply: Optional[str] = None  # a fruit scan (PLY, any scale: normalised to `radius`) instead of `shape`

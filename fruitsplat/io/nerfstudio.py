@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, List, Optional, Sequence
 
@@ -21,6 +21,7 @@ from fruitsplat.capture import ROI, Cameras, Capture, FruitSpec, Truth, estimate
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import DatasetError
 from fruitsplat.frames import Similarity, check_rigid, opencv_to_opengl_c2w, opengl_to_opencv_c2w
+from fruitsplat.orient import FrameMode, FrameOptions, place
 from fruitsplat.io.images import (
     match_mask_size,
     read_image,
@@ -47,7 +48,8 @@ class LoadOptions:
     undistort: bool = True  # False: refuse distorted cameras instead of undistorting them
     masks: bool = True  # False: ignore semantics/ even when present
     roi: Optional[List[float]] = None  # [xmin, ymin, zmin, xmax, ymax, zmax] overrides everything
-    roi_camera_fraction: float = 0.5  # see capture.estimate_roi
+    roi_camera_fraction: float = 0.5  # see capture.estimate_roi (data.frame.mode=input without an ROI)
+    frame: FrameOptions = field(default_factory=FrameOptions)  # the canonical frame and the ROI found in it
 
 
 def _load_json(path: Path) -> dict[str, Any]:
@@ -209,10 +211,35 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
     if not loaded_downscaled and opts.downscale > 1:
         capture = capture.downscaled(opts.downscale)
     if opts.roi is not None:
-        capture.roi = ROI.from_list(list(opts.roi))
-    elif "roi" not in capture.source:
-        capture.roi = estimate_roi(capture.cameras, capture.points, camera_fraction=opts.roi_camera_fraction)
-    return capture
+        try:
+            capture.roi = ROI.from_list(list(opts.roi))
+        except ValueError as e:
+            raise DatasetError(f"data.roi: {e}") from None
+        capture.source["roi"] = "data.roi"
+    return place_capture(capture, opts.frame, opts.roi_camera_fraction)
+
+
+def place_capture(capture: Capture, frame: FrameOptions, roi_camera_fraction: float = 0.5) -> Capture:
+    """The capture in its working frame with its ROI: the canonical frame (z up, the tree at the origin) unless the
+    dataset gives an ROI (data.roi or scene.json: axis-aligned in the input frame) or data.frame.mode=input."""
+    given = "roi" in capture.source
+    mode = frame.mode
+    if mode not in (FrameMode.auto, FrameMode.canonical, FrameMode.input):
+        raise DatasetError(f"data.frame.mode={mode!r}; expected auto, canonical or input")
+    if mode == FrameMode.input or (mode == FrameMode.auto and given):
+        if not given:
+            capture.roi = estimate_roi(capture.cameras, capture.points, camera_fraction=roi_camera_fraction)
+        return capture
+    try:
+        orientation, roi = place(capture.cameras, capture.points, frame)
+    except ValueError as e:
+        raise DatasetError(f"{capture.source.get('path', 'dataset')}: data.frame: {e}") from None
+    if given:  # a given ROI still bounds the tree; its box in the canonical frame holds it
+        roi = capture.roi.transformed(orientation.to_canonical)
+    placed = capture.transformed(orientation.to_canonical)
+    placed.roi = roi
+    placed.source = {**capture.source, "frame": orientation.summary()}
+    return placed
 
 
 def _read_points(root: Path, meta: dict) -> np.ndarray | None:

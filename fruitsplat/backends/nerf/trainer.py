@@ -18,7 +18,8 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from fruitsplat.backends.base import FitReport, NullRecorder, Recorder, evaluate_views, model_frame, modelled_box, psnr
+from fruitsplat.backends.base import (FitReport, NullRecorder, Recorder, evaluate_views, model_frame_of, modelled_box,
+                                     psnr, working_to_model)
 from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.backends.nerf.field import NerfField
 from fruitsplat.capture import ROI, Cameras, Capture
@@ -57,9 +58,9 @@ class NerfBackend:
         self.step = 0
 
     # --- set-up --------------------------------------------------------------------------------
-    def _build(self, roi_world: ROI) -> None:
-        self.to_model = model_frame(roi_world)
-        roi = roi_world.transformed(self.to_model)
+    def _build(self, capture: Capture) -> None:
+        self.to_model = model_frame_of(capture)
+        roi = capture.roi.transformed(working_to_model(self.to_model, capture))
         lo, hi = (torch.from_numpy(v) for v in modelled_box(roi, self.cfg.box_scale, self.cfg.box_below))
         self.field = NerfField(self.cfg, lo, hi).to(self.device)
 
@@ -100,15 +101,14 @@ class NerfBackend:
             seeded = cfg.sfm_init_alpha > 0 and capture.points is not None and len(capture.points) > 0
             if not seeded:  # nothing marks where matter is: start from fog (the saved config keeps the choice)
                 self.cfg = cfg = dataclasses.replace(cfg, init_alpha=cfg.init_alpha_unseeded)
-            self._build(capture.roi.transformed(capture.to_input))
+            self._build(capture)
             if seeded:
-                world = capture.to_input.apply_points(capture.points)
-                pts = torch.from_numpy(self.to_model.apply_points(world)).float()
+                pts = torch.from_numpy(working_to_model(self.to_model, capture).apply_points(capture.points)).float()
                 self.field.seed_density(pts, cfg.sfm_init_alpha, cfg.sfm_init_dilate)
         opt = self._optimizer()
         if resume is not None and getattr(self, "_opt_state", None):
             opt.load_state_dict(self._opt_state)
-        model_cap = capture.transformed(capture.to_input).transformed(self.to_model)
+        model_cap = capture.transformed(working_to_model(self.to_model, capture))
         origins, dirs = capture_rays(model_cap.cameras)
         colours = torch.from_numpy(model_cap.images.reshape(-1, 3)).float()
         targets = torch.from_numpy(masks.reshape(-1)).float() if masks is not None else None
@@ -204,9 +204,9 @@ class NerfBackend:
 
     # --- the Field the exporter samples --------------------------------------------------------
     def export_inputs(self, capture: Capture) -> tuple[NerfField, ROI, Similarity]:
-        """(field, ROI in the model frame, model -> input world similarity) for `export_fruit_cloud`."""
-        roi_world = capture.roi.transformed(capture.to_input)
-        return self.field, roi_world.transformed(self.to_model), self.to_model.inverse()
+        """(field, ROI in the model frame, model -> the capture's working frame) for `export_fruit_cloud`."""
+        to_model = working_to_model(self.to_model, capture)
+        return self.field, capture.roi.transformed(to_model), to_model.inverse()
 
     # --- checkpoints ---------------------------------------------------------------------------
     def save(self, path: str | Path, optimizer: torch.optim.Optimizer | None = None) -> Path:

@@ -20,7 +20,8 @@ from omegaconf import OmegaConf
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from fruitsplat.backends.base import FitReport, NullRecorder, Recorder, evaluate_views, model_frame, modelled_box, psnr
+from fruitsplat.backends.base import (FitReport, NullRecorder, Recorder, evaluate_views, model_frame_of, modelled_box,
+                                     psnr, working_to_model)
 from fruitsplat.backends.splat.config import SplatConfig
 from fruitsplat.backends.splat.field import FieldSettings, SplatField
 from fruitsplat.backends.splat.gaussians import Densifier, Gaussians, init_gaussians, sphere_points
@@ -150,12 +151,11 @@ class SplatBackend:
                           "not-fruit and the count will be 0", stacklevel=2)
         elif capture.masks.max() <= 0:
             warnings.warn("splat: the fruit masks contain no fruit pixels at all; the count will be 0", stacklevel=2)
-        world_cap = capture.transformed(capture.to_input)
         if resume is not None:
             self.load(resume, optimizer=True)
         else:
-            self.to_model = model_frame(world_cap.roi)
-        model_cap = world_cap.transformed(self.to_model)
+            self.to_model = model_frame_of(capture)
+        model_cap = capture.transformed(working_to_model(self.to_model, capture))
         if resume is None:
             self._build(model_cap, gen)
             self.gaussians.make_optimizers(cfg.lr, self.scene_scale)
@@ -270,9 +270,10 @@ class SplatBackend:
                           g.fruit_prob.detach(), rgb, bounds, settings)
 
     def export_inputs(self, capture: Capture) -> tuple[SplatField, ROI, Similarity]:
-        """(field, ROI in the model frame, model -> input world similarity) for `export_fruit_cloud`."""
-        roi = capture.roi.transformed(capture.to_input).transformed(self.to_model)
-        return self.field(roi), roi, self.to_model.inverse()
+        """(field, ROI in the model frame, model -> the capture's working frame) for `export_fruit_cloud`."""
+        to_model = working_to_model(self.to_model, capture)
+        roi = capture.roi.transformed(to_model)
+        return self.field(roi), roi, to_model.inverse()
 
     # --- checkpoints and files ---------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
