@@ -44,6 +44,24 @@ class Similarity:
         s = det ** (1.0 / 3.0)
         return Similarity(float(s), a / s, m[:3, 3].copy())
 
+    @staticmethod
+    def fit(src: np.ndarray, dst: np.ndarray) -> "Similarity":
+        """The least-squares similarity taking points src (M, 3) onto dst (M, 3) (Umeyama 1991; M >= 3, not collinear)."""
+        src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+        if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
+            raise ValueError(f"a similarity needs >= 3 matched 3D points, got {src.shape} and {dst.shape}")
+        mu_s, mu_d = src.mean(0), dst.mean(0)
+        xs, xd = src - mu_s, dst - mu_d
+        var = float((xs**2).sum() / len(src))
+        u, sv, vt = np.linalg.svd(xd.T @ xs / len(src))
+        if var <= 0 or sv[1] <= 1e-12 * sv[0]:
+            raise ValueError("the points are coincident or collinear; their similarity is not determined")
+        d = np.ones(3)
+        d[2] = np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0  # a rotation, never a reflection
+        rotation = u @ np.diag(d) @ vt
+        scale = float((sv * d).sum() / var)
+        return Similarity(scale, rotation, mu_d - scale * rotation @ mu_s)
+
     def matrix(self) -> np.ndarray:
         """4x4 homogeneous matrix."""
         m = np.eye(4)

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 TINY = ["scene.fruit.count=20", "scene.leaves.count=1000", "cameras.n_views=20", "cameras.resolution=64",
@@ -170,3 +171,37 @@ def test_segment_stage_from_the_command_line_caches_masks_and_scores_them(first_
     bad = fruitsplat(*TINY, "segment=colour", "stop_after=segment", cwd=work, cache=work / "cache")
     assert bad.returncode != 0
     assert all(name in bad.stderr for name in ("color", "unet", "grounded_sam", "files", "gt"))
+
+
+def test_count_does_not_depend_on_the_frame_the_dataset_comes_in(first_run):
+    """The tiny dataset with its poses, sparse points and truth moved by two random similarities (scale
+    0.1x and 10x) and no scene.json (no ROI, no radius, no z-up metres), as SfM would hand it over: the
+    canonical frame found from the data is the same for both, and so are the count and F1. Then
+    fruitsplat-evaluate scores a run against the original folder, whose truth is in another frame."""
+    from scipy.spatial.transform import Rotation
+
+    from fruitsplat.align import align_and_evaluate
+    from fruitsplat.frames import Similarity
+    from fruitsplat.synth.moved import moved_dataset
+
+    work, _ = first_run
+    original = next((work / "cache" / "synthetic").glob("*/transforms.json")).parent
+    runs = {}
+    for name, scale, seed in (("small", 0.1, 1), ("large", 10.0, 2)):
+        sim = Similarity(scale, Rotation.random(random_state=seed).as_matrix(), np.array([30.0, -7.0, 12.0]) * seed)
+        data = moved_dataset(original, work / f"moved_{name}", sim)
+        args = [a for a in TINY if not a.startswith(("scene.", "cameras.", "render."))]
+        out = fruitsplat(*args, "data=folder", f"data.path={data}", "fruit=apple", "threads=1", "record=false",
+                         f"hydra.run.dir=run_moved_{name}", cwd=work, cache=work / "cache")
+        assert out.returncode == 0, out.stderr[-3000:]
+        runs[name] = json.loads((work / f"run_moved_{name}" / "metrics.json").read_text())
+    small, large = runs["small"], runs["large"]
+    assert small["frame"]["working"] == "canonical" and small["fruit_size"]["source"] == "masks+depth"
+    assert small["truth"] == 20 and small["count"] > 0
+    # the two copies share one working frame, so they read the same radius from masks and depth (at 64 px an
+    # apple is ~1 px wide and the reading itself is rough: tests/test_size.py checks it on resolvable fruit)
+    assert small["fruit_size"]["radius"] == pytest.approx(large["fruit_size"]["radius"], rel=1e-6)
+    assert small["count"] == large["count"] and abs(small["f1"] - large["f1"]) <= 0.01
+    scored = align_and_evaluate(work / "run_moved_large", original)
+    assert scored["alignment"]["rms_residual_relative"] < 1e-6
+    assert scored["f1"] == pytest.approx(large["f1"], abs=0.01)

@@ -22,6 +22,7 @@ class NerfConfig:
     init_alpha_unseeded: float = 1e-2  # ... and without SfM points: a faint fog that gradients can shape
     sfm_init_alpha: float = 0.5  # > 0: grid vertices next to the capture's SfM points start at this alpha per step
     sfm_init_dilate: int = 1  # ... and so do vertices within this many cells of them
+    sfm_init_min_points: int = 1000  # fewer SfM points inside the ROI (all on the ground, say): start from fog instead
     samples_per_ray: int = 96  # stratified samples between the ray's box entry and exit
     rays_per_step: int = 2048
     steps: int = 1200

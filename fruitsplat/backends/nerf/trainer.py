@@ -98,7 +98,8 @@ class NerfBackend:
         if resume is not None:
             self.load(resume, optimizer=True)
         else:
-            seeded = cfg.sfm_init_alpha > 0 and capture.points is not None and len(capture.points) > 0
+            seeded = (cfg.sfm_init_alpha > 0 and capture.points is not None
+                      and int(capture.roi.contains(capture.points).sum()) >= cfg.sfm_init_min_points)
             if not seeded:  # nothing marks where matter is: start from fog (the saved config keeps the choice)
                 self.cfg = cfg = dataclasses.replace(cfg, init_alpha=cfg.init_alpha_unseeded)
             self._build(capture)

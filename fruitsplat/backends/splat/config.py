@@ -12,9 +12,10 @@ from fruitsplat.backends.splat.rasterize import RasterSettings
 
 @dataclass
 class InitConfig:
-    """Where the Gaussians start when the capture has no SfM points (else at the points)."""
+    """Where the Gaussians start: at the SfM points, topped up with random ones in the ROI where SfM found
+    little on the tree (foliage in small photos often gives no stable features: every point is on the ground)."""
 
-    n_box: int = 6000  # random Gaussians in the modelled box (the ROI grown like the NeRF's)
+    n_box: int = 6000  # at least this many Gaussians start inside the ROI: random ones make up what the SfM points lack
     box_scale: float = 1.5  # the box is the ROI grown by this factor sideways ...
     box_below: float = 0.5  # ... and down by this many ROI heights (the ground under the tree)
     n_background: int = 3000  # Gaussians on a sphere around the scene for sky and far ground

@@ -83,8 +83,10 @@ class SplatBackend:
         c = self.cfg.init
         rng = np.random.default_rng(self.cfg.seed)
         lo, hi = modelled_box(cap.roi, c.box_scale, c.box_below)
-        if cap.points is not None and len(cap.points) >= 4:
-            inner = cap.points
+        if cap.points is not None and len(cap.points):
+            n_fill = max(0, c.n_box - int(cap.roi.contains(cap.points).sum()))
+            roi_lo, roi_hi = np.asarray(cap.roi.lo), np.asarray(cap.roi.hi)
+            inner = np.concatenate([cap.points, roi_lo + rng.random((n_fill, 3)) * (roi_hi - roi_lo)])
         else:
             inner = lo + rng.random((c.n_box, 3)) * (hi - lo)
         far = np.linalg.norm(cap.cameras.centres - cap.roi.centre, axis=1).max()

@@ -1,0 +1,148 @@
+"""A finished run (any frame) + a dataset with ground truth -> the run's metrics against that truth.
+
+A run made from photos through SfM lives in SfM's frame; the truth of a synthetic capture (or of a
+surveyed real tree) lives in another. The two share their cameras: the run writes each view's pose
+(`cameras.json`), the truth folder has the true poses, matched by image name. The similarity between the
+frames is the least-squares fit of the camera centres (Umeyama); the run's fruit centres are mapped
+through it and scored with the same metrics as a synthetic run (`fruitsplat.evaluate`).
+
+    fruitsplat-evaluate RUN_DIR TRUTH_DIR     ->  RUN_DIR/evaluation.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from fruitsplat.errors import DatasetError, FruitsplatError
+from fruitsplat.evaluate import evaluate
+from fruitsplat.frames import Similarity, opengl_to_opencv_c2w
+from fruitsplat.io.images import write_json
+
+TRUE_CAMERAS = ("cameras_true.json", "transforms.json")  # first found: the truth folder's camera poses
+EVALUATION = "evaluation.json"
+
+
+def _json(path: Path, what: str) -> dict:
+    if not path.is_file():
+        raise DatasetError(f"{path}: file not found; expected {what}")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("frames"), list) and "fruits" not in data:
+        raise DatasetError(f"{path}: expected {what}")
+    return data
+
+
+def camera_centres(meta: dict, path: Path) -> dict[str, np.ndarray]:
+    """Image stem -> camera centre (3,), from a transforms.json-like {"frames": [...]} (file_path or name)."""
+    out = {}
+    for i, frame in enumerate(meta.get("frames") or []):
+        name = frame.get("name") or frame.get("file_path")
+        if name is None or "transform_matrix" not in frame:
+            raise DatasetError(f"{path} frame {i}: needs 'file_path' (or 'name') and 'transform_matrix'")
+        c2w = opengl_to_opencv_c2w(np.asarray(frame["transform_matrix"], dtype=np.float64))
+        out[Path(name).stem] = c2w[:3, 3]
+    return out
+
+
+def read_truth(truth_dir: Path):
+    """(Truth, fruit radius, true camera centres by image stem) of a dataset folder."""
+    from fruitsplat.capture import Truth
+
+    fruits_path = truth_dir / "fruits.json"
+    records = _json(fruits_path, "a fruits.json with a list under 'fruits'").get("fruits")
+    if not isinstance(records, list) or not records:
+        raise DatasetError(f"{fruits_path}: expected a non-empty list under 'fruits'")
+    try:
+        truth = Truth(ids=np.array([r["id"] for r in records], dtype=np.int64),
+                      centres=np.array([r["centre"] for r in records], dtype=np.float64).reshape(-1, 3),
+                      radii=np.array([r["radii"] for r in records], dtype=np.float64).reshape(-1, 3),
+                      on_tree=np.array([r.get("on_tree", True) for r in records], dtype=bool),
+                      in_roi=np.array([r.get("in_roi", True) for r in records], dtype=bool),
+                      n_views=np.array([r.get("n_views", 0) for r in records], dtype=np.int64))
+    except KeyError as e:
+        raise DatasetError(f"{fruits_path}: a fruit record lacks key {e}") from None
+    radius = float(np.median(truth.radii.max(1)))
+    scene_path = truth_dir / "scene.json"
+    if scene_path.is_file():
+        radius = float((json.loads(scene_path.read_text()).get("fruit") or {}).get("radius") or radius)
+    cam_path = next((truth_dir / n for n in TRUE_CAMERAS if (truth_dir / n).is_file()), None)
+    if cam_path is None:
+        raise DatasetError(f"{truth_dir}: no true camera poses ({' or '.join(TRUE_CAMERAS)})")
+    return truth, radius, camera_centres(_json(cam_path, "camera frames"), cam_path)
+
+
+def read_run(run_dir: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Fruit centres (K, 3) from fruits.csv and camera centres by image stem from cameras.json, both in the
+    run's output frame."""
+    csv_path = run_dir / "fruits.csv"
+    if not csv_path.is_file():
+        raise DatasetError(f"{csv_path}: file not found; expected a finished fruitsplat run folder")
+    with csv_path.open() as f:
+        try:
+            centres = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in csv.DictReader(f)])
+        except (KeyError, ValueError) as e:
+            raise DatasetError(f"{csv_path}: expected columns x, y, z with numbers ({e})") from None
+    cam_path = run_dir / "cameras.json"
+    return centres.reshape(-1, 3), camera_centres(_json(cam_path, "the run's cameras.json"), cam_path)
+
+
+def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:
+    """The run's metrics against the truth folder's fruit, after aligning the run's cameras to the true ones;
+    written to RUN_DIR/evaluation.json and returned."""
+    run_dir, truth_dir = Path(run_dir), Path(truth_dir)
+    truth, radius, true_cams = read_truth(truth_dir)
+    centres, run_cams = read_run(run_dir)
+    names = sorted(set(run_cams) & set(true_cams))
+    if len(names) < 3:
+        raise DatasetError(f"{run_dir}: only {len(names)} of the run's {len(run_cams)} views match a true camera "
+                           f"by image name in {truth_dir}; need at least 3")
+    src = np.stack([run_cams[n] for n in names])
+    dst = np.stack([true_cams[n] for n in names])
+    try:
+        sim = Similarity.fit(src, dst)
+    except ValueError as e:
+        raise DatasetError(f"{run_dir}: cannot align the run's cameras to the truth's: {e}") from None
+    residual = np.linalg.norm(sim.apply_points(src) - dst, axis=1)
+    spread = float(np.median(np.linalg.norm(dst - dst.mean(0), axis=1)))
+    metrics = evaluate(sim.apply_points(centres), truth, radius)
+    h = metrics["hungarian"]
+    out = {"count": h["count"], "truth": h["truth"], "precision": h["precision"], "recall": h["recall"],
+           "f1": h["f1"], "metrics": metrics,
+           "alignment": {"views": len(names), "run_views": len(run_cams), "scale": sim.scale,
+                         "to_truth": sim.matrix().tolist(), "rms_residual": float(np.sqrt((residual**2).mean())),
+                         "max_residual": float(residual.max()),
+                         "rms_residual_relative": float(np.sqrt((residual**2).mean())) / spread},
+           "truth_dir": str(truth_dir.resolve()), "fruit_radius": radius}
+    write_json(run_dir / EVALUATION, out)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description="Score a fruitsplat run made in any frame against a dataset with "
+                                 "ground truth (fruits.json + true cameras), aligning the cameras by image name.")
+    ap.add_argument("run_dir", type=Path, help="a finished run folder (fruits.csv, cameras.json)")
+    ap.add_argument("truth_dir", type=Path, help="a dataset folder with fruits.json and the true cameras")
+    args = ap.parse_args(argv)
+    try:
+        r = align_and_evaluate(args.run_dir, args.truth_dir)
+    except FruitsplatError as e:
+        print(f"fruitsplat-evaluate: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    a = r["alignment"]
+    print(f"count        {r['count']} (truth {r['truth']}): precision {r['precision']:.3f}, recall {r['recall']:.3f}, "
+          f"F1 {r['f1']:.3f}")
+    print(f"alignment    {a['views']} views, scale {a['scale']:.4g}, camera residual rms {a['rms_residual']:.3g} "
+          f"({100 * a['rms_residual_relative']:.2f}% of the cameras' spread), max {a['max_residual']:.3g}")
+    print(f"written      {args.run_dir / EVALUATION}")
+
+
+if __name__ == "__main__":
+    main()
