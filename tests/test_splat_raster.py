@@ -137,3 +137,24 @@ def test_empty_pixels_render_no_fruit_and_background():
     assert torch.all(img[..., 3] == 0) and torch.allclose(img[..., :3], bg[:3].expand_as(img[..., :3]))
     (img.sum() + alpha.sum()).backward()  # a view with nothing in it still trains: zero gradients, no error
     assert all(t.grad is None or float(t.grad.abs().max()) == 0.0 for t in leaves)
+
+
+def test_float32_alpha_stays_exact_for_long_gaussians_far_from_their_mean_on_a_4000_px_image():
+    """A row's log-alpha is expanded around its block's origin. For a streak thousands of pixels long seen far
+    from its mean the expansion's terms are ~1e5 and cancel, which float32 cannot carry: the coefficients are
+    formed in float64 even when the image is rendered in float32. Here a 45° streak through a 4000 × 4000 px
+    view is rendered in a 64 × 32 window 2,800 px from its mean (the dense reference cannot afford all 16 M pixels)."""
+    full = Camera(torch.eye(3), torch.zeros(3), fx=2000.0, fy=2000.0, cx=2000.0, cy=2000.0, width=4000, height=4000)
+    cam = full.crop(3000, 3000, 64, 32)
+    means = torch.tensor([[-2.0, -2.0, 4.0]])  # pixel (1000, 1000)
+    quats = torch.tensor([[math.cos(math.pi / 8), 0.0, 0.0, math.sin(math.pi / 8)]])  # long axis along the diagonal
+    scales = torch.tensor([[3.0, 0.004, 0.01]])  # 1,500 px long, 2 px thin
+    opacities = torch.tensor([0.9])
+    feats = torch.rand(1, 4, generator=torch.Generator().manual_seed(0))
+    s = RasterSettings()
+    args = (means, quats, scales, opacities, feats)
+    _, alpha_ref = reference_render(*args, cam, s, 3, torch.zeros(4))
+    cam32 = Camera(cam.R.float(), cam.t.float(), cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height)
+    _, alpha32 = fast_render(*(t.float() for t in args), cam32, s, 3, torch.zeros(4, dtype=torch.float32))
+    assert float(alpha_ref.max()) > 0.05
+    assert float((alpha32.double() - alpha_ref).abs().max()) < 1e-5 * float(alpha_ref.max())

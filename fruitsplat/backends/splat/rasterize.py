@@ -52,7 +52,7 @@ class Projected:
 
     ids: torch.Tensor  # (V,) long, index into the N Gaussians
     means2d: torch.Tensor  # (V, 2) pixels
-    conics: torch.Tensor  # (V, 3) inverse 2D covariance (a, b, c): [[a, b], [b, c]], 1/pixels²
+    conics: torch.Tensor  # (V, 3) inverse 2D covariance (a, b, c): [[a, b], [b, c]], 1/pixels², always float64
     depths: torch.Tensor  # (V,) camera z, model units
     opacities: torch.Tensor  # (V,)
     extents: torch.Tensor  # (V, 2) half width/height in pixels of the box where alpha >= alpha_min (no grad)
@@ -96,7 +96,10 @@ def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opac
     # Jacobian of the perspective projection at the (clamped) centre, times the world -> camera rotation
     jac = torch.stack([cam.fx / z, zero, -cam.fx * tx / z**2, zero, cam.fy / z, -cam.fy * ty / z**2], -1).reshape(-1, 2, 3)
     jw = _matmul3(jac, cam.R.to(means.dtype).expand(len(z), 3, 3))
-    sigma = covariances(quats.index_select(0, ids), scales.index_select(0, ids))
+    sigma = covariances(quats.index_select(0, ids).double(), scales.index_select(0, ids).double())
+    # float64 from the 3D covariance to the conic: a long, thin Gaussian's covariance is nearly singular
+    # (its thin variance is ~1e-6 of its long one, and a·c − b² cancels as much), which float32 cannot resolve
+    jw = jw.double()
     cov2d = _matmul3(_matmul3(jw, sigma), jw.transpose(-1, -2))
     a = cov2d[:, 0, 0] + settings.low_pass
     b = cov2d[:, 0, 1]
@@ -107,7 +110,7 @@ def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opac
     opa = opacities.index_select(0, ids)
     with torch.no_grad():  # opacity-aware extent: o·exp(-d²/2) >= alpha_min  <=>  d² <= 2 ln(o / alpha_min)
         d2 = (2 * torch.log(opa.clamp_max(settings.alpha_max) / settings.alpha_min)).clamp_min(0)
-        extents = torch.stack([torch.sqrt(d2 * a), torch.sqrt(d2 * c)], -1)
+        extents = torch.stack([torch.sqrt(d2 * a), torch.sqrt(d2 * c)], -1).to(means.dtype)
         m = means2d.detach()
         on_screen = ((m[:, 0] + extents[:, 0] > 0) & (m[:, 0] - extents[:, 0] < cam.width)
                      & (m[:, 1] + extents[:, 1] > 0) & (m[:, 1] - extents[:, 1] < cam.height) & (d2 > 0))
@@ -168,12 +171,14 @@ def _exponent_coefs(means2d, conics, opacities, rows, block, nbx: int, B: int) -
     With o = block origin − mean: log α = log opacity − ½ dᵀ conic d, d = o + (lx, ly), which expands to
     c0 + c1·lx + c2·ly + c3·lx² + c4·ly² + c5·lx·ly; the (P, R) exponent is then one matrix product.
     """
-    ca, cb, cc = (conics[:, j].index_select(0, rows) for j in range(3))
-    ox = (block % nbx).to(means2d.dtype) * B - means2d[:, 0].index_select(0, rows)
-    oy = (block // nbx).to(means2d.dtype) * B - means2d[:, 1].index_select(0, rows)
-    log_o = torch.log(opacities.index_select(0, rows))
+    dtype = means2d.dtype
+    # float64 for the expansion itself: far from the mean its terms are ~1e5 and cancel to a log-alpha of ~1
+    ca, cb, cc = (conics[:, j].index_select(0, rows).double() for j in range(3))
+    ox = (block % nbx).double() * B - means2d[:, 0].index_select(0, rows).double()
+    oy = (block // nbx).double() * B - means2d[:, 1].index_select(0, rows).double()
+    log_o = torch.log(opacities.index_select(0, rows)).double()
     return torch.stack([log_o - 0.5 * (ca * ox * ox + 2 * cb * ox * oy + cc * oy * oy),
-                        -(ca * ox + cb * oy), -(cb * ox + cc * oy), -0.5 * ca, -0.5 * cc, -cb])
+                        -(ca * ox + cb * oy), -(cb * ox + cc * oy), -0.5 * ca, -0.5 * cc, -cb]).to(dtype)
 
 
 def _pixel_basis(B: int, dtype, device) -> torch.Tensor:
