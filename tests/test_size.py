@@ -91,3 +91,24 @@ def test_evaluate_aligns_a_run_in_another_frame_to_the_truth(tmp_path):
     with pytest.raises(DatasetError, match="cameras.json"):
         (tmp_path / "run" / "cameras.json").unlink()
         align_and_evaluate(tmp_path / "run", tmp_path / "truth")
+
+
+def test_size_m_makes_the_output_frame_metric():
+    """With fruit.size_m the files are in the input frame's orientation and origin, in metres."""
+    from fruitsplat.config import compose
+    from fruitsplat.pipeline import known_size, output_frame, size_stage
+    from scenes import small_capture
+
+    cap = small_capture(n_views=4)  # radius 0.12 in its own frame
+    sim = Similarity(0.25, Rotation.random(random_state=1).as_matrix(), np.array([1.0, 2.0, 3.0]))
+    moved = cap.transformed(sim)  # working frame = moved, input frame = the original
+    conf = compose("config", ["fruit.size_m=0.08", "fruit.radius=0.12"])
+    size = size_stage(None, moved, conf)
+    assert size.source == "fruit.radius" and size.radius == pytest.approx(0.12 * 0.25)
+    out = output_frame(moved, size)
+    # the fruit's 0.12-unit radius in the input frame comes out as 0.04 m
+    assert out.scale * size.radius == pytest.approx(0.04)
+    p = np.random.default_rng(0).normal(size=(5, 3))  # working-frame points land at the input frame's, in metres
+    np.testing.assert_allclose(out.apply_points(p), moved.to_input.apply_points(p) * 0.04 / 0.12, atol=1e-12)
+    with pytest.raises(Exception, match="fruit.radius=-1"):
+        known_size(compose("config", ["fruit.radius=-1"]), moved)

@@ -9,6 +9,8 @@ undistort: true
 masks: true
 roi: null
 roi_camera_fraction: 0.5
+# frame: data.frame.mode=auto|canonical|input, .up=auto|cameras|ground, .roi_visible_fraction, ... (defaults in
+# fruitsplat.orient.FrameOptions): without an ROI the run works in a canonical frame found from the data
 views:
   mode: all
   n: null

@@ -9,6 +9,8 @@ undistort: true      # false: refuse cameras with lens distortion
 masks: true          # false: ignore semantics/ (masks come from a segmenter)
 roi: null            # [xmin, ymin, zmin, xmax, ymax, zmax]; null: scene.json, sparse points or cameras
 roi_camera_fraction: 0.5
+# frame: data.frame.mode=auto|canonical|input, .up=auto|cameras|ground, .roi_visible_fraction, ... (defaults in
+# fruitsplat.orient.FrameOptions): without an ROI the run works in a canonical frame found from the data
 views:
   mode: all          # all | first | every | random
   n: null

@@ -5,7 +5,8 @@ defaults:
 
 name: mango
 shape: ellipsoid
-radius: null
+radius: null             # input-frame units; null: the dataset's, else measured from masks and depth
+# size_m: 0.08           # optional long diameter in metres: makes outputs metric (fruit.estimate.*: the measurement)
 axes: [0.7, 0.6, 1.0]
 size_spread: 0.2
 template_ply: null
