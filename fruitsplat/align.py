@@ -35,7 +35,7 @@ def _json(path: Path, what: str) -> dict:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise DatasetError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("frames"), list) and "fruits" not in data:
+    if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
         raise DatasetError(f"{path}: expected {what}")
     return data
 
@@ -54,21 +54,14 @@ def camera_centres(meta: dict, path: Path) -> dict[str, np.ndarray]:
 
 def read_truth(truth_dir: Path):
     """(Truth, fruit radius, true camera centres by image stem) of a dataset folder."""
-    from fruitsplat.capture import Truth
+    from fruitsplat.io.nerfstudio import read_fruits
 
     fruits_path = truth_dir / "fruits.json"
-    records = _json(fruits_path, "a fruits.json with a list under 'fruits'").get("fruits")
-    if not isinstance(records, list) or not records:
-        raise DatasetError(f"{fruits_path}: expected a non-empty list under 'fruits'")
-    try:
-        truth = Truth(ids=np.array([r["id"] for r in records], dtype=np.int64),
-                      centres=np.array([r["centre"] for r in records], dtype=np.float64).reshape(-1, 3),
-                      radii=np.array([r["radii"] for r in records], dtype=np.float64).reshape(-1, 3),
-                      on_tree=np.array([r.get("on_tree", True) for r in records], dtype=bool),
-                      in_roi=np.array([r.get("in_roi", True) for r in records], dtype=bool),
-                      n_views=np.array([r.get("n_views", 0) for r in records], dtype=np.int64))
-    except KeyError as e:
-        raise DatasetError(f"{fruits_path}: a fruit record lacks key {e}") from None
+    if not fruits_path.is_file():
+        raise DatasetError(f"{fruits_path}: file not found; the truth folder needs the fruit of fruits.json")
+    truth = read_fruits(fruits_path)
+    if not len(truth.ids):
+        raise DatasetError(f"{fruits_path}: the list under 'fruits' is empty")
     radius = float(np.median(truth.radii.max(1)))
     scene_path = truth_dir / "scene.json"
     if scene_path.is_file():

@@ -274,20 +274,25 @@ def _attach_scene_files(capture: Capture, root: Path) -> None:
                                       tuple(f.get("axes", (1.0, 1.0, 1.0))))
         capture.source["scene"] = scene
     if fruits_path.is_file():
-        records = _load_json(fruits_path).get("fruits")
-        if not isinstance(records, list):
-            raise DatasetError(f"{fruits_path}: expected an object with a list under 'fruits'")
-        try:
-            capture.truth = Truth(
-                ids=np.array([r["id"] for r in records], dtype=np.int64),
-                centres=np.array([r["centre"] for r in records], dtype=np.float64).reshape(-1, 3),
-                radii=np.array([r["radii"] for r in records], dtype=np.float64).reshape(-1, 3),
-                on_tree=np.array([r["on_tree"] for r in records], dtype=bool),
-                in_roi=np.array([r["in_roi"] for r in records], dtype=bool),
-                n_views=np.array([r.get("n_views", 0) for r in records], dtype=np.int64),
-            )
-        except KeyError as e:
-            raise DatasetError(f"{fruits_path}: a fruit record lacks key {e}") from None
+        capture.truth = read_fruits(fruits_path)
+
+
+def read_fruits(path: Path) -> Truth:
+    """fruits.json ({"fruits": [{id, centre, radii, on_tree, in_roi, n_views}, ...]}) -> Truth."""
+    records = _load_json(path).get("fruits")
+    if not isinstance(records, list):
+        raise DatasetError(f"{path}: expected an object with a list under 'fruits'")
+    try:
+        return Truth(
+            ids=np.array([r["id"] for r in records], dtype=np.int64),
+            centres=np.array([r["centre"] for r in records], dtype=np.float64).reshape(-1, 3),
+            radii=np.array([r["radii"] for r in records], dtype=np.float64).reshape(-1, 3),
+            on_tree=np.array([r["on_tree"] for r in records], dtype=bool),
+            in_roi=np.array([r["in_roi"] for r in records], dtype=bool),
+            n_views=np.array([r.get("n_views", 0) for r in records], dtype=np.int64),
+        )
+    except KeyError as e:
+        raise DatasetError(f"{path}: a fruit record lacks key {e}") from None
 
 
 def source_frame(capture: Capture) -> Similarity:
