@@ -25,6 +25,7 @@ from fruitsplat.frames import Similarity, opengl_to_opencv_c2w
 from fruitsplat.io.images import write_json
 
 TRUE_CAMERAS = ("cameras_true.json", "transforms.json")  # first found: the truth folder's camera poses
+TRUE_SCENES = ("scene_true.json", "scene.json")  # first found: its fruit radius
 EVALUATION = "evaluation.json"
 
 
@@ -63,8 +64,8 @@ def read_truth(truth_dir: Path):
     if not len(truth.ids):
         raise DatasetError(f"{fruits_path}: the list under 'fruits' is empty")
     radius = float(np.median(truth.radii.max(1)))
-    scene_path = truth_dir / "scene.json"
-    if scene_path.is_file():
+    scene_path = next((truth_dir / n for n in TRUE_SCENES if (truth_dir / n).is_file()), None)
+    if scene_path is not None:
         radius = float((json.loads(scene_path.read_text()).get("fruit") or {}).get("radius") or radius)
     cam_path = next((truth_dir / n for n in TRUE_CAMERAS if (truth_dir / n).is_file()), None)
     if cam_path is None:

@@ -138,3 +138,51 @@ def test_sfm_registers_views_of_a_small_preset(tmp_path):
         write_image(unposed / "images" / name, im)
     report = run_sfm(unposed, SfMOptions(max_num_features=4000))
     assert report.n_registered >= 0.9 * 30
+
+
+def test_exif_orientation_turns_stored_pixels_upright(tmp_path):
+    from fruitsplat.io.images import read_image
+    from fruitsplat.synth.photo import photo_jpeg
+
+    upright = np.zeros((30, 40, 3), np.uint8)
+    upright[:10, :20] = (250, 20, 20)  # a red block top left: any wrong turn moves it
+    for orientation in (1, 3, 6, 8):
+        path = tmp_path / f"o{orientation}.jpg"
+        path.write_bytes(photo_jpeg(upright, orientation, 35.0, 35.0, 95))
+        back = read_image(path)
+        assert back.shape == (30, 40, 3), orientation
+        assert back[:10, :20, 0].mean() > 0.8 and back[20:, 20:, 0].mean() < 0.2, orientation
+
+
+def test_photo_capture_holds_only_photos_and_masks_for_the_loader(tmp_path):
+    """render=photo: upright-readable JPEGs with EXIF focal, masks aligned with them, no poses the loader
+    could read; the truth (fruits.json, cameras_true.json, scene_true.json) beside them."""
+    import json
+
+    from PIL import Image
+
+    from fruitsplat.io.images import read_image, read_mask
+
+    scene_p, cam_p, render_p = configs(*SMALL, "render=photo", "render.photo.width=128", "render.photo.height=96",
+                                       "render.photo.rotated_fraction=0.5", preset="lemon")
+    generate(scene_p, cam_p, render_p, tmp_path / "photos", progress=False)
+    root = tmp_path / "photos"
+    names = sorted(p.name for p in (root / "images").iterdir())
+    assert len(names) == 12 and all(n.endswith(".jpg") for n in names)
+    assert not (root / "transforms.json").exists() and not (root / "scene.json").exists()
+    truth = json.loads((root / "cameras_true.json").read_text())
+    orientations = {f["exif_orientation"] for f in truth["frames"]}
+    assert 1 in orientations and orientations & {6, 8}  # some shots are stored rotated
+    with Image.open(root / "images" / names[0]) as im:
+        assert im.getexif().get_ifd(0x8769)[0xA405] == round(cam_p.focal_mm / cam_p.sensor_mm * 36)
+    under, turned = [], []
+    for n in names:
+        image = read_image(root / "images" / n)
+        mask = read_mask(root / "semantics" / n.replace(".jpg", ".png"))
+        assert image.shape[:2] == mask.shape == (96, 128)
+        yellow = image[..., :2].mean(-1) - image[..., 2]
+        under.append(yellow[mask > 0.5].mean())
+        turned.append(yellow[mask[::-1, ::-1] > 0.5].mean())
+    # lemons are yellow: yellower under the masks where image and mask line up than under a turned mask
+    assert np.mean(under) > 1.5 * np.mean(turned)
+    assert truth["k1"] == render_p.photo.k1 and json.loads((root / "fruits.json").read_text())["fruits"]

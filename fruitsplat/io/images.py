@@ -2,7 +2,7 @@
 
 Mask rules (FruitNeRF layout): PNG masks may be 0/255 or 0/1 (anything > 1 is read as /255, 16-bit
 as /65535); JPG masks are binarised at > 125 because compression smears their edges; RGB masks use
-the first channel.
+the first channel. JPEG (and TIFF, WebP) images and masks are turned upright by their EXIF orientation.
 """
 
 from __future__ import annotations
@@ -22,16 +22,43 @@ from fruitsplat.errors import DatasetError
 
 JPEG_SUFFIXES = {".jpg", ".jpeg"}
 JPEG_MASK_THRESHOLD = 125
+EXIF_SUFFIXES = JPEG_SUFFIXES | {".tif", ".tiff", ".webp"}  # formats that carry an EXIF orientation
+
+
+# EXIF orientation -> the turns that make the stored pixels upright (mirrored orientations: flip first)
+UPRIGHT = {2: (True, None), 3: (False, cv2.ROTATE_180), 4: (True, cv2.ROTATE_180),
+           5: (True, cv2.ROTATE_90_COUNTERCLOCKWISE), 6: (False, cv2.ROTATE_90_CLOCKWISE),
+           7: (True, cv2.ROTATE_90_CLOCKWISE), 8: (False, cv2.ROTATE_90_COUNTERCLOCKWISE)}
+
+
+def exif_orientation(path: Path) -> int:
+    """The EXIF orientation tag of an image file (1, upright, when it has none); reads the header only."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return int(im.getexif().get(0x0112, 1))
+    except (UnidentifiedImageError, OSError, ValueError):
+        return 1
+
+
+def upright(image: np.ndarray, orientation: int) -> np.ndarray:
+    """Stored pixels (H, W, ...) -> the image as it is meant to be seen, given its EXIF orientation."""
+    flip, turn = UPRIGHT.get(orientation, (False, None))
+    if flip:
+        image = cv2.flip(image, 1)
+    return image if turn is None else cv2.rotate(image, turn)
 
 
 def _imread(path: Path, flags: int) -> np.ndarray:
+    """An image file's pixels, upright: cv2's IMREAD_UNCHANGED (needed for 16-bit and alpha) ignores EXIF."""
     if not path.is_file():
         raise DatasetError(f"{path}: file not found")
     data = np.fromfile(str(path), dtype=np.uint8)
     image = cv2.imdecode(data, flags) if data.size else None
     if image is None:
         raise DatasetError(f"{path}: not a readable image (corrupt or unsupported format)")
-    return image
+    return upright(image, exif_orientation(path)) if path.suffix.lower() in EXIF_SUFFIXES else image
 
 
 def read_image(path: Path) -> np.ndarray:

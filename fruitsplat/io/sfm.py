@@ -14,7 +14,9 @@ from enum import Enum
 from pathlib import Path
 from typing import List, Optional
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import DatasetError, SfMError
@@ -65,6 +67,49 @@ def list_images(image_dir: Path) -> list[str]:
     return names
 
 
+@dataclass
+class SfMImages:
+    """The upright, downscaled copies SfM matches on, and how to get back to the photos."""
+
+    folder: Path
+    full_sizes: dict[str, tuple[int, int]]  # name -> upright (width, height) of the photo
+    focal_px: float | None  # EXIF focal length in pixels of the copies (35 mm equivalent), if every photo has one
+
+
+def exif_focal_35mm(path: Path) -> float | None:
+    """The photo's 35 mm-equivalent focal length from EXIF, or None."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            value = im.getexif().get_ifd(0x8769).get(0xA405)
+    except (UnidentifiedImageError, OSError, ValueError):
+        return None
+    return float(value) if value else None
+
+
+def prepare_images(image_dir: Path, names: list[str], out: Path, max_size: int) -> SfMImages:
+    """Upright copies (EXIF orientation applied, as the loader reads them) with the long side at most `max_size`:
+    SfM on 2048 px photos matches as well at 1600 px and much faster, and COLMAP alone would not turn them."""
+    from fruitsplat.io.images import _imread, write_bytes_atomic
+
+    out.mkdir(parents=True, exist_ok=True)
+    sizes, focals = {}, []
+    for name in tqdm(names, desc="SfM: upright copies", unit="image", disable=len(names) < 20):
+        image = _imread(image_dir / name, cv2.IMREAD_COLOR)
+        h, w = image.shape[:2]
+        sizes[name] = (w, h)
+        factor = min(1.0, max_size / max(w, h))
+        if factor < 1.0:
+            image = cv2.resize(image, (round(w * factor), round(h * factor)), interpolation=cv2.INTER_AREA)
+        ok, data = cv2.imencode(".png", image)
+        write_bytes_atomic(out / name, data.tobytes())
+        f35 = exif_focal_35mm(image_dir / name)
+        focals.append(None if f35 is None else f35 / 36.0 * max(image.shape[:2]))
+    focal = float(np.median(focals)) if focals and all(f is not None for f in focals) else None
+    return SfMImages(out, sizes, focal)
+
+
 def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     """Reconstruct camera poses for `folder/images/` and write the dataset files next to them."""
     import pycolmap
@@ -80,6 +125,8 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     database = work / "database.db"
     start = time.perf_counter()
 
+    copies = prepare_images(image_dir, names, work / "images", opts.max_image_size)
+    sizes = {copies.full_sizes[n] for n in names}
     reader = pycolmap.ImageReaderOptions()
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = opts.max_image_size
@@ -98,10 +145,17 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
         mapping.ba_refine_extra_params = False
     else:
         reader.camera_model = opts.camera_model
-    mode = pycolmap.CameraMode.SINGLE if opts.single_camera else pycolmap.CameraMode.AUTO
+        if copies.focal_px is not None and opts.camera_model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
+            # the EXIF focal is a starting point that bundle adjustment refines, not a constraint
+            w, h = cv2.imread(str(copies.folder / names[0]), cv2.IMREAD_UNCHANGED).shape[1::-1]
+            extra = ",0" if opts.camera_model == "SIMPLE_RADIAL" else ""
+            reader.camera_params = f"{copies.focal_px},{w / 2},{h / 2}{extra}"
+            log.info("SfM: EXIF focal length %.1f px as the prior", copies.focal_px)
+    # one camera needs one image size: photos of mixed sizes each get their own
+    mode = pycolmap.CameraMode.SINGLE if opts.single_camera and len(sizes) == 1 else pycolmap.CameraMode.AUTO
 
     log.info("SfM: extracting SIFT features from %d images", len(names))
-    pycolmap.extract_features(database, image_dir, image_names=names, camera_mode=mode, reader_options=reader,
+    pycolmap.extract_features(database, copies.folder, image_names=names, camera_mode=mode, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
     log.info("SfM: %s matching", matcher.value)
     if matcher is Matcher.sequential:
@@ -111,7 +165,7 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     else:
         pycolmap.match_exhaustive(database, device=pycolmap.Device.cpu)
     log.info("SfM: incremental mapping")
-    models = pycolmap.incremental_mapping(database, image_dir, work / "sparse", options=mapping)
+    models = pycolmap.incremental_mapping(database, copies.folder, work / "sparse", options=mapping)
     n_registered = max((m.num_reg_images() for m in models.values()), default=0)
     seconds = time.perf_counter() - start
     needed = opts.min_registered_fraction * len(names)
@@ -123,6 +177,12 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
             "data.sfm.matcher=exhaustive usually help."
         )
     rec = max(models.values(), key=lambda m: m.num_reg_images())
+    full = {rec.image(i).camera_id: copies.full_sizes[rec.image(i).name] for i in rec.reg_image_ids()}
+    for camera_id, size in full.items():  # intrinsics of the copies -> of the photos the loader reads
+        camera = rec.camera(camera_id)
+        camera.rescale(*size)
+        if (camera.width, camera.height) != size:
+            raise SfMError(f"{root}: could not rescale SfM camera {camera_id} to the photos' {size[0]}x{size[1]}")
 
     model_dir = root / "sparse" / "0"
     staging = work / "best"

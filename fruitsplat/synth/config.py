@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import List
 
+from fruitsplat.synth.photo import PhotoParams
+
 
 class FruitShape(str, Enum):
     sphere = "sphere"
@@ -109,3 +111,4 @@ class RenderParams:
     sparse_noise_px: float = 0.5  # its reprojection error, pixels
     sparse_min_views: int = 2  # a point is kept when this many depth maps see it
     sparse_depth_tolerance: float = 0.01  # relative depth agreement that counts as "seen"
+    photo: PhotoParams = field(default_factory=PhotoParams)  # render=photo: JPEG photos for the SfM path

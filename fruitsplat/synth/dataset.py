@@ -14,7 +14,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
 
@@ -35,11 +35,16 @@ from fruitsplat.synth.sparse import simulated_sfm
 GENERATOR_VERSION = 4  # bump when the generator's output changes for the same config
 DEPTH_SCALE = 1e-3  # metres per depth-PNG unit
 CONTACT_SHEET = "contact_sheet.png"
+TRUE_CAMERAS = "cameras_true.json"  # render=photo: the truth a loader must not see
+TRUE_SCENE = "scene_true.json"
 SPARSE = "sparse_pc.ply"
 
 
 def params_dict(scene: SceneParams, cameras: CameraParams, render: RenderParams) -> dict:
-    return plain({"version": GENERATOR_VERSION, "scene": scene, "cameras": cameras, "render": render})
+    out = plain({"version": GENERATOR_VERSION, "scene": scene, "cameras": cameras, "render": render})
+    if not render.photo.enabled:  # datasets made before photos existed keep their cache keys
+        del out["render"]["photo"]
+    return out
 
 
 def cache_key(scene: SceneParams, cameras: CameraParams, render: RenderParams) -> str:
@@ -81,10 +86,15 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
         raise FileExistsError(f"{out}: a dataset exists already; pass overwrite=True to replace it")
     start = time.perf_counter()
     scene = build_scene(scene_p)
+    photo = render_p.photo
+    if photo.enabled:
+        camera_p = replace(camera_p, resolution=photo.width, aspect=photo.width / photo.height)
     cams = place_cameras(camera_p, scene.crown_centre, scene.crown_radii)
     renderer = Renderer(scene, render_p)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
+    if photo.enabled:
+        return _generate_photos(scene, cams, renderer, scene_p, camera_p, render_p, tmp, out, overwrite, progress, start)
     n = len(cams)
     images = np.empty((n, cams.height, cams.width, 3), np.float32)
     masks = np.empty((n, cams.height, cams.width), np.float32)
@@ -115,20 +125,34 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
         save_points(tmp / SPARSE, points, np.full((len(points), 3), 0.5, np.float32))
         extra["ply_file_path"] = SPARSE
     write_nerfstudio(capture, tmp, extra=extra, frame_extras=frame_extras)
-    write_json(tmp / FRUITS, {"fruits": [
+    write_json(tmp / FRUITS, fruit_records(scene, in_roi, n_views, f.name))
+    write_json(tmp / SCENE, scene_record(scene, scene_p, camera_p, render_p))
+    write_image(tmp / CONTACT_SHEET, contact_sheet(images, masks, render_p.contact_sheet_views))
+    _move_into_place(tmp, out, overwrite)
+    return _report(scene, in_roi, n_views, pixels, out, render_seconds)
+
+
+def fruit_records(scene: Scene, in_roi: np.ndarray, n_views: np.ndarray, name: str) -> dict:
+    """fruits.json content: every fruit of the scene with its pose, size and where it counts."""
+    fr = scene.fruit
+    return {"fruits": [
         {"id": k, "centre": fr.centres[k].round(6).tolist(), "radii": fr.radii[k].round(6).tolist(),
-         "rotation": fr.rotations[k].round(6).tolist(), "type": f.name, "on_tree": bool(fr.on_tree[k]),
+         "rotation": fr.rotations[k].round(6).tolist(), "type": name, "on_tree": bool(fr.on_tree[k]),
          "tree": "main" if fr.tree[k] == MAIN_TREE else "neighbour", "in_roi": bool(in_roi[k]),
          "n_views": int(n_views[k])}
         for k in range(len(fr))
-    ]})
-    write_json(tmp / SCENE, {
-        "generator": "fruitsplat.synth", **params_dict(scene_p, camera_p, render_p),
-        "seed": scene_p.seed, "roi": scene.roi.to_list(),
-        "fruit": {"name": f.name, "shape": capture.fruit.shape, "radius": f.radius, "axes": list(f.axes)},
-    })
-    sheet = contact_sheet(images, masks, render_p.contact_sheet_views)
-    write_image(tmp / CONTACT_SHEET, sheet)
+    ]}
+
+
+def scene_record(scene: Scene, scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParams) -> dict:
+    """scene.json content: the generator's params, the ROI and the fruit spec."""
+    f = scene_p.fruit
+    shape = f.shape.value if isinstance(f.shape, Enum) else f.shape
+    return {"generator": "fruitsplat.synth", **params_dict(scene_p, camera_p, render_p), "seed": scene_p.seed,
+            "roi": scene.roi.to_list(), "fruit": {"name": f.name, "shape": shape, "radius": f.radius, "axes": list(f.axes)}}
+
+
+def _move_into_place(tmp: Path, out: Path, overwrite: bool) -> None:
     if out.exists() and overwrite:
         shutil.rmtree(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -137,7 +161,45 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
     except OSError:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return _report(scene, in_roi, n_views, pixels, out, render_seconds)
+
+
+def _generate_photos(scene: Scene, cams, renderer: Renderer, scene_p: SceneParams, camera_p: CameraParams,
+                     render_p: RenderParams, tmp: Path, out: Path, overwrite: bool, progress: bool,
+                     start: float) -> SynthReport:
+    """render=photo: images/*.jpg and semantics/*.png only, as photos and their masks would come; the truth
+    goes where no loader looks (fruits.json, cameras_true.json, scene_true.json), so SfM has to find the rest."""
+    from fruitsplat.frames import opencv_to_opengl_c2w
+    from fruitsplat.io.images import write_mask
+    from fruitsplat.synth.photo import Photographer
+
+    photographer = Photographer(render_p.photo, cams, camera_p.focal_mm)
+    names = [f"view_{i:04d}" for i in range(len(cams))]
+    pixels = np.zeros((len(cams), len(scene.fruit)), np.int64)
+    small, small_masks, frames = [], [], []
+    for i in tqdm(range(len(cams)), desc=f"photograph {scene_p.fruit.name}", unit="photo", disable=not progress):
+        view = renderer.render(cams, i)
+        ids = view.instance[view.instance >= 0]
+        pixels[i] = np.bincount(ids, minlength=len(scene.fruit))
+        data, mask, orientation = photographer.shoot(i, view.rgb, view.mask)
+        write_bytes_atomic(tmp / "images" / f"{names[i]}.jpg", data)
+        write_mask(tmp / "semantics" / f"{names[i]}.png", mask)
+        frames.append({"file_path": f"images/{names[i]}.jpg", "exif_orientation": orientation,
+                       "transform_matrix": opencv_to_opengl_c2w(cams.c2w[i]).tolist()})
+        if i < render_p.contact_sheet_views:
+            size = (256, round(256 * cams.height / cams.width))
+            small.append(cv2.resize(view.rgb, size, interpolation=cv2.INTER_AREA))
+            small_masks.append(cv2.resize(view.mask, size, interpolation=cv2.INTER_AREA))
+    in_roi = scene.roi.contains(scene.fruit.centres)
+    n_views = (pixels >= render_p.min_visible_pixels).sum(0)
+    write_json(tmp / FRUITS, fruit_records(scene, in_roi, n_views, scene_p.fruit.name))
+    write_json(tmp / TRUE_CAMERAS, {
+        "camera_model": "OPENCV", "w": cams.width, "h": cams.height, "fl_x": float(cams.fx[0]), "fl_y": float(cams.fy[0]),
+        "cx": float(cams.cx[0]), "cy": float(cams.cy[0]), "k1": render_p.photo.k1, "frames": frames,
+        "note": "the true cameras (OpenGL camera-to-world, metres); no loader reads this file"})
+    write_json(tmp / TRUE_SCENE, scene_record(scene, scene_p, camera_p, render_p))
+    write_image(tmp / CONTACT_SHEET, contact_sheet(np.stack(small), np.stack(small_masks), len(small)))
+    _move_into_place(tmp, out, overwrite)
+    return _report(scene, in_roi, n_views, pixels, out, time.perf_counter() - start)
 
 
 def _report(scene: Scene, in_roi, n_views, pixels, path: Path, seconds: float, reused=False) -> SynthReport:
