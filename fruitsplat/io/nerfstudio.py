@@ -174,6 +174,13 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
             if mask is not None:
                 mask, _ = undistort(mask, K, dist, model, cv2.INTER_LINEAR)
             K = new_k
+        if opts.downscale > 1 and not loaded_downscaled:
+            # resized one photo at a time: 350 photos of 6000x4000 never sit in memory at full size together
+            size = (round(w / opts.downscale), round(h / opts.downscale))
+            K = np.diag([size[0] / w, size[1] / h, 1.0]) @ K
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+            if mask is not None:
+                mask = cv2.resize(mask, size, interpolation=cv2.INTER_AREA)
         images.append(image)
         masks.append(mask)
         c2ws.append(opengl_to_opencv_c2w(c2w_gl))
@@ -208,8 +215,6 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         },
     )
     _attach_scene_files(capture, root)
-    if not loaded_downscaled and opts.downscale > 1:
-        capture = capture.downscaled(opts.downscale)
     if opts.roi is not None:
         try:
             capture.roi = ROI.from_list(list(opts.roi))
