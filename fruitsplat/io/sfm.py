@@ -6,6 +6,8 @@ reads it directly and skips SfM.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import shutil
 import time
@@ -26,6 +28,7 @@ from fruitsplat.io.nerfstudio import TRANSFORMS
 
 log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
+MATCHED = "matched.json"  # in .sfm_work: written once features and matches are complete, with what they depend on
 
 
 class Matcher(str, Enum):
@@ -110,39 +113,21 @@ def prepare_images(image_dir: Path, names: list[str], out: Path, max_size: int) 
     return SfMImages(out, sizes, focal)
 
 
-def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
-    """Reconstruct camera poses for `folder/images/` and write the dataset files next to them."""
+def _extract_and_match(database: Path, copies: SfMImages, names: list[str], opts: SfMOptions) -> None:
+    """SIFT features of the upright copies and their matches, into the COLMAP database."""
     import pycolmap
 
-    opts = opts or SfMOptions()
-    root = Path(folder)
-    image_dir = root / "images"
-    names = list_images(image_dir)
-    matcher = Matcher(opts.matcher)
-    work = root / ".sfm_work"
-    shutil.rmtree(work, ignore_errors=True)  # a previous, interrupted run left a half-filled database
-    work.mkdir(parents=True)
-    database = work / "database.db"
-    start = time.perf_counter()
-
-    copies = prepare_images(image_dir, names, work / "images", opts.max_image_size)
     sizes = {copies.full_sizes[n] for n in names}
     reader = pycolmap.ImageReaderOptions()
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = opts.max_image_size
     extraction.sift.max_num_features = opts.max_num_features
     extraction.num_threads = opts.num_threads
-    mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.random_seed = opts.seed
-    mapping.num_threads = opts.num_threads
     if opts.intrinsics is not None:
         if len(opts.intrinsics) != 4:
             raise ValueError(f"data.sfm.intrinsics must be [fx, fy, cx, cy], got {list(opts.intrinsics)}")
         reader.camera_model = "PINHOLE"
         reader.camera_params = ",".join(str(float(x)) for x in opts.intrinsics)
-        mapping.ba_refine_focal_length = False
-        mapping.ba_refine_principal_point = False
-        mapping.ba_refine_extra_params = False
     else:
         reader.camera_model = opts.camera_model
         if copies.focal_px is not None and opts.camera_model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
@@ -153,10 +138,10 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
             log.info("SfM: EXIF focal length %.1f px as the prior", copies.focal_px)
     # one camera needs one image size: photos of mixed sizes each get their own
     mode = pycolmap.CameraMode.SINGLE if opts.single_camera and len(sizes) == 1 else pycolmap.CameraMode.AUTO
-
     log.info("SfM: extracting SIFT features from %d images", len(names))
     pycolmap.extract_features(database, copies.folder, image_names=names, camera_mode=mode, reader_options=reader,
                               extraction_options=extraction, device=pycolmap.Device.cpu)
+    matcher = Matcher(opts.matcher)
     log.info("SfM: %s matching", matcher.value)
     if matcher is Matcher.sequential:
         pairing = pycolmap.SequentialPairingOptions()
@@ -164,6 +149,61 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
         pycolmap.match_sequential(database, pairing_options=pairing, device=pycolmap.Device.cpu)
     else:
         pycolmap.match_exhaustive(database, device=pycolmap.Device.cpu)
+
+
+def matching_key(image_dir: Path, names: list[str], opts: SfMOptions) -> str:
+    """What the features and matches depend on: the photos (name, size, mtime) and the settings that shape them."""
+    photos = [(n, (image_dir / n).stat().st_size, (image_dir / n).stat().st_mtime_ns) for n in names]
+    settings = {k: getattr(opts, k) for k in ("matcher", "sequential_overlap", "camera_model", "single_camera",
+                                              "intrinsics", "max_image_size", "max_num_features")}
+    blob = json.dumps({"photos": photos, "settings": settings}, sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()
+
+
+def matched_before(work: Path, key: str) -> SfMImages | None:
+    """The copies of a run whose features and matches are complete for this key, else None."""
+    marker = work / MATCHED
+    if not marker.is_file() or not (work / "database.db").is_file():
+        return None
+    try:
+        meta = json.loads(marker.read_text())
+    except json.JSONDecodeError:
+        return None
+    if meta.get("key") != key:
+        return None
+    return SfMImages(work / "images", {k: tuple(v) for k, v in meta["full_sizes"].items()}, meta["focal_px"])
+
+
+def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
+    """Reconstruct camera poses for `folder/images/` and write the dataset files next to them."""
+    import pycolmap
+
+    opts = opts or SfMOptions()
+    root = Path(folder)
+    image_dir = root / "images"
+    names = list_images(image_dir)
+    matcher = Matcher(opts.matcher)
+    work = root / ".sfm_work"
+    database = work / "database.db"
+    start = time.perf_counter()
+    key = matching_key(image_dir, names, opts)
+    copies = matched_before(work, key)
+    if copies is None:
+        shutil.rmtree(work, ignore_errors=True)  # a previous, interrupted or other run left a half-filled database
+        work.mkdir(parents=True)
+        copies = prepare_images(image_dir, names, work / "images", opts.max_image_size)
+        _extract_and_match(database, copies, names, opts)
+        write_json(work / MATCHED, {"key": key, "full_sizes": copies.full_sizes, "focal_px": copies.focal_px})
+    else:
+        log.info("SfM: features and matches of an earlier run of these photos and settings reused")
+    shutil.rmtree(work / "sparse", ignore_errors=True)
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.random_seed = opts.seed
+    mapping.num_threads = opts.num_threads
+    if opts.intrinsics is not None:
+        mapping.ba_refine_focal_length = False
+        mapping.ba_refine_principal_point = False
+        mapping.ba_refine_extra_params = False
     log.info("SfM: incremental mapping")
     models = pycolmap.incremental_mapping(database, copies.folder, work / "sparse", options=mapping)
     n_registered = max((m.num_reg_images() for m in models.values()), default=0)
