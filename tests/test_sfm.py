@@ -66,3 +66,25 @@ def test_sfm_fails_loudly_when_too_few_images_register(tmp_path):
     with pytest.raises(SfMError, match=r"registered \d+ of 4 images"):
         run_sfm(tmp_path, SfMOptions(max_num_features=500))
     assert not (tmp_path / "transforms.json").exists()
+
+
+def test_a_failed_sfm_keeps_its_matches_for_a_rerun_but_not_for_changed_photos(tmp_path, caplog):
+    """Features and matches are the slow part (12 min for 100 photos of 2048 px): a rerun with other mapping
+    settings starts at the mapper, unless a photo changed."""
+    import logging
+
+    rng = np.random.default_rng(1)
+    for i in range(4):
+        write_image(tmp_path / "images" / f"noise_{i}.png", rng.random((120, 160, 3)))
+    opts = SfMOptions(max_num_features=500)
+    with pytest.raises(SfMError):
+        run_sfm(tmp_path, opts)
+    assert (tmp_path / ".sfm_work" / "matched.json").is_file()
+    with caplog.at_level(logging.INFO, logger="fruitsplat.io.sfm"), pytest.raises(SfMError):
+        run_sfm(tmp_path, SfMOptions(max_num_features=500, min_registered_fraction=0.9))
+    assert "reused" in caplog.text
+    caplog.clear()
+    write_image(tmp_path / "images" / "noise_0.png", rng.random((120, 160, 3)))  # new content, new mtime
+    with caplog.at_level(logging.INFO, logger="fruitsplat.io.sfm"), pytest.raises(SfMError):
+        run_sfm(tmp_path, opts)
+    assert "reused" not in caplog.text and "extracting SIFT features" in caplog.text
