@@ -182,6 +182,20 @@ def test_distortion_is_undistorted_or_refused(dataset):
     assert und.masks.min() >= 0 and und.masks.max() <= 1
 
 
+@pytest.mark.parametrize("downscale", [1, 2])
+def test_masks_from_another_folder_are_undistorted_and_resized_like_the_dataset_own(dataset, downscale):
+    """segment=files segment.path=DIR: masks made on the photo files (distorted, full size) must land on the
+    capture's undistorted, downscaled images exactly as the dataset's own semantics/ do."""
+    from fruitsplat.segment.stage import read_mask_folder
+
+    cap, root = dataset
+    _edit_transforms(root, lambda m: m.update(camera_model="OPENCV", k1=-0.2, k2=0.05))
+    loaded = read_nerfstudio(root, LoadOptions(downscale=downscale))
+    external = read_mask_folder(root / "semantics", loaded)
+    np.testing.assert_allclose(external, loaded.masks, atol=1e-6)
+    assert np.abs(loaded.masks - cap.downscaled(downscale).masks).max() > 0.1  # undistortion moved them
+
+
 def test_opencv_opengl_and_colmap_projections_agree(tmp_path):
     import pycolmap
 

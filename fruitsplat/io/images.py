@@ -106,6 +106,21 @@ def match_mask_size(mask: np.ndarray, shape_hw: tuple[int, int], path: Path) -> 
     return resized, f"{path}: mask is {mw}x{mh}, image is {w}x{h}; resized the mask (nearest-neighbour)"
 
 
+def conform_mask(mask: np.ndarray, geometry: dict | None, shape_hw: tuple[int, int], path: Path
+                 ) -> tuple[np.ndarray, str | None]:
+    """A mask made on the photo file (its size, its lens) -> the capture's image: undistorted and area-resized the
+    way the loader treated the photo (`geometry`: size [w, h], K, dist, model of the file as read). Masks of
+    any other size go through `match_mask_size`."""
+    if geometry is None or list(mask.shape[::-1]) != list(geometry["size"]):
+        return match_mask_size(mask, shape_hw, path)
+    if any(v != 0.0 for v in geometry["dist"].values()):
+        mask, _ = undistort(mask, np.asarray(geometry["K"]), geometry["dist"], geometry["model"], cv2.INTER_LINEAR)
+    h, w = shape_hw
+    if mask.shape != (h, w):
+        mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_AREA)  # the fruit fraction, like the images
+    return mask, None
+
+
 def to_uint8(image: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(np.asarray(image) * 255.0), 0, 255).astype(np.uint8)
 

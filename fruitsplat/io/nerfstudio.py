@@ -116,6 +116,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         use_masks = False
 
     images, masks, c2ws, intr, names, notes = [], [], [], [], [], []
+    geometries = {}  # image name -> how its file became the capture's image, for masks from elsewhere
     missing_masks = []
     for idx, frame in enumerate(frames):
         where = f"{tf_path} frame {idx}"
@@ -164,6 +165,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
                     notes.append(note)
 
         dist = {k: float(frame.get(k, meta.get(k, 0.0))) for k in DISTORTION_KEYS}
+        geometry = {"size": [w, h], "K": K.tolist(), "dist": dist, "model": model}
         if model in DISTORTED_MODELS and any(v != 0.0 for v in dist.values()):
             if not opts.undistort:
                 raise DatasetError(
@@ -186,6 +188,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         c2ws.append(opengl_to_opencv_c2w(c2w_gl))
         intr.append((K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
         names.append(str(Path(*Path(rel).parts[1:])) if len(Path(rel).parts) > 1 else rel)
+        geometries[names[-1]] = geometry
 
     if missing_masks:
         shown = ", ".join(missing_masks[:5]) + (f" and {len(missing_masks) - 5} more" if len(missing_masks) > 5 else "")
@@ -212,6 +215,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
             "format": "nerfstudio",
             "applied_transform": meta.get("applied_transform"),
             "applied_scale": meta.get("applied_scale"),
+            "image_geometry": geometries,
         },
     )
     _attach_scene_files(capture, root)

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from fruitsplat.capture import Capture
 from fruitsplat.errors import ConfigError, DatasetError
-from fruitsplat.io.images import match_mask_size, plain, read_mask, write_json, write_mask
+from fruitsplat.io.images import conform_mask, plain, read_mask, write_json, write_mask
 from fruitsplat.segment.config import (
     SEGMENTERS,
     ColorSegmentConfig,
@@ -101,7 +101,8 @@ def read_mask_folder(folder: Path, capture: Capture) -> np.ndarray:
         if found is None:
             missing.append(name)
             continue
-        mask, note = match_mask_size(read_mask(found), (capture.height, capture.width), found)
+        geometry = capture.source.get("image_geometry", {}).get(name)
+        mask, note = conform_mask(read_mask(found), geometry, (capture.height, capture.width), found)
         if note:
             warnings.warn(note, stacklevel=2)
         masks.append(mask)
