@@ -1,8 +1,9 @@
 """Rerun recordings: a run's capture, training curves, renders, clouds, clusters and metrics -> run.rrd.
 
 The only module that imports rerun, so a run with `record=false` never loads it. Entity layout:
-`world/` (input world frame: cameras, ROI, clouds, centres), `curves/` (scalars over the `step`
-timeline), `heldout/` (renders of the first held-out view), `summary` (metrics as Markdown).
+`world/` (the capture's working frame, z up when it is the canonical one: cameras, ROI, clouds,
+centres), `curves/` (scalars over the `step` timeline), `heldout/` (renders of the first held-out
+view), `summary` (metrics as Markdown).
 """
 
 from __future__ import annotations
