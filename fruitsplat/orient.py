@@ -165,7 +165,7 @@ def visible_fraction(cameras: Cameras, points: np.ndarray) -> np.ndarray:
 
 def crown_roi(cameras: Cameras, ground_height: float | None, opts: FrameOptions | None = None) -> ROI:
     """The ROI in the canonical frame: the box of the space inside the images of `roi_visible_fraction`
-    of the views, from `roi_ground_clearance` above the ground (or the lowest camera's height) upward."""
+    of the views, from `roi_ground_clearance` above the ground (when one was found) upward."""
     opts = opts or FrameOptions()
     reach = float(np.median(np.linalg.norm(cameras.centres, axis=1)))  # 1 in a canonical frame
     axis = np.linspace(-reach, reach, opts.roi_grid)
@@ -177,9 +177,8 @@ def crown_roi(cameras: Cameras, ground_height: float | None, opts: FrameOptions 
                          "the cameras do not look at one common region (set data.roi)")
     cell = axis[1] - axis[0]
     lo, hi = inside.min(0) - cell / 2, inside.max(0) + cell / 2
-    floor = ground_height if ground_height is not None else None
-    if floor is not None:
-        lo[2] = max(lo[2], floor + opts.roi_ground_clearance * reach)
+    if ground_height is not None:
+        lo[2] = max(lo[2], ground_height + opts.roi_ground_clearance * reach)
     if not np.all(hi > lo):
         raise ValueError("the region every view sees lies below the ground; set data.roi")
     return ROI(tuple(lo), tuple(hi))
