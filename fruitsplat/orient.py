@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 
@@ -26,18 +27,24 @@ from fruitsplat.capture import ROI, Cameras, nearest_point_to_axes
 from fruitsplat.frames import Similarity
 
 
-class FrameMode:
+class FrameMode(str, Enum):
     auto = "auto"  # canonical when the dataset gives no ROI (an ROI is axis-aligned in the frame it came in)
     canonical = "canonical"
     input = "input"
+
+
+class UpFrom(str, Enum):
+    auto = "auto"  # the ground plane where it agrees with the cameras, else the cameras
+    cameras = "cameras"
+    ground = "ground"
 
 
 @dataclass
 class FrameOptions:
     """Mirrors `data.frame` (conf/data/*.yaml): how the canonical frame and the ROI are found."""
 
-    mode: str = FrameMode.auto  # auto | canonical | input
-    up: str = "auto"  # auto: the ground plane where it agrees with the cameras, else the cameras | cameras | ground
+    mode: FrameMode = FrameMode.auto  # auto | canonical | input
+    up: UpFrom = UpFrom.auto  # auto | cameras | ground
     ground_max_angle_deg: float = 25.0  # a plane tilted more than this from the cameras' up is not the ground
     ground_inlier_distance: float = 0.01  # RANSAC inlier band, fraction of the median camera distance
     ground_min_fraction: float = 0.05  # the ground plane must hold at least this fraction of the sparse points
@@ -139,9 +146,9 @@ def orient(cameras: Cameras, points: np.ndarray | None, opts: FrameOptions | Non
     unit = float(np.median(np.linalg.norm(cameras.centres - centre, axis=1)))
     if not np.isfinite(unit) or unit <= 0:
         raise ValueError("the cameras all sit at the point they look at; the capture has no scale")
-    ground = None if opts.up == "cameras" else fit_ground(points, up_cams, unit, opts)
+    ground = None if UpFrom(opts.up) is UpFrom.cameras else fit_ground(points, up_cams, unit, opts)
     angle = None if ground is None else float(np.degrees(np.arccos(np.clip(ground.normal @ up_cams, -1, 1))))
-    if opts.up == "ground" and ground is None:
+    if UpFrom(opts.up) is UpFrom.ground and ground is None:
         raise ValueError("data.frame.up=ground but no ground plane was found in the sparse points")
     up, up_from = (ground.normal, "ground") if ground is not None else (up_cams, "cameras")
     x = cameras.centres[0] - centre

@@ -232,10 +232,11 @@ def place_capture(capture: Capture, frame: FrameOptions, roi_camera_fraction: fl
     """The capture in its working frame with its ROI: the canonical frame (z up, the tree at the origin) unless the
     dataset gives an ROI (data.roi or scene.json: axis-aligned in the input frame) or data.frame.mode=input."""
     given = "roi" in capture.source
-    mode = frame.mode
-    if mode not in (FrameMode.auto, FrameMode.canonical, FrameMode.input):
-        raise DatasetError(f"data.frame.mode={mode!r}; expected auto, canonical or input")
-    if mode == FrameMode.input or (mode == FrameMode.auto and given):
+    try:
+        mode = FrameMode(frame.mode)
+    except ValueError:
+        raise DatasetError(f"data.frame.mode={frame.mode!r}; expected auto, canonical or input") from None
+    if mode is FrameMode.input or (mode is FrameMode.auto and given):
         if not given:
             capture.roi = estimate_roi(capture.cameras, capture.points, camera_fraction=roi_camera_fraction)
         return capture
