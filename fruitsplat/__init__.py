@@ -1,6 +1,6 @@
 """fruitsplat: posed photos + fruit masks -> semantic radiance field -> fruit point cloud -> 3D fruit count."""
 
-# Import order guard (DESIGN §11): if pycolmap is imported before numpy and cv2, later PNG writes can
+# Import order guard: if pycolmap is imported before numpy and cv2, later PNG writes can
 # abort the process and glog's crash handler then hangs forever. Importing them here, before any
 # module of ours can import pycolmap, makes the safe order hold for every user of the package.
 import numpy  # noqa: F401  (must precede pycolmap)

@@ -1,4 +1,4 @@
-# Semantic NeRF, CPU default (DESIGN §7): dense grids + occupancy skipping; every knob of NerfConfig.
+# Semantic NeRF, CPU default (README, "Backends"): dense grids + occupancy skipping; every knob of NerfConfig.
 defaults:
   - nerf_schema
 

@@ -1,4 +1,4 @@
-# Semantic Gaussian splatting, CPU default (DESIGN §8): every knob of SplatConfig.
+# Semantic Gaussian splatting, CPU default (README, "Backends"): every knob of SplatConfig.
 # Coarse-to-fine: 1/4 resolution, then 1/2, then full resolution on random crops (a constant step cost).
 defaults:
   - splat_schema

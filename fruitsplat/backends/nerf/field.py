@@ -1,6 +1,6 @@
 """The semantic radiance field: points (M, 3) in the model frame -> density, colour, fruit logit; and volume rendering.
 
-DVGO-style (DESIGN §7): a dense density grid; colour = sigmoid(base colour grid + a view-dependent MLP on a
+DVGO-style: a dense density grid; colour = sigmoid(base colour grid + a view-dependent MLP on a
 feature grid); a fruit head on its own grid plus the *detached* colour features, so the fruit loss can never
 move geometry or colour. Fruit logits are composited with detached weights.
 

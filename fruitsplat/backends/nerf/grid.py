@@ -1,7 +1,7 @@
 """Dense voxel grids with trilinear interpolation by an 8-corner gather: points (M, 3) in [-1, 1]³ -> features (M, C).
 
 `index_select` on a flattened (cells, C) table and a weighted sum is faster on CPU than 3D
-`grid_sample` (DESIGN §7: 0.65 vs 1.0 s per step) and its backward is a plain index_add.
+`grid_sample` (0.65 vs 1.0 s per step when measured) and its backward is a plain index_add.
 """
 
 from __future__ import annotations

@@ -71,7 +71,7 @@ class NerfBackend:
         heads = (f.color_mlp, f.fruit_mlp, f.background) if f.feat_channels else (f.fruit_mlp, f.background)
         mlps = [p for m in heads for p in m.parameters()]
         groups = [{"params": grids, "lr": self.cfg.lr_grid}, {"params": mlps, "lr": self.cfg.lr_mlp}]
-        try:  # fused Adam is ~5x faster on CPU for grids of millions of parameters (DESIGN §7)
+        try:  # fused Adam is ~5x faster on CPU for grids of millions of parameters
             return torch.optim.Adam(groups, betas=(0.9, 0.99), fused=True)
         except (RuntimeError, TypeError):
             return torch.optim.Adam(groups, betas=(0.9, 0.99))

@@ -3,7 +3,7 @@
 density(x) = Σᵢ σᵢ·exp(−½ dᵀΣᵢ⁻¹d), d = x − μᵢ, with the peak σᵢ chosen so that a ray crossing Gaussian i
 along its thinnest axis gathers its opacity: σᵢ·√(2π)·sᵢ,min = −ln(1 − oᵢ). That makes σ a density in
 1 / length like the NeRF's, so one export threshold serves both. fruit_prob and rgb are the same weights
-applied to each Gaussian's sigmoid(fruit logit) and colour, divided by the density (DESIGN §8).
+applied to each Gaussian's sigmoid(fruit logit) and colour, divided by the density.
 
 Gaussians are found through a hierarchy of uniform grids (cells `level_factor`× larger per level): each Gaussian
 is listed in the cells its cutoff box meets on the finest level where that is at most `max_cells`

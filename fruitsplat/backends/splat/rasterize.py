@@ -3,7 +3,7 @@
 A functional API in the manner of gsplat, in pure PyTorch (CPU or CUDA tensors). `project` maps 3D
 Gaussians to screen-space ellipses (autograd); `rasterize` bins them into B×B pixel blocks, sorts each
 block's rows by depth and alpha-composites them with a hand-written backward (`_Composite`), which is
-what makes it fast enough on a CPU (DESIGN §8). Pixel (row i, column j) has its centre at (j + 0.5, i + 0.5).
+what makes it fast enough on a CPU (README, "Backends"). Pixel (row i, column j) has its centre at (j + 0.5, i + 0.5).
 """
 
 from __future__ import annotations
