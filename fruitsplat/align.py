@@ -13,31 +13,27 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from fruitsplat.errors import DatasetError, FruitsplatError
-from fruitsplat.evaluate import evaluate
+from fruitsplat.evaluate import evaluate, truth_radius
 from fruitsplat.frames import Similarity, opengl_to_opencv_c2w
 from fruitsplat.io.images import write_json
+from fruitsplat.io.nerfstudio import load_json, read_fruits
 
 TRUE_CAMERAS = ("cameras_true.json", "transforms.json")  # first found: the truth folder's camera poses
 TRUE_SCENES = ("scene_true.json", "scene.json")  # first found: its fruit radius
 EVALUATION = "evaluation.json"
 
 
-def _json(path: Path, what: str) -> dict:
-    if not path.is_file():
-        raise DatasetError(f"{path}: file not found; expected {what}")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
-        raise DatasetError(f"{path}: expected {what}")
+def _frames_json(path: Path, what: str) -> dict:
+    """A transforms.json-like file: the loader's checks (exists, JSON, an object), then a 'frames' list."""
+    data = load_json(path)
+    if not isinstance(data.get("frames"), list):
+        raise DatasetError(f"{path}: expected {what} with a list under 'frames'")
     return data
 
 
@@ -55,22 +51,17 @@ def camera_centres(meta: dict, path: Path) -> dict[str, np.ndarray]:
 
 def read_truth(truth_dir: Path):
     """(Truth, fruit radius, true camera centres by image stem) of a dataset folder."""
-    from fruitsplat.io.nerfstudio import read_fruits
-
     fruits_path = truth_dir / "fruits.json"
-    if not fruits_path.is_file():
-        raise DatasetError(f"{fruits_path}: file not found; the truth folder needs the fruit of fruits.json")
     truth = read_fruits(fruits_path)
     if not len(truth.ids):
         raise DatasetError(f"{fruits_path}: the list under 'fruits' is empty")
-    radius = float(np.median(truth.radii.max(1)))
     scene_path = next((truth_dir / n for n in TRUE_SCENES if (truth_dir / n).is_file()), None)
-    if scene_path is not None:
-        radius = float((json.loads(scene_path.read_text()).get("fruit") or {}).get("radius") or radius)
+    nominal = (load_json(scene_path).get("fruit") or {}).get("radius") if scene_path is not None else None
+    radius = truth_radius(truth, nominal)
     cam_path = next((truth_dir / n for n in TRUE_CAMERAS if (truth_dir / n).is_file()), None)
     if cam_path is None:
         raise DatasetError(f"{truth_dir}: no true camera poses ({' or '.join(TRUE_CAMERAS)})")
-    return truth, radius, camera_centres(_json(cam_path, "camera frames"), cam_path)
+    return truth, radius, camera_centres(_frames_json(cam_path, "camera frames"), cam_path)
 
 
 def read_run(run_dir: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -85,7 +76,7 @@ def read_run(run_dir: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         except (KeyError, ValueError) as e:
             raise DatasetError(f"{csv_path}: expected columns x, y, z with numbers ({e})") from None
     cam_path = run_dir / "cameras.json"
-    return centres.reshape(-1, 3), camera_centres(_json(cam_path, "the run's cameras.json"), cam_path)
+    return centres.reshape(-1, 3), camera_centres(_frames_json(cam_path, "the run's cameras.json"), cam_path)
 
 
 def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:

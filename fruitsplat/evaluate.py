@@ -87,6 +87,12 @@ def truth_centres(truth: Truth, min_views: int = 0) -> np.ndarray:
     return truth.centres[keep]
 
 
+def truth_radius(truth: Truth, nominal: float | None = None) -> float:
+    """The fruit radius that sets the match gate: the scene's nominal one when known, else the median long
+    semi-axis of the truth fruit (never the run's own estimate, which would move the gate with the error)."""
+    return float(nominal) if nominal else float(np.median(truth.radii.max(1)))
+
+
 def evaluate(pred: np.ndarray, truth: Truth, fruit_radius: float, gate_diameters: float = 1.0,
              visible_min_views: int = 3, paper_gate: float = PAPER_GATE) -> dict[str, dict]:
     """All metrics of a run: Hungarian vs all truth and vs visible truth, and the paper's greedy matching."""

@@ -194,7 +194,7 @@ def measure_size(backend, capture: Capture, fruit) -> FruitSize:
         raise ConfigError("the fruit radius is unknown and the capture has no masks to measure it from; "
                           "set fruit.radius (input-frame units) or fruit.size_m")
     idx = measured_views(len(capture), fruit.estimate.views)
-    cams = capture.transformed(capture.to_input).cameras  # backends render input-frame cameras
+    cams = capture.cameras.transformed(capture.to_input)  # backends render input-frame cameras
     depths = np.stack([backend.render(cams, int(i))["depth"] for i in idx]) / capture.to_input.scale
     try:
         r, blobs, spread = radius_from_masks(capture.masks[idx], depths, capture.cameras.fx[idx], fruit.axes,
@@ -251,14 +251,11 @@ def cross_check_size(cloud: FruitCloud, conf, size: FruitSize, tolerance: float 
 
 def evaluate_stage(result: CountResult, capture: Capture, conf) -> dict | None:
     """Metrics in the working frame; the match gate is the truth's fruit size, never the run's estimate."""
-    from fruitsplat.evaluate import PAPER_GATE
+    from fruitsplat.evaluate import PAPER_GATE, truth_radius
 
     if capture.truth is None:
         return None
-    if capture.fruit is not None and capture.fruit.radius:
-        radius = capture.fruit.radius
-    else:
-        radius = float(np.median(capture.truth.radii.max(1)))
+    radius = truth_radius(capture.truth, capture.fruit.radius if capture.fruit is not None else None)
     return evaluate(result.centres, capture.truth, radius, paper_gate=PAPER_GATE / capture.to_input.scale)
 
 

@@ -2,20 +2,10 @@ import numpy as np
 import pytest
 
 from fruitsplat.errors import SfMError
+from fruitsplat.frames import Similarity
 from fruitsplat.io import SfMOptions, read_nerfstudio, run_sfm
 from fruitsplat.io.images import write_image
 from scenes import render_scene, ring_cameras
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) minimising |s R src + t - dst|."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    u, sig, vt = np.linalg.svd(b.T @ a / len(src))
-    d = np.diag([1, 1, np.sign(np.linalg.det(u @ vt))])
-    rot = u @ d @ vt
-    scale = np.trace(np.diag(sig) @ d) / a.var(0).sum()
-    return scale, rot, mu_d - scale * rot @ mu_s
 
 
 @pytest.fixture(scope="module")
@@ -36,12 +26,12 @@ def test_sfm_registers_views_and_recovers_centres(unposed):
     cap = read_nerfstudio(root)  # the next run skips SfM: the layout is complete
     assert len(cap) == report.n_registered and cap.points is not None
     truth = np.stack([cams.centres[int(n[5:8])] for n in cap.names])
-    s, rot, t = umeyama(cap.cameras.centres, truth)
-    aligned = s * cap.cameras.centres @ rot.T + t
+    sim = Similarity.fit(cap.cameras.centres, truth)
+    aligned = sim.apply_points(cap.cameras.centres)
     rms = np.sqrt(((aligned - truth) ** 2).sum(1).mean())
     assert rms < 0.02 * 3.2, f"camera centres off by {rms:.3f} after similarity alignment"
     # the recovered orientations agree too: forward axes after rotation
-    fwd = cap.cameras.forward @ rot.T
+    fwd = cap.cameras.forward @ sim.rotation.T
     truth_fwd = np.stack([cams.forward[int(n[5:8])] for n in cap.names])
     assert np.degrees(np.arccos(np.clip((fwd * truth_fwd).sum(1), -1, 1))).max() < 2.0
 

@@ -52,7 +52,8 @@ class LoadOptions:
     frame: FrameOptions = field(default_factory=FrameOptions)  # the canonical frame and the ROI found in it
 
 
-def _load_json(path: Path) -> dict[str, Any]:
+def load_json(path: Path) -> dict[str, Any]:
+    """A JSON object from a dataset file; a missing, empty or malformed file is one clear DatasetError."""
     if not path.is_file():
         raise DatasetError(f"{path}: file not found; expected a nerfstudio/FruitNeRF {path.name}")
     text = path.read_text()
@@ -103,7 +104,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
     else:
         tf_path = root / TRANSFORMS
     if meta is None:
-        meta = _load_json(tf_path)
+        meta = load_json(tf_path)
     else:
         tf_path = root / "(COLMAP model)"
     frames = meta.get("frames")
@@ -271,7 +272,7 @@ def _attach_scene_files(capture: Capture, root: Path) -> None:
     """Ground truth, fruit spec and ROI of synthetic scenes (scene.json, fruits.json), when present."""
     scene_path, fruits_path = root / SCENE, root / FRUITS
     if scene_path.is_file():
-        scene = _load_json(scene_path)
+        scene = load_json(scene_path)
         if "roi" in scene:
             try:
                 capture.roi = ROI.from_list(scene["roi"])
@@ -289,7 +290,7 @@ def _attach_scene_files(capture: Capture, root: Path) -> None:
 
 def read_fruits(path: Path) -> Truth:
     """fruits.json ({"fruits": [{id, centre, radii, on_tree, in_roi, n_views}, ...]}) -> Truth."""
-    records = _load_json(path).get("fruits")
+    records = load_json(path).get("fruits")
     if not isinstance(records, list):
         raise DatasetError(f"{path}: expected an object with a list under 'fruits'")
     try:

@@ -28,6 +28,7 @@ from fruitsplat.io.nerfstudio import TRANSFORMS
 
 log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
+FULL_FRAME_WIDTH_MM = 36.0  # EXIF's 35 mm-equivalent focal length is defined on a 36 mm wide sensor
 MATCHED = "matched.json"  # in .sfm_work: written once features and matches are complete, with what they depend on
 
 
@@ -91,9 +92,15 @@ def exif_focal_35mm(path: Path) -> float | None:
     return float(value) if value else None
 
 
+def copy_size(width: int, height: int, max_size: int) -> tuple[int, int]:
+    """(width, height) of the copy SfM matches on: the photo's, scaled so the long side is at most `max_size`."""
+    factor = min(1.0, max_size / max(width, height))
+    return (width, height) if factor >= 1.0 else (round(width * factor), round(height * factor))
+
+
 def prepare_images(image_dir: Path, names: list[str], out: Path, max_size: int) -> SfMImages:
     """Upright copies (EXIF orientation applied, as the loader reads them) with the long side at most `max_size`:
-    SfM on 2048 px photos matches as well at 1600 px and much faster, and COLMAP alone would not turn them."""
+    extraction and matching cost grows with the pixels, and COLMAP alone would not turn the photos upright."""
     from fruitsplat.io.images import _imread, write_bytes_atomic
 
     out.mkdir(parents=True, exist_ok=True)
@@ -102,13 +109,12 @@ def prepare_images(image_dir: Path, names: list[str], out: Path, max_size: int) 
         image = _imread(image_dir / name, cv2.IMREAD_COLOR)
         h, w = image.shape[:2]
         sizes[name] = (w, h)
-        factor = min(1.0, max_size / max(w, h))
-        if factor < 1.0:
-            image = cv2.resize(image, (round(w * factor), round(h * factor)), interpolation=cv2.INTER_AREA)
-        ok, data = cv2.imencode(".png", image)
-        write_bytes_atomic(out / name, data.tobytes())
+        size = copy_size(w, h, max_size)
+        if size != (w, h):
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        write_bytes_atomic(out / name, cv2.imencode(".png", image)[1].tobytes())
         f35 = exif_focal_35mm(image_dir / name)
-        focals.append(None if f35 is None else f35 / 36.0 * max(image.shape[:2]))
+        focals.append(None if f35 is None else f35 / FULL_FRAME_WIDTH_MM * max(size))
     focal = float(np.median(focals)) if focals and all(f is not None for f in focals) else None
     return SfMImages(out, sizes, focal)
 
@@ -132,7 +138,7 @@ def _extract_and_match(database: Path, copies: SfMImages, names: list[str], opts
         reader.camera_model = opts.camera_model
         if copies.focal_px is not None and opts.camera_model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
             # the EXIF focal is a starting point that bundle adjustment refines, not a constraint
-            w, h = cv2.imread(str(copies.folder / names[0]), cv2.IMREAD_UNCHANGED).shape[1::-1]
+            w, h = copy_size(*copies.full_sizes[names[0]], opts.max_image_size)
             extra = ",0" if opts.camera_model == "SIMPLE_RADIAL" else ""
             reader.camera_params = f"{copies.focal_px},{w / 2},{h / 2}{extra}"
             log.info("SfM: EXIF focal length %.1f px as the prior", copies.focal_px)
