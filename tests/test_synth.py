@@ -1,5 +1,6 @@
 import hashlib
 
+import cv2
 import numpy as np
 import pytest
 from fruitsplat.config import compose
@@ -152,6 +153,26 @@ def test_exif_orientation_turns_stored_pixels_upright(tmp_path):
         back = read_image(path)
         assert back.shape == (30, 40, 3), orientation
         assert back[:10, :20, 0].mean() > 0.8 and back[20:, 20:, 0].mean() < 0.2, orientation
+
+
+def test_sfm_copies_are_upright_like_the_loaders_images(tmp_path):
+    """cv2's IMREAD_COLOR applies EXIF orientation by itself: the copies SfM matches on must be turned once, the
+    way the loader turns the photos, or rotated shots get a wrong-way-up camera of their own."""
+    from fruitsplat.io.sfm import prepare_images
+    from fruitsplat.synth.photo import photo_jpeg
+
+    upright = np.zeros((30, 40, 3), np.uint8)
+    upright[:10, :20] = (250, 20, 20)
+    names = []
+    for orientation in (1, 3, 6, 8):
+        names.append(f"o{orientation}.jpg")
+        (tmp_path / names[-1]).write_bytes(photo_jpeg(upright, orientation, 35.0, 35.0, 95))
+    copies = prepare_images(tmp_path, names, tmp_path / "copies", max_size=40)
+    assert set(copies.full_sizes.values()) == {(40, 30)}
+    for name in names:
+        copy = cv2.imread(str(copies.folder / name), cv2.IMREAD_UNCHANGED)  # BGR, no EXIF in the copy
+        assert copy.shape == (30, 40, 3), name
+        assert copy[:10, :20, 2].mean() > 200 and copy[20:, 20:, 2].mean() < 50, name
 
 
 def test_photo_capture_holds_only_photos_and_masks_for_the_loader(tmp_path):

@@ -51,11 +51,12 @@ def upright(image: np.ndarray, orientation: int) -> np.ndarray:
 
 
 def _imread(path: Path, flags: int) -> np.ndarray:
-    """An image file's pixels, upright: cv2's IMREAD_UNCHANGED (needed for 16-bit and alpha) ignores EXIF."""
+    """An image file's pixels, upright. cv2 turns IMREAD_COLOR/GRAYSCALE reads by EXIF but not IMREAD_UNCHANGED
+    (needed for 16-bit and alpha), so cv2's own turn is always switched off and the orientation applied here once."""
     if not path.is_file():
         raise DatasetError(f"{path}: file not found")
     data = np.fromfile(str(path), dtype=np.uint8)
-    image = cv2.imdecode(data, flags) if data.size else None
+    image = cv2.imdecode(data, flags | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
     if image is None:
         raise DatasetError(f"{path}: not a readable image (corrupt or unsupported format)")
     return upright(image, exif_orientation(path)) if path.suffix.lower() in EXIF_SUFFIXES else image
