@@ -1,8 +1,9 @@
 """The capture model: posed pinhole cameras, images, fruit masks, region of interest and optional ground truth.
 
 Everything in a `Capture` is in one world frame (see `fruitsplat.frames`): cameras are OpenCV
-camera-to-world (x right, y down, z forward), images float32 (N, H, W, 3) in [0, 1], masks float32
-(N, H, W) in [0, 1] where 1 means fruit.
+camera-to-world (x right, y down, z forward), images (N, H, W, 3) uint8 as read from the files (a quarter of
+float32's memory: 350 photos at 1600 px are 1.8 GB) or float32 in [0, 1] once resampled, masks float32
+(N, H, W) in [0, 1] where 1 means fruit. `image(i)` and `float_images()` give float32 either way.
 """
 
 from __future__ import annotations
@@ -17,6 +18,20 @@ import numpy as np
 
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
+
+
+def as_float(images: np.ndarray) -> np.ndarray:
+    """uint8 colours (0..255) -> float32 in [0, 1]; float arrays are returned as they are."""
+    return images.astype(np.float32) / np.float32(255.0) if images.dtype == np.uint8 else images
+
+
+def resize_area(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Area-average resize to (width, height): each output pixel is the mean of its footprint. Float images and
+    masks are fractions in [0, 1], which the sums can round a hair past (a loss like BCE refuses 1 + 1e-7)."""
+    if image.shape[1::-1] == size:
+        return image
+    out = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return out if out.dtype == np.uint8 else np.clip(out, 0.0, 1.0, out=out)
 
 
 @dataclass
@@ -170,7 +185,7 @@ class Truth:
 class Capture:
     """Posed images with fruit masks: what every backend trains on."""
 
-    images: np.ndarray  # (N, H, W, 3) float32 in [0, 1]
+    images: np.ndarray  # (N, H, W, 3) uint8 (0..255), or float32 in [0, 1]; read through image(i) / float_images()
     cameras: Cameras
     names: list[str]  # (N,) image file names relative to the dataset's image folder
     roi: ROI
@@ -186,6 +201,8 @@ class Capture:
         n, h, w = self.images.shape[:3]
         if self.images.ndim != 4 or self.images.shape[3] != 3:
             raise ValueError(f"images must be (N, H, W, 3), got {self.images.shape}")
+        if self.images.dtype not in (np.uint8, np.float32):
+            raise ValueError(f"images must be uint8 or float32, got {self.images.dtype}")
         if len(self.cameras) != n or len(self.names) != n:
             raise ValueError(f"{n} images but {len(self.cameras)} cameras and {len(self.names)} names")
         if (self.cameras.height, self.cameras.width) != (h, w):
@@ -195,6 +212,14 @@ class Capture:
 
     def __len__(self) -> int:
         return len(self.images)
+
+    def image(self, i: int) -> np.ndarray:
+        """(H, W, 3) float32 in [0, 1]: view i's colours."""
+        return as_float(self.images[i])
+
+    def float_images(self) -> np.ndarray:
+        """(N, H, W, 3) float32 in [0, 1]: a float copy of all views when stored as uint8 (4 bytes a channel)."""
+        return as_float(self.images)
 
     @property
     def height(self) -> int:
@@ -226,10 +251,8 @@ class Capture:
             raise ValueError(f"downscale factor must be a positive integer, got {factor}")
         cams = self.cameras.scaled(factor)
         size = (cams.width, cams.height)
-        images = np.stack([cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in self.images])
-        masks = None
-        if self.masks is not None:
-            masks = np.stack([cv2.resize(m, size, interpolation=cv2.INTER_AREA) for m in self.masks])
+        images = np.stack([resize_area(as_float(im), size) for im in self.images])
+        masks = None if self.masks is None else np.stack([resize_area(m, size) for m in self.masks])
         return replace(self, images=images, cameras=cams, masks=masks)
 
     def transformed(self, sim: Similarity) -> "Capture":

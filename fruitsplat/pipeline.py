@@ -73,7 +73,16 @@ def fit_key(conf) -> str:
 def load_stage(conf) -> Capture:
     from fruitsplat.io import load_capture
 
-    return load_capture(conf.data, conf.scene, conf.cameras, conf.render)
+    return load_capture(conf.data, conf.scene, conf.cameras, conf.render, mask_dir=external_mask_dir(conf))
+
+
+def external_mask_dir(conf) -> Path | None:
+    """segment=files segment.path=DIR: masks outside the dataset, which data.resolution=auto measures."""
+    path = getattr(conf.segment, "path", None) if conf.segment.name == "files" else None
+    if not path or conf.data.kind == "synthetic":
+        return None
+    folder = Path(path).expanduser()
+    return folder if folder.is_absolute() else Path(conf.data.path).expanduser() / folder
 
 
 def segment_stage(capture: Capture, conf, progress: bool = True) -> Capture:

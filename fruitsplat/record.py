@@ -69,7 +69,7 @@ class RunRecorder:
                                      principal_point=[float(cams.cx[i]), float(cams.cy[i])],
                                      width=cams.width, height=cams.height, camera_xyz=rr.ViewCoordinates.RDF,
                                      image_plane_distance=0.3 * float(np.linalg.norm(capture.roi.size))), static=True)
-            rec.log(f"{path}/image", rr.Image(_u8(capture.images[i])), static=True)
+            rec.log(f"{path}/image", rr.Image(_u8(capture.image(i))), static=True)
             if capture.masks is not None:
                 rec.log(f"{path}/mask", rr.SegmentationImage((capture.masks[i] > 0.5).astype(np.uint8)), static=True)
         centres = np.array([c[:3, 3] for c in cams.c2w])

@@ -119,3 +119,14 @@ def test_roi_validation():
 def test_cameras_validate_shapes():
     cams = Cameras(np.eye(4)[None].repeat(2, 0), 50.0, 50.0, 32.0, 24.0, 64, 48)
     assert cams.fx.shape == (2,)
+
+
+def test_area_resized_masks_stay_fractions():
+    """cv2's INTER_AREA sums a 2048x1536 mask of ones to 1.0000001 at 373x280; BCE refuses a target past 1."""
+    from fruitsplat.capture import resize_area
+
+    ones = np.ones((1536, 2048), np.float32)
+    small = resize_area(ones, (373, 280))
+    assert small.shape == (280, 373) and small.max() <= 1.0 and small.min() == pytest.approx(1.0)
+    rgb = np.full((1536, 2048, 3), 200, np.uint8)
+    assert resize_area(rgb, (373, 280)).dtype == np.uint8

@@ -45,7 +45,8 @@ def test_round_trip_is_lossless(dataset):
     np.testing.assert_allclose(back.cameras.c2w, cap.cameras.c2w, atol=1e-12)
     for key in ("fx", "fy", "cx", "cy"):
         np.testing.assert_allclose(getattr(back.cameras, key), getattr(cap.cameras, key))
-    np.testing.assert_allclose(back.images, cap.images, atol=1e-6)
+    np.testing.assert_allclose(back.float_images(), cap.images, atol=1e-6)
+    assert back.images.dtype == np.uint8  # kept as read: a quarter of float32's memory
     np.testing.assert_array_equal(back.masks, cap.masks)
     assert back.fruit.name == cap.fruit.name and back.fruit.radius == pytest.approx(cap.fruit.radius, rel=1e-12)
 
@@ -77,7 +78,7 @@ def test_downscaled_folders_are_used_with_scaled_intrinsics(tmp_path):
     assert small.images.shape == (3, 24, 32, 3)
     np.testing.assert_allclose(small.cameras.fx, cap.cameras.fx / 2)
     np.testing.assert_allclose(small.cameras.cx, cap.cameras.cx / 2)
-    np.testing.assert_allclose(small.images, expected.images, atol=1 / 255 + 1e-6)
+    np.testing.assert_allclose(small.float_images(), expected.float_images(), atol=1 / 255 + 1e-6)
     # without images_4 the reader downscales itself
     tiny = read_nerfstudio(tmp_path / "ds", LoadOptions(downscale=4))
     assert tiny.images.shape == (3, 12, 16, 3)
@@ -177,7 +178,7 @@ def test_distortion_is_undistorted_or_refused(dataset):
         read_nerfstudio(root, LoadOptions(undistort=False))
     und = read_nerfstudio(root)
     assert und.images.shape == cap.images.shape
-    assert np.abs(und.images - cap.images).mean() > 1e-3  # pixels moved
+    assert np.abs(und.float_images() - cap.float_images()).mean() > 1e-3  # pixels moved
     assert not np.allclose(und.cameras.fx, cap.cameras.fx)  # the new pinhole K is returned
     assert und.masks.min() >= 0 and und.masks.max() <= 1
 
@@ -268,3 +269,84 @@ print("ok", order)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("ok")
+
+
+def disk_dataset(root: Path, width: int, height: int, radius_px: float, n_views: int = 3) -> Capture:
+    """A capture whose masks hold whole fruit of `radius_px` pixels, written as a dataset folder."""
+    cap = quantised(small_capture(n_views=n_views, width=width, height=height))
+    masks = np.zeros((n_views, height, width), np.float32)
+    for mask in masks:
+        for cx in np.arange(3 * radius_px, width - 3 * radius_px, 4 * radius_px):
+            cv2.circle(mask, (int(cx), height // 2), int(radius_px), 1.0, -1)
+    cap.masks = masks
+    write_nerfstudio(cap, root)
+    return cap
+
+
+def test_resolution_auto_sizes_images_so_a_fruit_spans_the_target_radius(tmp_path):
+    cap = disk_dataset(tmp_path / "ds", 640, 480, radius_px=20)
+    opts = LoadOptions(resolution="auto")
+    opts.resolution_auto.min_long_side = 64
+    small = read_nerfstudio(tmp_path / "ds", opts)
+    wanted = 640 * opts.resolution_auto.fruit_radius_px / 20  # 192 px: a 20 px fruit becomes 6 px
+    assert abs(small.width - wanted) <= 2 and small.height == round(480 * small.width / 640)
+    np.testing.assert_allclose(small.cameras.fx, cap.cameras.fx * small.width / 640)
+    assert small.images.dtype == np.uint8 and small.masks.shape == (3, small.height, small.width)
+    # the masks were area-resized with the images: the fruit fraction is kept
+    assert small.masks.mean() == pytest.approx(cap.masks.mean(), rel=0.03)
+
+
+def test_resolution_explicit_caps_the_long_side_and_never_enlarges(tmp_path):
+    disk_dataset(tmp_path / "ds", 64, 48, radius_px=4)
+    assert read_nerfstudio(tmp_path / "ds", LoadOptions(resolution="32")).images.shape[1:3] == (24, 32)
+    assert read_nerfstudio(tmp_path / "ds", LoadOptions(resolution="4000")).images.shape[1:3] == (48, 64)
+    with pytest.raises(DatasetError, match="data.resolution='big'"):
+        read_nerfstudio(tmp_path / "ds", LoadOptions(resolution="big"))
+    with pytest.raises(DatasetError, match="set one of them"):
+        read_nerfstudio(tmp_path / "ds", LoadOptions(resolution="32", downscale=2))
+
+
+def test_resolution_auto_reads_a_mask_folder_outside_the_dataset(tmp_path):
+    """segment=files segment.path=DIR: the dataset has no masks, the folder does (at the photos' size)."""
+    disk_dataset(tmp_path / "ds", 640, 480, radius_px=40)
+    shutil.move(str(tmp_path / "ds" / "semantics"), str(tmp_path / "masks"))
+    opts = LoadOptions(resolution="auto", masks=False)
+    opts.resolution_auto.min_long_side = 64
+    opts.resolution_auto.without_masks = 320
+    assert read_nerfstudio(tmp_path / "ds", opts).width == 320  # nothing to measure: the fallback
+    small = read_nerfstudio(tmp_path / "ds", opts, mask_dir=tmp_path / "masks")
+    assert abs(small.width - 640 * opts.resolution_auto.fruit_radius_px / 40) <= 2
+
+
+def test_large_photos_are_resized_one_at_a_time(tmp_path):
+    """The load's peak memory follows the working size: 6 photos of 3000x2000 held at full size would take
+    6 x (18 MB of uint8 RGB + 24 MB of float32 mask) = 252 MB; read one at a time, about one photo's worth."""
+    import tracemalloc
+
+    from scenes import ring_cameras
+
+    cams = ring_cameras(6, 3.5, 1.6, (0, 0, 0.5), 3000, 2000)
+    root = tmp_path / "big"
+    rng = np.random.default_rng(0)
+    texture = cv2.resize(rng.integers(0, 255, (125, 188, 3), dtype=np.uint8), (3000, 2000))
+    frames = []
+    for i in range(6):
+        stem = f"view_{i}"
+        (root / "images").mkdir(parents=True, exist_ok=True)
+        (root / "semantics").mkdir(exist_ok=True)
+        cv2.imwrite(str(root / "images" / f"{stem}.jpg"), texture)
+        mask = np.zeros((2000, 3000), np.uint8)
+        cv2.circle(mask, (1500, 1000), 100, 255, -1)
+        cv2.imwrite(str(root / "semantics" / f"{stem}.png"), mask)
+        frames.append({"file_path": f"images/{stem}.jpg", "transform_matrix": opencv_to_opengl_c2w(cams.c2w[i]).tolist()})
+    meta = {"camera_model": "OPENCV", "w": 3000, "h": 2000, "fl_x": float(cams.fx[0]),
+            "fl_y": float(cams.fy[0]), "cx": 1500.0, "cy": 1000.0, "frames": frames}
+    (root / "transforms.json").write_text(json.dumps(meta))
+    tracemalloc.start()
+    try:
+        small = read_nerfstudio(root, LoadOptions(resolution="300"))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert small.images.shape == (6, 200, 300, 3) and small.images.dtype == np.uint8
+    assert peak < 100 * 2**20, f"peak {peak / 2**20:.0f} MB"

@@ -60,22 +60,22 @@ def test_unet_training_lowers_its_loss_and_round_trips(apple, tmp_path):
     cfg = UnetSegmentConfig(base_channels=4, depth=2, tile=64, overlap=16)
     cfg.train = replace(cfg.train, steps=30, batch=2, crop=48, lr=1e-2)
     seg = UnetSegmenter(cfg)
-    losses = seg.fit(apple.images, apple.masks, progress=False)
+    losses = seg.fit(apple.float_images(), apple.masks, progress=False)
     assert np.mean(losses[-5:]) < np.mean(losses[:5])
-    prob = seg.segment_one(apple.images[0])  # 128² with 64² tiles: the tiled path
+    prob = seg.segment_one(apple.image(0))  # 128² with 64² tiles: the tiled path
     assert prob.shape == apple.images.shape[1:3] and 0 <= prob.min() and prob.max() <= 1
     seg.save(tmp_path / "unet.pt")
     # the architecture comes from the file, the tiling from the config
     again = UnetSegmenter(replace(cfg, base_channels=16, depth=3)).load(tmp_path / "unet.pt")
-    assert np.array_equal(again.segment_one(apple.images[0]), prob)
+    assert np.array_equal(again.segment_one(apple.image(0)), prob)
 
 
 def test_unet_tiles_agree_with_one_pass_away_from_tile_borders(apple):
     cfg = UnetSegmentConfig(base_channels=4, depth=2, tile=256)
     seg = UnetSegmenter(cfg)
-    whole = seg.predict(apple.images[0])
+    whole = seg.predict(apple.image(0))
     seg.cfg = replace(cfg, tile=64, overlap=32)
-    tiled = seg.predict(apple.images[0])
+    tiled = seg.predict(apple.image(0))
     assert whole.shape == tiled.shape == apple.images.shape[1:3]
     # a U-Net's receptive field is finite: tiles with context agree with the whole image well inside them
     assert np.abs(whole - tiled)[8:-8, 8:-8].mean() < 0.05
@@ -177,7 +177,7 @@ def test_unet_weights_are_cached_per_training_source(apple, tmp_path):
     def source(key):
         def load():
             loads.append(key)
-            return apple.images[:2], apple.masks[:2]
+            return apple.float_images()[:2], apple.masks[:2]
         return TrainingData(key, load)
 
     cfg = UnetSegmentConfig(base_channels=4, depth=2)
@@ -185,6 +185,6 @@ def test_unet_weights_are_cached_per_training_source(apple, tmp_path):
     first = make_segmenter(cfg, None, "cpu", source("apple"), tmp_path, progress=False)
     again = make_segmenter(cfg, None, "cpu", source("apple"), tmp_path, progress=False)
     assert loads == ["apple"]  # the second call loaded the cached weights instead of training
-    assert np.array_equal(first.predict(apple.images[0]), again.predict(apple.images[0]))
+    assert np.array_equal(first.predict(apple.image(0)), again.predict(apple.image(0)))
     make_segmenter(cfg, None, "cpu", source("pear"), tmp_path, progress=False)
     assert loads == ["apple", "pear"] and len(list(tmp_path.glob("unet-*.pt"))) == 2

@@ -5,6 +5,9 @@ defaults:
 kind: folder
 path: ???            # the dataset folder (required)
 downscale: 1         # use images_<d>/ when present, else resize on load (area average)
+resolution: null     # long side of the working images in pixels | auto: a fruit spans resolution_auto.fruit_radius_px
+# resolution_auto: .fruit_radius_px, .min_long_side, .max_long_side, .without_masks (defaults in
+# fruitsplat.io.resolution.ResolutionOptions); auto measures the dataset's masks, or segment=files' segment.path
 undistort: true      # false: refuse cameras with lens distortion
 masks: true          # false: ignore semantics/ (masks come from a segmenter)
 roi: null            # [xmin, ymin, zmin, xmax, ymax, zmax]; null: scene.json, sparse points or cameras

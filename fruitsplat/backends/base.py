@@ -81,7 +81,7 @@ def evaluate_views(render, capture, limit: int | None = None) -> dict[str, float
     ps, ious = [], []
     for i in views:
         r = render(cap.cameras, i)
-        ps.append(psnr(torch.from_numpy(r["rgb"]), torch.from_numpy(cap.images[i])))
+        ps.append(psnr(torch.from_numpy(r["rgb"]), torch.from_numpy(cap.image(i))))
         if cap.masks is not None:
             ious.append(mask_iou(torch.from_numpy(r["fruit"]), torch.from_numpy(cap.masks[i])))
     out = {"psnr": float(np.mean(ps))}

@@ -18,9 +18,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from fruitsplat.capture import resize_area
 from fruitsplat.errors import DatasetError
 
 JPEG_SUFFIXES = {".jpg", ".jpeg"}
+MASK_SUFFIXES = (".png", ".jpg", ".jpeg")  # mask files a folder of masks may hold
 JPEG_MASK_THRESHOLD = 125
 EXIF_SUFFIXES = JPEG_SUFFIXES | {".tif", ".tiff", ".webp"}  # formats that carry an EXIF orientation
 
@@ -62,17 +64,26 @@ def _imread(path: Path, flags: int) -> np.ndarray:
     return upright(image, exif_orientation(path)) if path.suffix.lower() in EXIF_SUFFIXES else image
 
 
+def _read_rgb(path: Path) -> np.ndarray:
+    """RGB image file -> its (H, W, 3) uint8 or uint16 pixels; grey images are expanded, alpha is dropped."""
+    image = _imread(path, cv2.IMREAD_UNCHANGED)
+    if image.dtype not in (np.uint8, np.uint16):
+        raise DatasetError(f"{path}: {image.dtype} pixels; expected an 8- or 16-bit image")
+    if image.ndim == 2:
+        return np.repeat(image[:, :, None], 3, axis=2)
+    return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+
+
 def read_image(path: Path) -> np.ndarray:
     """RGB image file -> float32 (H, W, 3) in [0, 1]; grey images are expanded, alpha is dropped."""
-    image = _imread(path, cv2.IMREAD_UNCHANGED)
-    scale = 65535.0 if image.dtype == np.uint16 else 255.0
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    elif image.shape[2] == 4:
-        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
-    else:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-    return image.astype(np.float32) / scale
+    image = _read_rgb(path)
+    return image.astype(np.float32) / (65535.0 if image.dtype == np.uint16 else 255.0)
+
+
+def read_image_u8(path: Path) -> np.ndarray:
+    """RGB image file -> uint8 (H, W, 3), the way a capture keeps its images; 16-bit pixels are rounded to 8."""
+    image = _read_rgb(path)
+    return ((image.astype(np.uint32) + 128) // 257).astype(np.uint8) if image.dtype == np.uint16 else image
 
 
 def read_mask(path: Path) -> np.ndarray:
@@ -116,14 +127,13 @@ def conform_mask(mask: np.ndarray, geometry: dict | None, shape_hw: tuple[int, i
         return match_mask_size(mask, shape_hw, path)
     if any(v != 0.0 for v in geometry["dist"].values()):
         mask, _ = undistort(mask, np.asarray(geometry["K"]), geometry["dist"], geometry["model"], cv2.INTER_LINEAR)
-    h, w = shape_hw
-    if mask.shape != (h, w):
-        mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_AREA)  # the fruit fraction, like the images
-    return mask, None
+    return resize_area(mask, shape_hw[::-1]), None  # the fruit fraction, like the images
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(np.asarray(image) * 255.0), 0, 255).astype(np.uint8)
+    """float in [0, 1] -> uint8 (0..255); uint8 passes through."""
+    image = np.asarray(image)
+    return image if image.dtype == np.uint8 else np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:
@@ -139,7 +149,7 @@ def write_bytes_atomic(path: Path, data: bytes) -> None:
 
 
 def write_image(path: Path, image: np.ndarray) -> None:
-    """float (H, W, 3) RGB in [0, 1] -> 8-bit PNG/JPG, written atomically."""
+    """(H, W, 3) RGB, float in [0, 1] or uint8 -> 8-bit PNG/JPG, written atomically."""
     bgr = cv2.cvtColor(to_uint8(image), cv2.COLOR_RGB2BGR)
     ok, buf = cv2.imencode(path.suffix or ".png", bgr)
     if not ok:

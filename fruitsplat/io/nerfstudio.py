@@ -17,14 +17,16 @@ from typing import Any, List, Optional, Sequence
 import cv2
 import numpy as np
 
-from fruitsplat.capture import ROI, Cameras, Capture, FruitSpec, Truth, estimate_roi
+from fruitsplat.capture import ROI, Cameras, Capture, FruitSpec, Truth, estimate_roi, resize_area
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import DatasetError
 from fruitsplat.frames import Similarity, check_rigid, opencv_to_opengl_c2w, opengl_to_opencv_c2w
 from fruitsplat.orient import FrameMode, FrameOptions, place
+from fruitsplat.io.resolution import ResolutionOptions, fitted_size, working_long_side
 from fruitsplat.io.images import (
+    MASK_SUFFIXES,
     match_mask_size,
-    read_image,
+    read_image_u8,
     read_mask,
     undistort,
     write_image,
@@ -45,6 +47,8 @@ class LoadOptions:
     """How to turn a dataset folder into a Capture (mirrors `conf/data/*.yaml`)."""
 
     downscale: int = 1  # use images_<d>/ when present, else resize on load
+    resolution: Optional[str] = None  # long side of the working images in pixels, "auto" (from the fruit masks) or null
+    resolution_auto: ResolutionOptions = field(default_factory=ResolutionOptions)
     undistort: bool = True  # False: refuse distorted cameras instead of undistorting them
     masks: bool = True  # False: ignore semantics/ even when present
     roi: Optional[List[float]] = None  # [xmin, ymin, zmin, xmax, ymax, zmax] overrides everything
@@ -91,11 +95,13 @@ def _default_semantic_path(file_path: str) -> str:
 
 
 def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta: dict | None = None,
-                    points: np.ndarray | None = None) -> Capture:
+                    points: np.ndarray | None = None, mask_dir: Path | None = None) -> Capture:
     """Load a dataset folder in the FruitNeRF/nerfstudio layout.
 
     `meta` stands in for transforms.json and `points` for its sparse point cloud (the COLMAP reader
-    builds both in memory); paths in `meta` are relative to `folder`.
+    builds both in memory); paths in `meta` are relative to `folder`. `mask_dir`: masks kept elsewhere
+    (segment=files segment.path=...), which data.resolution=auto measures when the dataset has none.
+    Each photo is resized to the working resolution as it is read, so only one sits in memory at full size.
     """
     opts = options or LoadOptions()
     root = Path(folder)
@@ -116,7 +122,9 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
     if use_masks and not has_semantic_key and not (root / "semantics").is_dir():
         use_masks = False
 
-    images, masks, c2ws, intr, names, notes = [], [], [], [], [], []
+    long_side = _working_long_side(root, frames, meta, opts, use_masks, mask_dir, tf_path)
+    images = masks = None  # (N, H, W, 3) uint8 and (N, H, W) float32, allocated once the first view is read
+    c2ws, intr, names, notes = [], [], [], []
     geometries = {}  # image name -> how its file became the capture's image, for masks from elsewhere
     missing_masks = []
     for idx, frame in enumerate(frames):
@@ -135,7 +143,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         loaded_downscaled = image_path.is_file() and opts.downscale > 1
         if not loaded_downscaled:
             image_path = root / rel
-        image = read_image(image_path)
+        image = read_image_u8(image_path)
 
         model = str(frame.get("camera_model", meta.get("camera_model", "OPENCV"))).upper()
         if model not in PINHOLE_MODELS | DISTORTED_MODELS:
@@ -177,15 +185,26 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
             if mask is not None:
                 mask, _ = undistort(mask, K, dist, model, cv2.INTER_LINEAR)
             K = new_k
-        if opts.downscale > 1 and not loaded_downscaled:
-            # resized one photo at a time: 350 photos of 6000x4000 never sit in memory at full size together
+        size = None
+        if long_side is not None and long_side < max(w, h):
+            size = fitted_size(w, h, long_side)
+        elif opts.downscale > 1 and not loaded_downscaled:
             size = (round(w / opts.downscale), round(h / opts.downscale))
+        if size is not None:
             K = np.diag([size[0] / w, size[1] / h, 1.0]) @ K
-            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+            image = resize_area(image, size)
             if mask is not None:
-                mask = cv2.resize(mask, size, interpolation=cv2.INTER_AREA)
-        images.append(image)
-        masks.append(mask)
+                mask = resize_area(mask, size)
+        if images is None:
+            images = np.empty((len(frames), *image.shape), dtype=np.uint8)
+            masks = np.zeros((len(frames), *image.shape[:2]), dtype=np.float32) if use_masks else None
+        elif image.shape != images.shape[1:]:
+            raise DatasetError(f"{image_path}: images have different sizes: {image.shape[1]}x{image.shape[0]} "
+                               f"(as loaded) against {images.shape[2]}x{images.shape[1]} for the first; expected "
+                               "one size for all")
+        images[idx] = image
+        if mask is not None:
+            masks[idx] = mask
         c2ws.append(opengl_to_opencv_c2w(c2w_gl))
         intr.append((K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
         names.append(str(Path(*Path(rel).parts[1:])) if len(Path(rel).parts) > 1 else rel)
@@ -199,17 +218,14 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
     if len(notes) > 3:
         warnings.warn(f"... {len(notes) - 3} more masks were resized", stacklevel=2)
 
-    sizes = {im.shape[:2] for im in images}
-    if len(sizes) > 1:
-        raise DatasetError(f"{tf_path}: images have different sizes {sorted(sizes)}; expected one size for all")
     intr_arr = np.asarray(intr)
-    cams = Cameras(np.stack(c2ws), *intr_arr.T, width=images[0].shape[1], height=images[0].shape[0])
+    cams = Cameras(np.stack(c2ws), *intr_arr.T, width=images.shape[2], height=images.shape[1])
     capture = Capture(
-        images=np.stack(images).astype(np.float32),
+        images=images,
         cameras=cams,
         names=names,
         roi=ROI((0, 0, 0), (1, 1, 1)),  # placeholder, set below once points and scene files are read
-        masks=np.stack(masks).astype(np.float32) if use_masks else None,
+        masks=masks,
         points=points if points is not None else _read_points(root, meta),
         source={
             "path": str(root),
@@ -227,6 +243,26 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
             raise DatasetError(f"data.roi: {e}") from None
         capture.source["roi"] = "data.roi"
     return place_capture(capture, opts.frame, opts.roi_camera_fraction)
+
+
+def _working_long_side(root: Path, frames: list, meta: dict, opts: LoadOptions, use_masks: bool,
+                       mask_dir: Path | None, where: Path) -> int | None:
+    """data.resolution -> the long side each image is resized to as it is read (None: keep the size)."""
+    if opts.resolution is None:
+        return None
+    if opts.downscale > 1:
+        raise DatasetError(f"data.resolution={opts.resolution} and data.downscale={opts.downscale} are both set; "
+                           "set one of them")
+    first = f"{where} frame 0"
+    full_long_side = int(max(_intrinsic(frames[0], meta, "w", first), _intrinsic(frames[0], meta, "h", first)))
+    if use_masks:
+        mask_files = [root / (f.get("semantic_path") or _default_semantic_path(str(f["file_path"]))) for f in frames]
+        mask_files = [p for p in mask_files if p.is_file()]
+    elif mask_dir is not None and Path(mask_dir).is_dir():
+        mask_files = sorted(p for p in Path(mask_dir).iterdir() if p.suffix.lower() in MASK_SUFFIXES)
+    else:
+        mask_files = []
+    return working_long_side(opts.resolution, full_long_side, mask_files, opts.resolution_auto)
 
 
 def place_capture(capture: Capture, frame: FrameOptions, roi_camera_fraction: float = 0.5) -> Capture:
@@ -336,7 +372,7 @@ def write_nerfstudio(capture: Capture, folder: str | Path, downscales: Sequence[
         small = cap.downscaled(factor)
         suffix = "" if factor == 1 else f"_{factor}"
         for i, stem in enumerate(stems):
-            write_image(root / f"images{suffix}" / f"{stem}.png", small.images[i])
+            write_image(root / f"images{suffix}" / f"{stem}.png", small.image(i))
             if small.masks is not None:
                 write_mask(root / f"semantics{suffix}" / f"{stem}.png", small.masks[i])
 

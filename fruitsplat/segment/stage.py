@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from fruitsplat.capture import Capture
 from fruitsplat.errors import ConfigError, DatasetError
-from fruitsplat.io.images import conform_mask, plain, read_mask, write_json, write_mask
+from fruitsplat.io.images import MASK_SUFFIXES, conform_mask, plain, read_mask, write_json, write_mask
 from fruitsplat.segment.config import (
     SEGMENTERS,
     ColorSegmentConfig,
@@ -34,7 +34,6 @@ from fruitsplat.segment.config import (
     UnetSegmentConfig,
 )
 
-MASK_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 @dataclass
@@ -120,7 +119,8 @@ def cache_folder(capture: Capture, cfg: SegmentConfig, fruit) -> Path | None:
         return None
     parts = {"segment": plain(cfg), "names": list(capture.names), "shape": list(capture.images.shape),
              # a cheap fingerprint of the pixels: a changed or re-rendered image gives another key
-             "pixels": np.round(capture.images.reshape(len(capture), -1, 3).mean(1), 5).tolist()}
+             "pixels": np.round(capture.images.reshape(len(capture), -1, 3).mean(1)
+                                / (255.0 if capture.images.dtype == np.uint8 else 1.0), 5).tolist()}
     if isinstance(cfg, ColorSegmentConfig) and fruit is not None:
         parts["colour"] = plain(fruit.colour)
     if isinstance(cfg, GroundedSamSegmentConfig):
@@ -146,7 +146,7 @@ def write_mask_folder(folder: Path, capture: Capture, masks: np.ndarray, cfg: Se
 def compute_masks(segmenter, capture: Capture, progress: bool = True, desc: str = "segment") -> np.ndarray:
     out = np.zeros(capture.images.shape[:3], dtype=np.float32)
     for i in tqdm(range(len(capture)), desc=desc, unit="img", disable=not progress):
-        mask = np.asarray(segmenter.segment_one(capture.images[i]), dtype=np.float32)
+        mask = np.asarray(segmenter.segment_one(capture.image(i)), dtype=np.float32)
         if mask.shape != out.shape[1:]:
             raise RuntimeError(f"segmenter returned a {mask.shape} mask for a {out.shape[1:]} image")
         out[i] = np.clip(mask, 0, 1)
@@ -202,7 +202,7 @@ def synthetic_training_data(train, scene, cameras, render, cache_dir: str, evalu
         for seed in train.seeds:
             cap = load_capture(SyntheticDataConfig(cache_dir=cache_dir), replace(scene, seed=seed),
                                replace(cameras, n_views=train.n_views), render)
-            images.append(cap.images)
+            images.append(cap.float_images())
             masks.append(cap.masks)
         return np.concatenate(images), np.concatenate(masks)
 
@@ -222,6 +222,6 @@ def folder_training_data(path: str | None) -> TrainingData:
         cap = read_nerfstudio(Path(path).expanduser())
         if cap.masks is None:
             raise DatasetError(f"segment.train.path={path}: no masks (semantics/) to train the U-Net on")
-        return cap.images, cap.masks
+        return cap.float_images(), cap.masks
 
     return TrainingData(str(Path(path).expanduser().resolve()), load)

@@ -111,7 +111,7 @@ class NerfBackend:
             opt.load_state_dict(self._opt_state)
         model_cap = capture.transformed(working_to_model(self.to_model, capture))
         origins, dirs = capture_rays(model_cap.cameras)
-        colours = torch.from_numpy(model_cap.images.reshape(-1, 3)).float()
+        colours = torch.from_numpy(model_cap.float_images().reshape(-1, 3))
         targets = torch.from_numpy(masks.reshape(-1)).float() if masks is not None else None
         times = StepTimes()
         start = time.perf_counter()

@@ -60,7 +60,7 @@ def initial_colours(points: np.ndarray, cap: Capture, views: int, rng: np.random
         uv, z = cap.cameras.project(i, points)
         u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
         ok = (z > 0) & (u >= 0) & (u < cap.width) & (v >= 0) & (v < cap.height)
-        total[ok] += cap.images[i][v[ok], u[ok]]
+        total[ok] += cap.image(i)[v[ok], u[ok]]
         hits += ok
     return np.where(hits[:, None] > 0, total / np.maximum(hits, 1)[:, None], 0.5)
 
@@ -187,7 +187,7 @@ class SplatBackend:
             if f not in out:
                 c = cap.downscaled(f)
                 masks = None if c.masks is None else torch.from_numpy(c.masks)
-                out[f] = (c, torch.from_numpy(c.images), masks)
+                out[f] = (c, torch.from_numpy(c.float_images()), masks)
         return out
 
     def _stage(self, step: int):
