@@ -5,8 +5,12 @@ gives its long semi-axis in pixels from its area and second moments (for an elli
 area = πab and the moments' eigenvalue ratio is a²/b²), the depth maps give z at its pixels, so every
 blob is one measurement of r. Blobs cut by the image border are dropped; leaves hide parts of many fruit
 (smaller blobs) and touching fruit merge (larger ones), which roughly balance at the median of the per-blob
-radii. An elongated fruit seen from a random direction shows less than its long semi-axis, so the median
-is divided by `shape_factor`, the median projected long semi-axis of the fruit's shape.
+radii. The slivers leaves cut off a fruit multiply with the resolution (more of them clear any fixed pixel
+floor), which pulled the plain median from 0.91× to 0.51× of a lemon's radius between 256 and 768 px renders;
+blobs below `min_area_fraction` of a typical fruit's area (from the area-weighted median blob, which follows
+the fruit pixels, not the count of slivers) are therefore left out, which keeps it at 0.95×–0.86×
+(`experiments/results/size.md`). An elongated fruit seen from a random direction shows less than its long
+semi-axis, so the median is divided by `shape_factor`, the median projected long semi-axis of its shape.
 Below ~2 px of radius the blobs are too coarse and dense fruit merge often: the estimate reads high, which
 the pipeline's cross-check against the exported cloud reports.
 """
@@ -27,6 +31,7 @@ class SizeOptions:
 
     views: int = 12  # views measured, evenly spread over the capture
     min_area_px: int = 6  # smaller blobs are too coarse to measure
+    min_area_fraction: float = 0.1  # of a typical fruit's area in pixels: smaller blobs are leaf-cut slivers
     quantile: float = 0.5  # of the per-blob radii: occlusion (smaller) and touching fruit (larger) balance near the median
     max_blobs_per_view: int = 400
 
@@ -78,7 +83,7 @@ def radius_from_masks(masks: np.ndarray, depths: np.ndarray, focal: np.ndarray, 
     pixels, the fruit's relative semi-axes -> (long semi-axis in world units, blobs measured, spread of the
     per-blob radii)."""
     opts = opts or SizeOptions()
-    radii = []
+    radii, semis, areas = [], [], []
     for mask, depth, f in zip(masks, depths, focal):
         semi, pixels = blob_semi_axes(mask, opts.min_area_px, opts.max_blobs_per_view)
         flat = depth.ravel()
@@ -87,12 +92,26 @@ def radius_from_masks(masks: np.ndarray, depths: np.ndarray, focal: np.ndarray, 
             z = z[np.isfinite(z) & (z > 0)]
             if len(z):
                 radii.append(a * float(np.median(z)) / float(f))
+                semis.append(a)
+                areas.append(len(idx))
+    if radii:
+        areas = np.asarray(areas, dtype=np.float64)
+        typical = weighted_median(np.asarray(semis), areas)
+        keep = areas >= opts.min_area_fraction * np.pi * typical ** 2
+        radii = list(np.asarray(radii)[keep])
     if len(radii) < 5:
         raise ValueError(f"only {len(radii)} whole fruit blobs of at least {opts.min_area_px} px in the masks; "
                          "too few to measure the fruit size (set fruit.radius or fruit.size_m)")
     radii = np.asarray(radii)
     q10, q50, q90 = np.quantile(radii, [0.1, 0.5, 0.9])
     return float(np.quantile(radii, opts.quantile)) / shape_factor(axes), len(radii), float((q90 - q10) / q50)
+
+
+def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    """The value below which half of the total weight lies."""
+    order = np.argsort(values)
+    cumulative = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cumulative, cumulative[-1] / 2)])
 
 
 def shape_factor(axes, samples: int = 4096, seed: int = 0) -> float:

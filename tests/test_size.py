@@ -112,3 +112,27 @@ def test_size_m_makes_the_output_frame_metric():
     np.testing.assert_allclose(out.apply_points(p), moved.to_input.apply_points(p) * 0.04 / 0.12, atol=1e-12)
     with pytest.raises(Exception, match="fruit.radius=-1"):
         known_size(compose("config", ["fruit.radius=-1"]), moved)
+
+
+def test_radius_from_masks_does_not_drift_with_the_resolution():
+    """Leaves cut slivers off fruit; at twice the resolution four times as many slivers clear a fixed pixel floor.
+    The same scene of fruit and slivers drawn at 200 and 800 px must give the same radius."""
+    f0, r, rng = 150.0, 0.04, np.random.default_rng(1)
+    fruit = [(rng.uniform(0.15, 0.85, 2), rng.uniform(2.0, 3.0)) for _ in range(25)]
+    slivers = [(rng.uniform(0.1, 0.9, 2), rng.uniform(2.0, 3.0), rng.uniform(0.15, 0.3)) for _ in range(60)]
+    estimates = []
+    for scale in (1, 4):
+        size, f = 200 * scale, f0 * scale
+        mask, depth = np.zeros((size, size), np.float32), np.zeros((size, size), np.float32)
+        for (c, z) in fruit:
+            cv2.circle(mask, tuple(int(v) for v in c * size), int(round(r * f / z)), 1.0, -1)
+            depth[mask > 0] = np.where(depth[mask > 0] > 0, depth[mask > 0], z)
+        for (c, z, part) in slivers:  # a fruit mostly hidden: a small piece of its disc
+            piece = np.zeros_like(mask)
+            cv2.circle(piece, tuple(int(v) for v in c * size), int(round(part * r * f / z)), 1.0, -1)
+            depth[(piece > 0) & (mask == 0)] = z
+            mask = np.maximum(mask, piece)
+        radius, _, _ = radius_from_masks(mask[None], depth[None], np.array([f]))
+        estimates.append(radius)
+    assert estimates[1] == pytest.approx(estimates[0], rel=0.1)
+    assert estimates[1] == pytest.approx(r, rel=0.15)

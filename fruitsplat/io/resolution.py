@@ -60,7 +60,7 @@ def fruit_radius_fraction(mask_files: Sequence[Path], opts: ResolutionOptions) -
     """Mask files -> (a fruit's radius as a fraction of the masks' long side, blobs measured); (None, 0) without
     fruit blobs. A fraction, so masks stored at another size than their photos measure the same."""
     from fruitsplat.io.images import read_mask
-    from fruitsplat.size import blob_semi_axes
+    from fruitsplat.size import blob_semi_axes, weighted_median
 
     if not mask_files:
         return None, 0
@@ -73,10 +73,7 @@ def fruit_radius_fraction(mask_files: Sequence[Path], opts: ResolutionOptions) -
         area.extend(len(p) for p in pixels)
     if not semi:
         return None, 0
-    semi, area = np.asarray(semi), np.asarray(area, dtype=np.float64)
-    order = np.argsort(semi)
-    cumulative = np.cumsum(area[order])
-    return float(semi[order][np.searchsorted(cumulative, cumulative[-1] / 2)]), len(semi)
+    return weighted_median(np.asarray(semi), np.asarray(area, dtype=np.float64)), len(semi)
 
 
 def working_long_side(setting, full_long_side: int, mask_files: Sequence[Path], opts: ResolutionOptions) -> int | None:
