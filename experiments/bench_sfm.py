@@ -88,10 +88,8 @@ def main() -> None:
         write_json(work / sfm.MATCHED, {"key": key, "full_sizes": copies.full_sizes, "focal_px": copies.focal_px})
     truth = true_centres(args.truth) if args.truth else None
     variants = []
-    for spec in [""] + args.mapper:
-        mapping = pycolmap.IncrementalPipelineOptions()
-        mapping.random_seed = opts.seed
-        mapping.num_threads = opts.num_threads
+    for spec in [""] + args.mapper:  # "": the settings as data=colmap runs them
+        mapping = sfm.mapping_options(opts)
         for item in filter(None, spec.split(",")):
             k, v = item.split("=", 1)
             set_option(mapping, k, v)
@@ -101,7 +99,7 @@ def main() -> None:
         models = pycolmap.incremental_mapping(work / "database.db", copies.folder, out, options=mapping)
         seconds = time.perf_counter() - start
         rec = max(models.values(), key=lambda m: m.num_reg_images()) if models else None
-        row = {"mapper": spec or "default", "mapping_s": round(seconds, 1), "models": len(models),
+        row = {"mapper": spec or "as data.sfm sets it", "mapping_s": round(seconds, 1), "models": len(models),
                "registered": rec.num_reg_images() if rec else 0, "of": len(names)}
         if rec is not None and truth:
             row.update({k: round(v, 5) for k, v in pose_error(rec, truth).items()})

@@ -29,5 +29,7 @@ sfm:
   max_image_size: 1600
   max_num_features: 8192
   min_registered_fraction: 0.8
+  abs_pose_min_num_inliers: 15   # COLMAP registers an image with this many pose inliers (COLMAP's own: 30)
+  abs_pose_min_inlier_ratio: 0.1 # at this share of its matches (COLMAP's own: 0.25); foliage repeats itself
   seed: 0
   num_threads: -1

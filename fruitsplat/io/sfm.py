@@ -49,6 +49,11 @@ class SfMOptions:
     max_image_size: int = 1600  # pixels; larger images are downscaled for feature extraction
     max_num_features: int = 8192
     min_registered_fraction: float = 0.8  # fail below this fraction of registered images
+    # COLMAP registers a new image when its pose has this many 2D-3D inliers at this share of its matches
+    # (COLMAP: 30 and 0.25). Foliage repeats itself, so true matches are a small share: on 100 photo-like lemon
+    # shots 15 and 0.1 registered 100 views against 98, with the same pose error (experiments/results/sfm_*.md)
+    abs_pose_min_num_inliers: int = 15
+    abs_pose_min_inlier_ratio: float = 0.1
     seed: int = 0
     num_threads: int = -1  # -1: all cores
 
@@ -180,6 +185,22 @@ def matched_before(work: Path, key: str) -> SfMImages | None:
     return SfMImages(work / "images", {k: tuple(v) for k, v in meta["full_sizes"].items()}, meta["focal_px"])
 
 
+def mapping_options(opts: SfMOptions):
+    """pycolmap's incremental mapping options for these settings."""
+    import pycolmap
+
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.random_seed = opts.seed
+    mapping.num_threads = opts.num_threads
+    mapping.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
+    mapping.mapper.abs_pose_min_inlier_ratio = opts.abs_pose_min_inlier_ratio
+    if opts.intrinsics is not None:  # known intrinsics stay as given
+        mapping.ba_refine_focal_length = False
+        mapping.ba_refine_principal_point = False
+        mapping.ba_refine_extra_params = False
+    return mapping
+
+
 def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     """Reconstruct camera poses for `folder/images/` and write the dataset files next to them."""
     import pycolmap
@@ -203,15 +224,8 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     else:
         log.info("SfM: features and matches of an earlier run of these photos and settings reused")
     shutil.rmtree(work / "sparse", ignore_errors=True)
-    mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.random_seed = opts.seed
-    mapping.num_threads = opts.num_threads
-    if opts.intrinsics is not None:
-        mapping.ba_refine_focal_length = False
-        mapping.ba_refine_principal_point = False
-        mapping.ba_refine_extra_params = False
     log.info("SfM: incremental mapping")
-    models = pycolmap.incremental_mapping(database, copies.folder, work / "sparse", options=mapping)
+    models = pycolmap.incremental_mapping(database, copies.folder, work / "sparse", options=mapping_options(opts))
     n_registered = max((m.num_reg_images() for m in models.values()), default=0)
     seconds = time.perf_counter() - start
     needed = opts.min_registered_fraction * len(names)
