@@ -304,6 +304,8 @@ def test_resolution_explicit_caps_the_long_side_and_never_enlarges(tmp_path):
         read_nerfstudio(tmp_path / "ds", LoadOptions(resolution="big"))
     with pytest.raises(DatasetError, match="set one of them"):
         read_nerfstudio(tmp_path / "ds", LoadOptions(resolution="32", downscale=2))
+    # auto is data=colmap's default: an explicit downscale overrides it
+    assert read_nerfstudio(tmp_path / "ds", LoadOptions(resolution="auto", downscale=2)).images.shape[1:3] == (24, 32)
 
 
 def test_resolution_auto_reads_a_mask_folder_outside_the_dataset(tmp_path):

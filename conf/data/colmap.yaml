@@ -5,7 +5,7 @@ defaults:
 kind: colmap
 path: ???
 downscale: 1
-resolution: null     # long side of the working images in pixels | auto: a fruit spans resolution_auto.fruit_radius_px
+resolution: auto     # photos: the long side at which a fruit spans resolution_auto.fruit_radius_px (or a number, or null)
 # resolution_auto: .fruit_radius_px, .min_long_side, .max_long_side, .without_masks (defaults in
 # fruitsplat.io.resolution.ResolutionOptions); auto measures the dataset's masks, or segment=files' segment.path
 undistort: true

@@ -22,7 +22,7 @@ from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import DatasetError
 from fruitsplat.frames import Similarity, check_rigid, opencv_to_opengl_c2w, opengl_to_opencv_c2w
 from fruitsplat.orient import FrameMode, FrameOptions, place
-from fruitsplat.io.resolution import ResolutionOptions, fitted_size, working_long_side
+from fruitsplat.io.resolution import AUTO, ResolutionOptions, fitted_size, parse_resolution, working_long_side
 from fruitsplat.io.images import (
     MASK_SUFFIXES,
     match_mask_size,
@@ -248,7 +248,8 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
 def _working_long_side(root: Path, frames: list, meta: dict, opts: LoadOptions, use_masks: bool,
                        mask_dir: Path | None, where: Path) -> int | None:
     """data.resolution -> the long side each image is resized to as it is read (None: keep the size)."""
-    if opts.resolution is None:
+    setting = parse_resolution(opts.resolution)
+    if setting is None or (setting == AUTO and opts.downscale > 1):  # an explicit downscale beats auto
         return None
     if opts.downscale > 1:
         raise DatasetError(f"data.resolution={opts.resolution} and data.downscale={opts.downscale} are both set; "
