@@ -3,14 +3,14 @@
 A fruit of long semi-axis r at depth z spans r·f/z pixels. Each mask blob (a connected fruit region)
 gives its long semi-axis in pixels from its area and second moments (for an ellipse of semi-axes a ≥ b:
 area = πab and the moments' eigenvalue ratio is a²/b²), the depth maps give z at its pixels, so every
-blob is one measurement of r. Blobs cut by the image border are dropped; leaves hide parts of many fruit
-(smaller blobs) and touching fruit merge (larger ones), which roughly balance at the median of the per-blob
-radii. The slivers leaves cut off a fruit multiply with the resolution (more of them clear any fixed pixel
-floor), which pulled the plain median from 0.91× to 0.51× of a lemon's radius between 256 and 768 px renders;
-blobs below `min_area_fraction` of a typical fruit's area (from the area-weighted median blob, which follows
-the fruit pixels, not the count of slivers) are therefore left out, which keeps it at 0.95×–0.86×
-(`experiments/results/size.md`). An elongated fruit seen from a random direction shows less than its long
-semi-axis, so the median is divided by `shape_factor`, the median projected long semi-axis of its shape.
+blob is one measurement of r, and blobs cut by the image border are dropped. Leaves cut slivers off many fruit
+(smaller blobs) and touching fruit merge (larger ones); whole fruit, the most common blob, form the peak. The
+estimate is that peak: the mode of a kernel density of log r, each blob weighted by its diameter in pixels
+(√area), so whole fruit outweigh slivers while a few large merged blobs cannot take over. A median is not
+scale-free: slivers multiply with the resolution (more clear any pixel floor) and dragged it from 0.91× to
+0.51× of a lemon's radius between 256 and 768 px; the weighted mode reads 0.93×–1.11× on four presets at
+256–768 px (`experiments/results/size.md`). An elongated fruit seen from a random direction shows less than
+its long semi-axis, so the mode is divided by `shape_factor`, the median projected long semi-axis of its shape.
 Below ~2 px of radius the blobs are too coarse and dense fruit merge often: the estimate reads high, which
 the pipeline's cross-check against the exported cloud reports.
 """
@@ -31,8 +31,7 @@ class SizeOptions:
 
     views: int = 12  # views measured, evenly spread over the capture
     min_area_px: int = 6  # smaller blobs are too coarse to measure
-    min_area_fraction: float = 0.1  # of a typical fruit's area in pixels: smaller blobs are leaf-cut slivers
-    quantile: float = 0.5  # of the per-blob radii: occlusion (smaller) and touching fruit (larger) balance near the median
+    bandwidth: float = 0.06  # of the density of log r (6 % of the radius); 4–8 % read within 3 % of it (size.md)
     max_blobs_per_view: int = 400
 
 
@@ -83,7 +82,7 @@ def radius_from_masks(masks: np.ndarray, depths: np.ndarray, focal: np.ndarray, 
     pixels, the fruit's relative semi-axes -> (long semi-axis in world units, blobs measured, spread of the
     per-blob radii)."""
     opts = opts or SizeOptions()
-    radii, semis, areas = [], [], []
+    radii, areas = [], []
     for mask, depth, f in zip(masks, depths, focal):
         semi, pixels = blob_semi_axes(mask, opts.min_area_px, opts.max_blobs_per_view)
         flat = depth.ravel()
@@ -92,19 +91,22 @@ def radius_from_masks(masks: np.ndarray, depths: np.ndarray, focal: np.ndarray, 
             z = z[np.isfinite(z) & (z > 0)]
             if len(z):
                 radii.append(a * float(np.median(z)) / float(f))
-                semis.append(a)
                 areas.append(len(idx))
-    if radii:
-        areas = np.asarray(areas, dtype=np.float64)
-        typical = weighted_median(np.asarray(semis), areas)
-        keep = areas >= opts.min_area_fraction * np.pi * typical ** 2
-        radii = list(np.asarray(radii)[keep])
     if len(radii) < 5:
         raise ValueError(f"only {len(radii)} whole fruit blobs of at least {opts.min_area_px} px in the masks; "
                          "too few to measure the fruit size (set fruit.radius or fruit.size_m)")
     radii = np.asarray(radii)
+    peak = log_mode(radii, np.sqrt(np.asarray(areas, dtype=np.float64)), opts.bandwidth)
     q10, q50, q90 = np.quantile(radii, [0.1, 0.5, 0.9])
-    return float(np.quantile(radii, opts.quantile)) / shape_factor(axes), len(radii), float((q90 - q10) / q50)
+    return peak / shape_factor(axes), len(radii), float((q90 - q10) / q50)
+
+
+def log_mode(values: np.ndarray, weights: np.ndarray, bandwidth: float, grid: int = 512) -> float:
+    """The peak of a weighted Gaussian kernel density of log(values) (values > 0, bandwidth in log units)."""
+    x = np.log(values)
+    at = np.linspace(x.min() - bandwidth, x.max() + bandwidth, grid)
+    density = (np.exp(-0.5 * ((at[:, None] - x[None, :]) / bandwidth) ** 2) * weights[None, :]).sum(1)
+    return float(np.exp(at[np.argmax(density)]))
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:

@@ -119,7 +119,7 @@ def test_radius_from_masks_does_not_drift_with_the_resolution():
     The same scene of fruit and slivers drawn at 200 and 800 px must give the same radius."""
     f0, r, rng = 150.0, 0.04, np.random.default_rng(1)
     fruit = [(rng.uniform(0.15, 0.85, 2), rng.uniform(2.0, 3.0)) for _ in range(25)]
-    slivers = [(rng.uniform(0.1, 0.9, 2), rng.uniform(2.0, 3.0), rng.uniform(0.15, 0.3)) for _ in range(60)]
+    slivers = [(rng.uniform(0.1, 0.9, 2), rng.uniform(2.0, 3.0), rng.uniform(0.2, 0.45)) for _ in range(60)]
     estimates = []
     for scale in (1, 4):
         size, f = 200 * scale, f0 * scale
