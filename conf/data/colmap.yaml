@@ -27,7 +27,7 @@ sfm:
   single_camera: true
   intrinsics: null           # [fx, fy, cx, cy] in pixels: fixed PINHOLE intrinsics
   max_image_size: 1600
-  max_num_features: 8192
+  max_num_features: 4096     # per image; exhaustive matching grows with its square (6.5 min for 100 photos)
   min_registered_fraction: 0.8
   abs_pose_min_num_inliers: 15   # COLMAP registers an image with this many pose inliers (COLMAP's own: 30)
   abs_pose_min_inlier_ratio: 0.1 # at this share of its matches (COLMAP's own: 0.25); foliage repeats itself

@@ -47,7 +47,7 @@ class SfMOptions:
     single_camera: bool = True  # one camera for all photos (one device, fixed zoom)
     intrinsics: Optional[List[float]] = None  # known [fx, fy, cx, cy] in pixels: PINHOLE, kept fixed
     max_image_size: int = 1600  # pixels; larger images are downscaled for feature extraction
-    max_num_features: int = 8192
+    max_num_features: int = 4096  # per image: 98-100 of 100 photo-like shots registered, 6.5 min in all
     min_registered_fraction: float = 0.8  # fail below this fraction of registered images
     # COLMAP registers a new image when its pose has this many 2D-3D inliers at this share of its matches
     # (COLMAP: 30 and 0.25). Foliage repeats itself, so true matches are a small share: on 100 photo-like lemon
