@@ -78,11 +78,12 @@ def load_stage(conf) -> Capture:
 
 def external_mask_dir(conf) -> Path | None:
     """segment=files segment.path=DIR: masks outside the dataset, which data.resolution=auto measures."""
+    from fruitsplat.segment.stage import mask_folder
+
     path = getattr(conf.segment, "path", None) if conf.segment.name == "files" else None
     if not path or conf.data.kind == "synthetic":
         return None
-    folder = Path(path).expanduser()
-    return folder if folder.is_absolute() else Path(conf.data.path).expanduser() / folder
+    return mask_folder(path, Path(conf.data.path).expanduser())
 
 
 def segment_stage(capture: Capture, conf, progress: bool = True) -> Capture:

@@ -25,6 +25,11 @@ JPEG_SUFFIXES = {".jpg", ".jpeg"}
 MASK_SUFFIXES = (".png", ".jpg", ".jpeg")  # mask files a folder of masks may hold
 JPEG_MASK_THRESHOLD = 125
 EXIF_SUFFIXES = JPEG_SUFFIXES | {".tif", ".tiff", ".webp"}  # formats that carry an EXIF orientation
+EXIF_ORIENTATION = 0x0112
+EXIF_IFD = 0x8769  # the Exif sub-IFD holding the focal lengths
+EXIF_FOCAL_MM = 0x920A
+EXIF_FOCAL_35MM = 0xA405
+FULL_FRAME_WIDTH_MM = 36.0  # the 35 mm-equivalent focal length is defined on a 36 mm wide sensor
 
 
 # EXIF orientation -> the turns that make the stored pixels upright (mirrored orientations: flip first)
@@ -39,7 +44,7 @@ def exif_orientation(path: Path) -> int:
 
     try:
         with Image.open(path) as im:
-            return int(im.getexif().get(0x0112, 1))
+            return int(im.getexif().get(EXIF_ORIENTATION, 1))
     except (UnidentifiedImageError, OSError, ValueError):
         return 1
 

@@ -185,12 +185,12 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
             if mask is not None:
                 mask, _ = undistort(mask, K, dist, model, cv2.INTER_LINEAR)
             K = new_k
-        size = None
-        if long_side is not None and long_side < max(w, h):
+        size = (w, h)
+        if long_side is not None:
             size = fitted_size(w, h, long_side)
         elif opts.downscale > 1 and not loaded_downscaled:
             size = (round(w / opts.downscale), round(h / opts.downscale))
-        if size is not None:
+        if size != (w, h):
             K = np.diag([size[0] / w, size[1] / h, 1.0]) @ K
             image = resize_area(image, size)
             if mask is not None:
@@ -263,7 +263,7 @@ def _working_long_side(root: Path, frames: list, meta: dict, opts: LoadOptions, 
         mask_files = sorted(p for p in Path(mask_dir).iterdir() if p.suffix.lower() in MASK_SUFFIXES)
     else:
         mask_files = []
-    return working_long_side(opts.resolution, full_long_side, mask_files, opts.resolution_auto)
+    return working_long_side(setting, full_long_side, mask_files, opts.resolution_auto)
 
 
 def place_capture(capture: Capture, frame: FrameOptions, roi_camera_fraction: float = 0.5) -> Capture:

@@ -76,11 +76,9 @@ def fruit_radius_fraction(mask_files: Sequence[Path], opts: ResolutionOptions) -
     return weighted_median(np.asarray(semi), np.asarray(area, dtype=np.float64)), len(semi)
 
 
-def working_long_side(setting, full_long_side: int, mask_files: Sequence[Path], opts: ResolutionOptions) -> int | None:
-    """The long side to resize images of `full_long_side` pixels to, or None to keep them."""
-    setting = parse_resolution(setting)
-    if setting is None:
-        return None
+def working_long_side(setting: int | str, full_long_side: int, mask_files: Sequence[Path],
+                      opts: ResolutionOptions) -> int:
+    """The long side to resize images of `full_long_side` pixels to; `setting` as `parse_resolution` returns it."""
     if setting != AUTO:
         return min(int(setting), full_long_side)
     fraction, blobs = fruit_radius_fraction(mask_files, opts)
@@ -97,6 +95,9 @@ def working_long_side(setting, full_long_side: int, mask_files: Sequence[Path], 
 
 
 def fitted_size(width: int, height: int, long_side: int) -> tuple[int, int]:
-    """(width, height) scaled so the long side is `long_side` pixels (aspect kept, at least 1 px)."""
+    """(width, height) scaled so the long side is at most `long_side` pixels (aspect kept, at least 1 px); an
+    image already that small keeps its size."""
     factor = long_side / max(width, height)
+    if factor >= 1.0:
+        return width, height
     return max(1, round(width * factor)), max(1, round(height * factor))

@@ -23,12 +23,12 @@ from tqdm import tqdm
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import DatasetError, SfMError
 from fruitsplat.io.colmap import SPARSE_PLY, sparse_points, transforms_from_reconstruction
-from fruitsplat.io.images import write_json
+from fruitsplat.io.images import EXIF_FOCAL_35MM, EXIF_IFD, FULL_FRAME_WIDTH_MM, write_json
+from fruitsplat.io.resolution import fitted_size
 from fruitsplat.io.nerfstudio import TRANSFORMS
 
 log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
-FULL_FRAME_WIDTH_MM = 36.0  # EXIF's 35 mm-equivalent focal length is defined on a 36 mm wide sensor
 MATCHED = "matched.json"  # in .sfm_work: written once features and matches are complete, with what they depend on
 
 
@@ -91,16 +91,10 @@ def exif_focal_35mm(path: Path) -> float | None:
 
     try:
         with Image.open(path) as im:
-            value = im.getexif().get_ifd(0x8769).get(0xA405)
+            value = im.getexif().get_ifd(EXIF_IFD).get(EXIF_FOCAL_35MM)
     except (UnidentifiedImageError, OSError, ValueError):
         return None
     return float(value) if value else None
-
-
-def copy_size(width: int, height: int, max_size: int) -> tuple[int, int]:
-    """(width, height) of the copy SfM matches on: the photo's, scaled so the long side is at most `max_size`."""
-    factor = min(1.0, max_size / max(width, height))
-    return (width, height) if factor >= 1.0 else (round(width * factor), round(height * factor))
 
 
 def prepare_images(image_dir: Path, names: list[str], out: Path, max_size: int) -> SfMImages:
@@ -114,7 +108,7 @@ def prepare_images(image_dir: Path, names: list[str], out: Path, max_size: int) 
         image = _imread(image_dir / name, cv2.IMREAD_COLOR)
         h, w = image.shape[:2]
         sizes[name] = (w, h)
-        size = copy_size(w, h, max_size)
+        size = fitted_size(w, h, max_size)
         if size != (w, h):
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
         write_bytes_atomic(out / name, cv2.imencode(".png", image)[1].tobytes())
@@ -143,7 +137,7 @@ def _extract_and_match(database: Path, copies: SfMImages, names: list[str], opts
         reader.camera_model = opts.camera_model
         if copies.focal_px is not None and opts.camera_model in ("SIMPLE_RADIAL", "SIMPLE_PINHOLE"):
             # the EXIF focal is a starting point that bundle adjustment refines, not a constraint
-            w, h = copy_size(*copies.full_sizes[names[0]], opts.max_image_size)
+            w, h = fitted_size(*copies.full_sizes[names[0]], opts.max_image_size)
             extra = ",0" if opts.camera_model == "SIMPLE_RADIAL" else ""
             reader.camera_params = f"{copies.focal_px},{w / 2},{h / 2}{extra}"
             log.info("SfM: EXIF focal length %.1f px as the prior", copies.focal_px)

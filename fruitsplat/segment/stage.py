@@ -87,6 +87,12 @@ def make_segmenter(cfg: SegmentConfig, fruit=None, device: str = "cpu", training
     raise ConfigError(f"segment.name={cfg.name!r} has no segmenter; valid: {', '.join(SEGMENTERS)}")
 
 
+def mask_folder(path: str, dataset_root: str | Path | None) -> Path:
+    """segment.path as configured -> the folder: relative paths are from the dataset's root."""
+    folder = Path(path).expanduser()
+    return folder if folder.is_absolute() or not dataset_root else Path(dataset_root) / folder
+
+
 def read_mask_folder(folder: Path, capture: Capture) -> np.ndarray:
     """(N, H, W) masks `<stem>.png|jpg` for every image of the capture; names every image without one."""
     if not folder.is_dir():
@@ -169,9 +175,7 @@ def segment_capture(capture: Capture, cfg: SegmentConfig, fruit=None, device: st
                                    "(semantics/ folder or frames' semantic_path); give segment.path=FOLDER or "
                                    "compute masks with segment=color|unet|grounded_sam")
             return capture
-        folder = Path(cfg.path).expanduser()
-        if not folder.is_absolute() and capture.source.get("path"):
-            folder = Path(capture.source["path"]) / folder
+        folder = mask_folder(cfg.path, capture.source.get("path"))
         return replace(capture, masks=read_mask_folder(folder, capture))
     folder = cache_folder(capture, cfg, fruit) if cfg.cache else None
     if folder is not None and (folder / "segmenter.json").is_file():

@@ -16,12 +16,8 @@ import cv2
 import numpy as np
 
 from fruitsplat.capture import Cameras
+from fruitsplat.io.images import EXIF_FOCAL_35MM, EXIF_FOCAL_MM, EXIF_IFD, EXIF_ORIENTATION, FULL_FRAME_WIDTH_MM
 
-EXIF_ORIENTATION = 0x0112
-EXIF_IFD = 0x8769  # the Exif sub-IFD holding the focal lengths
-EXIF_FOCAL_MM = 0x920A
-EXIF_FOCAL_35MM = 0xA405
-FULL_FRAME_WIDTH_MM = 36.0  # the 35 mm-equivalent focal length is defined on a 36 mm wide sensor
 # EXIF orientation -> how the stored pixels are turned before writing (the reader undoes it):
 # 6 "rotate 90° clockwise to display" means the stored image is the upright one turned 90° anticlockwise.
 STORE_ROTATION = {6: cv2.ROTATE_90_COUNTERCLOCKWISE, 8: cv2.ROTATE_90_CLOCKWISE, 3: cv2.ROTATE_180}
