@@ -78,3 +78,26 @@ def test_a_failed_sfm_keeps_its_matches_for_a_rerun_but_not_for_changed_photos(t
     with caplog.at_level(logging.INFO, logger="fruitsplat.io.sfm"), pytest.raises(SfMError):
         run_sfm(tmp_path, opts)
     assert "reused" not in caplog.text and "extracting SIFT features" in caplog.text
+
+
+def test_batched_extraction_and_matching_cover_every_image_and_pair_with_one_camera(unposed, tmp_path, monkeypatch):
+    """Features and matches go to COLMAP a batch at a time (for progress and Ctrl-C): the later batches must
+    join the first batch's camera, and together the batches must match every pair once."""
+    import pycolmap
+
+    from fruitsplat.io import sfm
+
+    root, _ = unposed
+    names = sfm.list_images(root / "images")[:7]
+    monkeypatch.setattr(sfm, "EXTRACT_BATCH", 3)
+    monkeypatch.setattr(sfm, "MATCH_BATCH", 4)
+    database = tmp_path / "database.db"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.sift.max_num_features = 500
+    sfm._extract(database, root / "images", names, pycolmap.CameraMode.SINGLE, pycolmap.ImageReaderOptions(),
+                 extraction)
+    sfm._match_all_pairs(database, names)
+    with pycolmap.Database.open(database) as db:
+        assert db.num_cameras() == 1 and db.num_images() == len(names)
+        assert db.num_matched_image_pairs() == len(names) * (len(names) - 1) // 2
+    assert not (tmp_path / "pairs.txt").exists()

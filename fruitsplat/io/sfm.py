@@ -30,6 +30,10 @@ from fruitsplat.io.nerfstudio import TRANSFORMS
 log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 MATCHED = "matched.json"  # in .sfm_work: written once features and matches are complete, with what they depend on
+# Extraction and matching run in batches: one progress step each, and a point where Ctrl-C stops. A batch must
+# be large enough that COLMAP's per-call start (threads, descriptor loading) stays small beside its work.
+EXTRACT_BATCH = 10  # images
+MATCH_BATCH = 300  # image pairs
 
 
 class Matcher(str, Enum):
@@ -144,8 +148,7 @@ def _extract_and_match(database: Path, copies: SfMImages, names: list[str], opts
     # one camera needs one image size: photos of mixed sizes each get their own
     mode = pycolmap.CameraMode.SINGLE if opts.single_camera and len(sizes) == 1 else pycolmap.CameraMode.AUTO
     log.info("SfM: extracting SIFT features from %d images", len(names))
-    pycolmap.extract_features(database, copies.folder, image_names=names, camera_mode=mode, reader_options=reader,
-                              extraction_options=extraction, device=pycolmap.Device.cpu)
+    _extract(database, copies.folder, names, mode, reader, extraction)
     matcher = Matcher(opts.matcher)
     log.info("SfM: %s matching", matcher.value)
     if matcher is Matcher.sequential:
@@ -153,7 +156,55 @@ def _extract_and_match(database: Path, copies: SfMImages, names: list[str], opts
         pairing.overlap = opts.sequential_overlap
         pycolmap.match_sequential(database, pairing_options=pairing, device=pycolmap.Device.cpu)
     else:
-        pycolmap.match_exhaustive(database, device=pycolmap.Device.cpu)
+        _match_all_pairs(database, names)
+
+
+def _batches(items: list, size: int) -> list[list]:
+    return [items[i:i + size] for i in range(0, len(items), size)]
+
+
+def _extract(database: Path, folder: Path, names: list[str], mode, reader, extraction) -> None:
+    """SIFT features of `names` into the database, a batch per call so that progress shows and Ctrl-C stops
+    between batches. With one camera, the later batches join the first batch's camera."""
+    import pycolmap
+
+    single = mode == pycolmap.CameraMode.SINGLE
+    with tqdm(total=len(names), desc="SfM: features", unit="image", disable=len(names) < 20) as bar:
+        # COLMAP's AUTO mode groups images into cameras within one call only, so it gets one call
+        for batch in _batches(names, EXTRACT_BATCH) if single else [names]:
+            pycolmap.extract_features(database, folder, image_names=batch, camera_mode=mode, reader_options=reader,
+                                      extraction_options=extraction, device=pycolmap.Device.cpu)
+            if single:
+                reader.existing_camera_id = _only_camera_id(database)
+            bar.update(len(batch))
+
+
+def _only_camera_id(database: Path) -> int:
+    import pycolmap
+
+    with pycolmap.Database.open(database) as db:
+        cameras = db.read_all_cameras()
+    if len(cameras) != 1:
+        raise SfMError(f"{database}: expected one camera after extraction with data.sfm.single_camera, "
+                       f"found {len(cameras)}")
+    return cameras[0].camera_id
+
+
+def _match_all_pairs(database: Path, names: list[str]) -> None:
+    """Every pair of images matched and verified (what COLMAP's exhaustive matcher does), a batch of pairs per
+    call so that progress shows and Ctrl-C stops between batches."""
+    import pycolmap
+
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    pair_file = database.parent / "pairs.txt"
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(pair_file)
+    with tqdm(total=len(pairs), desc="SfM: matching", unit="pair", disable=len(names) < 20) as bar:
+        for batch in _batches(pairs, MATCH_BATCH):
+            pair_file.write_text("".join(f"{a} {b}\n" for a, b in batch))
+            pycolmap.match_image_pairs(database, pairing_options=pairing, device=pycolmap.Device.cpu)
+            bar.update(len(batch))
+    pair_file.unlink()
 
 
 def matching_key(image_dir: Path, names: list[str], opts: SfMOptions) -> str:
@@ -219,7 +270,11 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
         log.info("SfM: features and matches of an earlier run of these photos and settings reused")
     shutil.rmtree(work / "sparse", ignore_errors=True)
     log.info("SfM: incremental mapping")
-    models = pycolmap.incremental_mapping(database, copies.folder, work / "sparse", options=mapping_options(opts))
+    with tqdm(total=len(names), desc="SfM: registering", unit="image", disable=len(names) < 20) as bar:
+        # the mapper may start over from another pair, so the bar counts registrations and can pass the total
+        models = pycolmap.incremental_mapping(database, copies.folder, work / "sparse", options=mapping_options(opts),
+                                              initial_image_pair_callback=lambda: bar.update(2),
+                                              next_image_callback=lambda: bar.update(1))
     n_registered = max((m.num_reg_images() for m in models.values()), default=0)
     seconds = time.perf_counter() - start
     needed = opts.min_registered_fraction * len(names)
