@@ -25,7 +25,7 @@ import numpy as np
 import fruitsplat  # noqa: F401  (import-order guard)
 from fruitsplat.count import CountConfig, FruitConfig, count_fruit
 from fruitsplat.evaluate import match_hungarian
-from fruitsplat.export import FruitCloud
+from fruitsplat.cloud import FruitCloud
 from fruitsplat.synth.cameras import place_cameras
 from fruitsplat.synth.clouds import cloud_from_fruit, uniform_outliers, visible_caps
 from fruitsplat.synth.render import Renderer

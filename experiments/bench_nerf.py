@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 import fruitsplat  # noqa: F401  (import-order guard)
+from fruitsplat.backends import fit
 from fruitsplat.backends.nerf import NerfBackend
 from fruitsplat.config import compose
 from fruitsplat.count import count_fruit
@@ -42,8 +43,8 @@ def main() -> None:
     train = capture.subset(np.setdiff1d(np.arange(len(capture)), test_idx))
     test = capture.subset(test_idx)
     backend = NerfBackend(conf.backend)
-    report = backend.fit(train, eval_capture=test)
-    field, roi, to_world = backend.export_inputs(capture)
+    report = fit(backend, train, eval_capture=test)
+    field, roi, to_world = backend.field(capture)
     radius = capture.fruit.radius
     t0 = time.perf_counter()
     cloud, stats = export_fruit_cloud(field, roi, conf.export, fruit_radius=radius, to_world=to_world)
@@ -55,7 +56,7 @@ def main() -> None:
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out = {"date": date.today().isoformat(), "command": "python " + " ".join(sys.argv), "machine": platform.machine(),
            "threads": torch.get_num_threads(), "fit_s": report.seconds, "steps": report.steps,
-           "step_s": report.times.per_step(), "heldout": report.eval, "export_s": export_s,
+           "step_s": report.times, "heldout": report.eval, "export_s": export_s,
            "export_points": len(cloud), "export_stats": asdict(stats), "count_s": count_s, "count": result.count,
            "kinds": result.kinds(), "metrics": metrics, "peak_rss_mb": peak_mb}
     print(json.dumps(out, indent=1, default=str))
@@ -68,7 +69,7 @@ def main() -> None:
         f"Machine: 2 CPU cores (shared), {out['threads']} torch threads; one run.\n\n"
         f"| fit s | steps | s/step (sampling / forward / backward) | held-out PSNR | held-out fruit IoU | "
         f"export s | points | count | truth | P | R | F1 | peak RSS MB |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n"
-        f"| {out['fit_s']:.0f} | {out['steps']} | {sum(out['step_s'].values()):.3f} ({out['step_s']['sampling']:.3f} / "
+        f"| {out['fit_s']:.0f} | {out['steps']} | {out['step_s']['step']:.3f} ({out['step_s']['sampling']:.3f} / "
         f"{out['step_s']['forward']:.3f} / {out['step_s']['backward']:.3f}) | {report.eval.get('psnr', float('nan')):.2f} | "
         f"{report.eval.get('fruit_iou', float('nan')):.3f} | {export_s:.0f} | {len(cloud)} | {result.count} | {h['truth']} | "
         f"{h['precision']:.3f} | {h['recall']:.3f} | {h['f1']:.3f} | {peak_mb:.0f} |\n")

@@ -22,12 +22,12 @@ import time
 from datetime import date
 from pathlib import Path
 
-import numpy as np
 import torch
 from kornia.metrics import ssim
 
 import fruitsplat  # noqa: F401  (import-order guard)
-from fruitsplat.backends.base import model_frame
+from fruitsplat.backends import fit
+from fruitsplat.backends.base import working_to_model
 from fruitsplat.backends.splat import SplatBackend
 from fruitsplat.backends.splat.gaussians import Gaussians
 from fruitsplat.backends.splat.trainer import view_camera
@@ -41,10 +41,9 @@ def step_times(args, conf, capture) -> list[dict]:
     if args.checkpoint:
         backend.load(args.checkpoint)
     else:
-        backend.to_model = model_frame(capture.roi)
-        backend._build(capture.transformed(backend.to_model), torch.Generator().manual_seed(0))
+        backend.build(capture, torch.Generator().manual_seed(0))
     full = {k: v.detach() for k, v in backend.gaussians.params.items()}
-    model_cap = capture.transformed(backend.to_model)
+    model_cap = capture.transformed(working_to_model(backend.to_model, capture))
     rows = []
     for n in args.sizes:
         pick = torch.randperm(len(full["means"]), generator=torch.Generator().manual_seed(0))[:n]
@@ -55,7 +54,7 @@ def step_times(args, conf, capture) -> list[dict]:
             times = []
             for i in range(args.views):
                 cam = view_camera(cap.cameras, i, backend.device)
-                target = torch.from_numpy(cap.images[i])
+                target = torch.from_numpy(cap.image(i))
                 t0 = time.perf_counter()
                 rgb, fruit, _, _, proj = backend._render(cam, 0, torch.zeros(3))
                 loss = (rgb - target).abs().mean() + 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], 11).mean()
@@ -74,9 +73,9 @@ def fit_runs(args, conf, capture) -> list[dict]:
     runs = []
     for r in range(args.repeats):
         backend = SplatBackend(conf.backend)
-        report = backend.fit(train, eval_capture=test, progress=True)
+        report = fit(backend, train, eval_capture=test, progress=True)
         runs.append({"fit_s": report.seconds, **report.eval, "gaussians": len(backend.gaussians),
-                     "step_s": report.times.per_step(),
+                     "step_s": report.times,
                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
         print(runs[-1], flush=True)
     return runs

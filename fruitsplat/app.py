@@ -11,17 +11,8 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import MissingMandatoryValue
 
 from fruitsplat.capture import Capture
-from fruitsplat.config import register_configs
+from fruitsplat.config import conf_dir, register_configs
 from fruitsplat.errors import FruitsplatError
-
-
-def conf_dir() -> Path:
-    """conf/ of a source checkout (editable install) or the copy shipped inside the wheel."""
-    here = Path(__file__).resolve().parent
-    for candidate in (here.parent / "conf", here / "conf"):
-        if (candidate / "config.yaml").is_file():
-            return candidate
-    raise FileNotFoundError(f"fruitsplat: no conf/config.yaml next to {here}; reinstall the package")
 
 
 def summarize(capture: Capture) -> str:

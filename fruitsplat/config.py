@@ -2,20 +2,18 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from pathlib import Path
 from enum import Enum
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
-from fruitsplat.backends.nerf.config import NerfConfig
-from fruitsplat.backends.splat.config import SplatConfig
-from fruitsplat.capture import ViewSelection
+from fruitsplat.backends import registered
 from fruitsplat.count.config import CountConfig, FruitConfig
 from fruitsplat.export import ExportConfig
-from fruitsplat.io.nerfstudio import LoadOptions
-from fruitsplat.io.sfm import SfMOptions
+from fruitsplat.io.config import ColmapDataConfig, DataConfig, SyntheticDataConfig
 from fruitsplat.segment.config import SEGMENTERS
 from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
 
@@ -23,45 +21,6 @@ from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
 class StopAfter(str, Enum):
     data = "data"
     segment = "segment"  # load the data, compute (and cache) the masks, report them, stop
-
-
-@dataclass
-class ViewsConfig:
-    """Which views of the dataset to use."""
-
-    mode: ViewSelection = ViewSelection.all
-    n: Optional[int] = None  # for first / random
-    every: int = 1  # for every
-    seed: int = 0  # for random
-
-
-@dataclass
-class DataConfig(LoadOptions):
-    """A dataset folder; `kind` picks the reader."""
-
-    kind: str = MISSING  # folder | colmap | synthetic
-    path: str = MISSING
-    views: ViewsConfig = field(default_factory=ViewsConfig)
-
-
-@dataclass
-class SfMConfig(SfMOptions):
-    run: bool = True  # run SfM when the folder has neither transforms.json nor a COLMAP model
-
-
-@dataclass
-class ColmapDataConfig(DataConfig):
-    kind: str = "colmap"
-    sfm: SfMConfig = field(default_factory=SfMConfig)
-
-
-@dataclass
-class SyntheticDataConfig(DataConfig):
-    """The generated dataset of the root config's `scene`, `cameras` and `render`; `path` is set from the cache."""
-
-    kind: str = "synthetic"
-    path: str = ""
-    cache_dir: str = "~/.cache/fruitsplat/synthetic"
 
 
 @dataclass
@@ -97,6 +56,15 @@ class SynthConfig:
     overwrite: bool = False
 
 
+def conf_dir() -> Path:
+    """conf/ of a source checkout (editable install) or the copy shipped inside the wheel."""
+    here = Path(__file__).resolve().parent
+    for candidate in (here.parent / "conf", here / "conf"):
+        if (candidate / "config.yaml").is_file():
+            return candidate
+    raise FileNotFoundError(f"fruitsplat: no conf/config.yaml next to {here}; reinstall the package")
+
+
 def register_configs() -> None:
     """Schemas that the yaml files in conf/ extend (see their `defaults` lists)."""
     cs = ConfigStore.instance()
@@ -111,8 +79,8 @@ def register_configs() -> None:
     cs.store(group="fruit", name="fruit_schema", node=FruitConfig)
     cs.store(group="count", name="count_schema", node=CountConfig)
     cs.store(group="export", name="export_schema", node=ExportConfig)
-    cs.store(group="backend", name="nerf_schema", node=NerfConfig)
-    cs.store(group="backend", name="splat_schema", node=SplatConfig)
+    for name, backend in registered().items():
+        cs.store(group="backend", name=f"{name}_schema", node=backend.config_type)
     for name, node in SEGMENTERS.items():
         cs.store(group="segment", name=f"{name}_schema", node=node)
 
@@ -123,8 +91,6 @@ def compose(config_name: str = "config", overrides: list[str] | None = None):
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
     from omegaconf import OmegaConf
-
-    from fruitsplat.app import conf_dir
 
     register_configs()
     with initialize_config_dir(str(conf_dir()), version_base=None):

@@ -103,3 +103,15 @@ def evaluate(pred: np.ndarray, truth: Truth, fruit_radius: float, gate_diameters
         "hungarian_visible": match_hungarian(pred, truth_centres(truth, visible_min_views), gate).as_dict(),
         "greedy_paper": match_greedy(pred, all_truth, paper_gate).as_dict(),
     }
+
+
+def match_map(pred: np.ndarray, truth, gate: float) -> dict[int, int]:
+    """prediction index -> truth id of its Hungarian match (the same matching as the metrics)."""
+    centres = truth_centres(truth)
+    pred = np.asarray(pred).reshape(-1, 3)
+    if not len(pred) or not len(centres):
+        return {}
+    ids = np.asarray(truth.ids)[truth.on_tree & truth.in_roi]  # the rows truth_centres keeps
+    d = cdist(pred, centres)
+    rows, cols = linear_sum_assignment(np.where(d <= gate, d, gate * 1e3 + d))
+    return {int(i): int(ids[j]) for i, j in zip(rows, cols) if d[i, j] <= gate}

@@ -8,12 +8,9 @@ to the input world frame with the capture's `to_input` similarity.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import warnings
 from dataclasses import dataclass
 from enum import Enum
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,10 +18,9 @@ from tqdm import tqdm
 
 from fruitsplat.backends.base import Field
 from fruitsplat.capture import ROI
-from fruitsplat.deps import open3d as _open3d
+from fruitsplat.cloud import FruitCloud
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
-from fruitsplat.io.images import write_bytes_atomic
 
 
 class DensityMode(str, Enum):
@@ -48,22 +44,6 @@ class ExportConfig:
     diagnostic_points: int = 200000  # random grid points whose density distribution the stats report
     max_grid_points: int = 1_000_000_000  # refuse grids larger than this (a voxel size far too small)
     progress: bool = True
-
-
-@dataclass
-class FruitCloud:
-    """Fruit-only points in the input world frame."""
-
-    points: np.ndarray  # (M, 3) float64
-    colors: np.ndarray  # (M, 3) float32 in [0, 1]
-    fruit_prob: np.ndarray  # (M,) float32
-    voxel_size: float  # grid spacing the points were sampled at (world units)
-
-    def __len__(self) -> int:
-        return len(self.points)
-
-    def transformed(self, sim: Similarity) -> "FruitCloud":
-        return FruitCloud(sim.apply_points(self.points), self.colors, self.fruit_prob, self.voxel_size * sim.scale)
 
 
 @dataclass
@@ -161,12 +141,10 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     # 1 - exp(-σ·step) rounds up to 1 for large σ
     exact = cfg.density_threshold if step is None else -math.log1p(-min(cfg.density_threshold, 1 - 1e-6)) / step
     min_density = exact * (1 - 1e-3)
-    if hasattr(field, "prefiltered"):  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
-        field = field.prefiltered(voxel)
+    field = field.prefiltered(voxel)  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
     # a field that knows where fruit_prob cannot reach the threshold is queried only elsewhere, and walked
     # only in the bricks its support boxes meet; unless the thresholds let even empty space pass
     everywhere = cfg.fruit_threshold <= 0 and min_density <= 0
-    support = None if everywhere else getattr(field, "fruit_support", None)
     n_evaluated = 0
     axes = grid_axes(roi, voxel)
     shape = tuple(len(a) for a in axes)
@@ -182,10 +160,9 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         return torch.stack([ax[0][ix], ax[1][rem // shape[2]], ax[2][rem % shape[2]]], 1)
 
     # a field that can box in where fruit may be has the grid walked brick by brick, skipping the rest
-    boxes = None if everywhere else getattr(field, "support_boxes", None)
-    bricks = None
-    if boxes is not None and cfg.brick_voxels > 0:
-        bricks = occupied_bricks(*boxes(cfg.fruit_threshold, min_density), axes, voxel, cfg.brick_voxels)
+    boxes = None if everywhere or cfg.brick_voxels <= 0 else field.support_boxes(cfg.fruit_threshold, min_density)
+    bricks = None if boxes is None else occupied_bricks(*boxes, axes, voxel, cfg.brick_voxels)
+    tested = False  # whether the field's support test ruled out any query
     keep_idx, keep_rgb, keep_prob = [], [], []
     n_dense = 0
     rng = np.random.default_rng(0)
@@ -217,8 +194,11 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
         held, n_held = [], 0
         for idx in walk():
             pts = grid_points(idx)
-            if support is not None:
-                near = support(pts.to(device), cfg.fruit_threshold, min_density).cpu()
+            near = None if everywhere else field.fruit_support(pts.to(device), cfg.fruit_threshold, min_density)
+            if near is not None:
+                nonlocal tested
+                tested = True
+                near = near.cpu()
                 idx, pts = idx[near], pts[near]
             held.append((idx, pts))
             n_held += len(pts)
@@ -253,7 +233,7 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     stats = ExportStats(shape, n_grid, n_dense, len(points),
                         _quantiles(sample_measure.numpy()) if len(sample_measure) else {},
                         _quantiles(np.concatenate(prob_sample)) if prob_sample else {},
-                        n_evaluated if support is not None or bricks is not None else -1,
+                        n_evaluated if tested or bricks is not None else -1,
                         n_to_walk if bricks is not None else -1)
     warn_if_sparse(stats, cfg)
     return cloud, stats
@@ -281,49 +261,3 @@ def warn_if_sparse(stats: ExportStats, cfg: ExportConfig, min_points: int = 100)
                f"{stats.n_kept} have fruit_prob >= export.fruit_threshold={cfg.fruit_threshold}; fruit_prob quantiles "
                f"among dense points: {stats.fruit_quantiles_dense}")
     warnings.warn(f"export: the fruit cloud has only {stats.n_kept} points; {why}", stacklevel=3)
-
-
-def save_cloud(cloud: FruitCloud, path: str | Path) -> Path:
-    """PLY with colours and a `fruit_prob` attribute, written atomically."""
-    return save_points(path, cloud.points, cloud.colors, fruit_prob=cloud.fruit_prob)
-
-
-def save_points(path: str | Path, points: np.ndarray, colors: np.ndarray, **attributes: np.ndarray) -> Path:
-    """PLY of points (M, 3) with colours (M, 3) in [0, 1] and any per-point scalar attributes (M,), atomically."""
-    o3d = _open3d()
-
-    path = Path(path)
-    if len(points) == 0:  # open3d refuses to write an empty cloud; an empty PLY still says "nothing found"
-        props = "".join(f"property float {n}\n" for n in ("x", "y", "z", *attributes))
-        header = f"ply\nformat ascii 1.0\nelement vertex 0\n{props}property uchar red\nproperty uchar green\n" \
-                 "property uchar blue\nend_header\n"
-        write_bytes_atomic(path, header.encode())
-        return path
-    pc = o3d.t.geometry.PointCloud()
-    pc.point.positions = o3d.core.Tensor(np.asarray(points, np.float64).reshape(-1, 3))
-    pc.point.colors = o3d.core.Tensor(np.asarray(colors, np.float32).reshape(-1, 3))
-    for name, values in attributes.items():
-        pc.point[name] = o3d.core.Tensor(np.asarray(values).reshape(-1, 1))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".ply")
-    os.close(fd)
-    try:
-        if not o3d.t.io.write_point_cloud(tmp, pc):
-            raise OSError(f"{path}: could not write PLY")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def load_cloud(path: str | Path, voxel_size: float) -> FruitCloud:
-    o3d = _open3d()
-
-    pc = o3d.t.io.read_point_cloud(str(path))
-    pts = pc.point.positions.numpy().astype(np.float64)
-    colors = pc.point.colors.numpy().astype(np.float32) if "colors" in pc.point else np.zeros((len(pts), 3), np.float32)
-    if colors.max(initial=0) > 1:
-        colors = colors / 255.0
-    prob = pc.point.fruit_prob.numpy().ravel() if "fruit_prob" in pc.point else np.ones(len(pts), np.float32)
-    return FruitCloud(pts, colors, prob.astype(np.float32), voxel_size)

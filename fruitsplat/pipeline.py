@@ -17,22 +17,25 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fruitsplat.capture import Capture
 from fruitsplat.count import CountResult, count_fruit
 from fruitsplat.errors import ConfigError
-from fruitsplat.evaluate import evaluate
-from fruitsplat.export import ExportStats, FruitCloud, export_fruit_cloud, save_points
+from fruitsplat.count.colours import cluster_colours
+from fruitsplat.evaluate import evaluate, match_map
+from fruitsplat.cloud import FruitCloud, save_points
+from fruitsplat.export import ExportStats, export_fruit_cloud
 from fruitsplat.frames import Similarity, opencv_to_opengl_c2w
 from fruitsplat.io.images import plain, write_bytes_atomic, write_json
 from fruitsplat.size import FruitSize
 
+if TYPE_CHECKING:
+    from fruitsplat.backends import Backend
+
 CAMERAS = "cameras.json"
-CLUSTER_COLOURS = {"single": (0.2, 0.8, 0.2), "multi": (0.95, 0.6, 0.1), "merged": (0.2, 0.5, 1.0),
-                   "pruned": (0.5, 0.5, 0.5)}
-NOISE_COLOUR = (0.85, 0.1, 0.1)
 
 
 @dataclass
@@ -45,7 +48,7 @@ class StageRecord:
 @dataclass
 class RunResult:
     capture: Capture
-    backend: object
+    backend: Backend
     cloud: FruitCloud
     export_stats: ExportStats
     count: CountResult
@@ -157,7 +160,7 @@ def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, pro
     Returns (backend, held-out metrics, reused)."""
     from dataclasses import replace
 
-    from fruitsplat.backends import make_backend
+    from fruitsplat.backends import fit, make_backend
 
     backend = make_backend(conf.backend, conf.device)
     train, test = split_views(capture, conf.holdout_every)
@@ -172,8 +175,8 @@ def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, pro
             heldout = json.loads((key_dir / "heldout.json").read_text()) if (key_dir / "heldout.json").is_file() else {}
             return backend, heldout, True
     resume = partial if partial is not None and conf.reuse and partial.is_file() else None
-    report = backend.fit(train, recorder=recorder, eval_capture=test, resume=resume, progress=progress,
-                         checkpoint=partial)
+    report = fit(backend, train, recorder=recorder, eval_capture=test, resume=resume, progress=progress,
+                 checkpoint=partial)
     if recorder is not None:  # the final held-out figures close the eval curves
         for k, v in report.eval.items():
             recorder.scalar(f"eval/{k}", report.steps, v)
@@ -233,7 +236,7 @@ def working_lengths(cfg, names: tuple[str, ...], to_input) -> object:
 
 def export_stage(backend, capture: Capture, conf, size: FruitSize) -> tuple[FruitCloud, ExportStats]:
     """The fruit cloud in the capture's working frame."""
-    field_, roi, to_world = backend.export_inputs(capture)
+    field_, roi, to_world = backend.field(capture)
     export = working_lengths(conf.export, ("voxel_size",), capture.to_input)
     return export_fruit_cloud(field_, roi, export, fruit_radius=size.radius, to_world=to_world)
 
@@ -292,15 +295,6 @@ def cameras_record(capture: Capture, to_output: Similarity) -> dict:
             "frames": [{"name": n, "transform_matrix": m.tolist()} for n, m in zip(capture.names, c2w)]}
 
 
-def cluster_colours(cloud: FruitCloud, result: CountResult) -> tuple[np.ndarray, np.ndarray]:
-    """Per-point cluster index (M,) (-1: removed) and colour by cluster kind (M, 3) in [0, 1]."""
-    labels = result.labels if result.labels is not None else np.full(len(cloud), -1)
-    colours = np.tile(np.asarray(NOISE_COLOUR, np.float32), (len(cloud), 1))
-    for i, c in enumerate(result.clusters):
-        colours[labels == i] = CLUSTER_COLOURS.get(c.kind, NOISE_COLOUR)
-    return labels, colours
-
-
 def fruits_table(result: CountResult, metrics: dict | None, capture: Capture, to_output: Similarity) -> list[dict]:
     """One row per counted fruit: centre (output frame), its cluster's kind, and its truth match."""
     rows = []
@@ -314,23 +308,6 @@ def fruits_table(result: CountResult, metrics: dict | None, capture: Capture, to
             row["truth_id"] = matched.get(i, "")
         rows.append(row)
     return rows
-
-
-def match_map(pred: np.ndarray, truth, gate: float) -> dict[int, int]:
-    """prediction index -> truth id of its Hungarian match (the same matching as the metrics)."""
-    from scipy.optimize import linear_sum_assignment
-    from scipy.spatial.distance import cdist
-
-    from fruitsplat.evaluate import truth_centres
-
-    centres = truth_centres(truth)
-    pred = np.asarray(pred).reshape(-1, 3)
-    if not len(pred) or not len(centres):
-        return {}
-    ids = np.asarray(truth.ids)[truth.on_tree & truth.in_roi]  # the rows truth_centres keeps
-    d = cdist(pred, centres)
-    rows, cols = linear_sum_assignment(np.where(d <= gate, d, gate * 1e3 + d))
-    return {int(i): int(ids[j]) for i, j in zip(rows, cols) if d[i, j] <= gate}
 
 
 def write_csv(path: Path, rows: list[dict], header: list[str]) -> None:
@@ -371,7 +348,8 @@ def metrics_record(result: RunResult, conf) -> dict:
         "seconds_total": sum(s.seconds for s in result.stages.values()),
         "peak_rss_mb": peak_rss_mb(),
         "backend": conf.backend.name,
-        "device": str(getattr(result.backend, "device", conf.device)),
+        "preset": conf.backend.preset,
+        "device": str(result.backend.device),
         "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
         "versions": versions(),
         "warnings": result.warnings,
@@ -420,8 +398,7 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
                                      dataset.masks if segmented else None)
     stages["fit"].reused = reused
     backend.save(out_dir / "model.pt")
-    if hasattr(backend, "save_ply"):  # splatting: the Gaussians for any 3DGS viewer
-        backend.save_ply(out_dir / "gaussians.ply")
+    backend.write_extras(out_dir)  # e.g. the splat's Gaussians for any 3DGS viewer
     size = timed("size", size_stage, backend, capture, conf)
     cloud, stats = timed("export", export_stage, backend, capture, conf, size)
     count = timed("count", count_stage, cloud, capture, conf, size)

@@ -78,7 +78,8 @@ class RunRecorder:
 
     # --- results -----------------------------------------------------------------------------
     def result(self, result, record: dict) -> None:
-        from fruitsplat.pipeline import cluster_colours, match_map
+        from fruitsplat.count.colours import cluster_colours
+        from fruitsplat.evaluate import match_map
 
         rec, capture, count = self.rec, result.capture, result.count
         render = result.backend.render(capture.cameras, 0)
@@ -139,7 +140,7 @@ def write_comparison(runs: dict[str, Path], path: str | Path) -> Path:
     """One recording with every run's fruit cloud and centres side by side, under `runs/<label>/`."""
     import csv
 
-    from fruitsplat.export import load_cloud
+    from fruitsplat.cloud import load_cloud
 
     rec = rr.RecordingStream("fruitsplat-compare")
     rec.save(str(path))

@@ -2,11 +2,12 @@ import numpy as np
 import pytest
 import torch
 
+from fruitsplat.backends.base import Field
 from fruitsplat.capture import ROI
 from fruitsplat.count import CountConfig, Fill, FruitConfig, count_fruit, estimate_radius
 from fruitsplat.evaluate import match_hungarian
-from fruitsplat.export import (ExportConfig, FruitCloud, export_fruit_cloud, grid_axes, load_cloud, occupied_bricks,
-                               save_cloud)
+from fruitsplat.cloud import FruitCloud, load_cloud, save_cloud
+from fruitsplat.export import ExportConfig, export_fruit_cloud, grid_axes, occupied_bricks
 from fruitsplat.frames import Similarity
 from fruitsplat.synth.clouds import cloud_from_fruit, uniform_outliers, with_points
 from fruit_layouts import layout
@@ -21,7 +22,7 @@ def check(result, centres, tol_radii=0.35):
     assert m.tp == len(centres), f"only {m.tp}/{len(centres)} centres within {tol_radii} r"
 
 
-class SpheresField:
+class SpheresField(Field):
     """Analytic field: density 50/unit inside any sphere, fruit_prob 1 there, 0 elsewhere."""
 
     def __init__(self, centres, radii):

@@ -6,8 +6,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from fruitsplat.backends import Field, fit
 from fruitsplat.backends.nerf import NerfBackend, NerfConfig, NerfField
-from recorders import ListRecorder
+from recorders import InterruptAt, ListRecorder
 from scenes import small_capture
 
 TINY = NerfConfig(density_res=32, color_res=24, fruit_res=16, samples_per_ray=32, rays_per_step=256, steps=100,
@@ -23,7 +24,7 @@ def capture():
 def trained(capture):
     backend = NerfBackend(TINY)
     rec = ListRecorder()
-    backend.fit(capture, recorder=rec, progress=False)
+    fit(backend, capture, recorder=rec, progress=False)
     return backend, rec
 
 
@@ -33,7 +34,7 @@ def test_loss_decreases(trained, capture):
     assert np.mean(loss[-20:]) < np.mean(loss[:10])
     # the full-image error on the training views, free of batch noise, falls clearly
     untrained = NerfBackend(dataclasses.replace(TINY, steps=1))
-    untrained.fit(capture, progress=False)
+    fit(untrained, capture, progress=False)
     assert backend.evaluate(capture)["psnr"] > untrained.evaluate(capture)["psnr"] + 2.0
 
 
@@ -57,12 +58,12 @@ def test_semantic_loss_never_reaches_density_or_colour():
 def test_query_is_chunk_invariant(trained):
     backend, _ = trained
     pts = torch.rand(5000, 3) * 2 - 1
-    whole = backend.field.query(pts)
-    backend.field.cfg = dataclasses.replace(backend.field.cfg, chunk_points=777)
+    whole = backend.nerf.query(pts)
+    backend.nerf.cfg = dataclasses.replace(backend.nerf.cfg, chunk_points=777)
     try:
-        chunked = backend.field.query(pts)
+        chunked = backend.nerf.query(pts)
     finally:
-        backend.field.cfg = dataclasses.replace(backend.field.cfg, chunk_points=TINY.chunk_points)
+        backend.nerf.cfg = dataclasses.replace(backend.nerf.cfg, chunk_points=TINY.chunk_points)
     for a, b in zip(whole, chunked):  # equal up to float rounding of differently sized matmuls
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
@@ -79,20 +80,31 @@ def test_save_load_reproduces_renders(trained, capture, tmp_path):
 def test_fixed_seed_reproduces_a_short_run(capture):
     cfg = dataclasses.replace(TINY, steps=15)
     a, b = NerfBackend(cfg), NerfBackend(cfg)
-    a.fit(capture, progress=False)
-    b.fit(capture, progress=False)
-    for (name, pa), (_, pb) in zip(a.field.state_dict().items(), b.field.state_dict().items()):
+    fit(a, capture, progress=False)
+    fit(b, capture, progress=False)
+    for (name, pa), (_, pb) in zip(a.nerf.state_dict().items(), b.nerf.state_dict().items()):
         torch.testing.assert_close(pa, pb, rtol=0, atol=0, msg=name)
 
 
-def test_resume_continues_from_the_checkpoint(capture, tmp_path):
-    half = NerfBackend(dataclasses.replace(TINY, steps=10))
-    half.fit(capture, progress=False)
-    path = half.save(tmp_path / "half.pt")
-    resumed = NerfBackend(dataclasses.replace(TINY, steps=20))
+def test_an_interrupted_and_resumed_fit_equals_an_uninterrupted_one(capture, tmp_path):
+    """Ctrl-C at step 37 leaves a checkpoint; resuming from it gives the very parameters, optimizer moments and
+    occupancy of a fit never interrupted (the ray batches and sample jitter continue where they stopped)."""
+    cfg = dataclasses.replace(TINY, steps=80, occupancy_warmup=30, occupancy_every=10)
+    whole = NerfBackend(cfg)
+    fit(whole, capture, progress=False)
+    path = tmp_path / "partial.pt"
+    with pytest.raises(KeyboardInterrupt):
+        fit(NerfBackend(cfg), capture, recorder=InterruptAt(37), progress=False, checkpoint=path)
+    resumed = NerfBackend(cfg)
     rec = ListRecorder()
-    resumed.fit(capture, recorder=rec, resume=path, progress=False)
-    assert len(rec.values["train/loss"]) == 10 and resumed.step == 20
+    fit(resumed, capture, recorder=rec, resume=path, progress=False)
+    assert len(rec.values["train/loss"]) == 80 - 38 and resumed.step == 80
+    a, b = whole.state_dict(training=True), resumed.state_dict(training=True)
+    for name in a["field"]:
+        torch.testing.assert_close(a["field"][name], b["field"][name], rtol=0, atol=0, msg=name)
+    assert torch.equal(a["occupancy"], b["occupancy"])
+    for sa, sb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
+        torch.testing.assert_close(sa["exp_avg_sq"], sb["exp_avg_sq"], rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("case", ["no_masks", "no_fruit"])
@@ -100,7 +112,7 @@ def test_bad_masks_train_rgb_and_warn(capture, case):
     cap = dataclasses.replace(capture, masks=None if case == "no_masks" else np.zeros_like(capture.masks))
     backend = NerfBackend(dataclasses.replace(TINY, steps=20))
     with pytest.warns(UserWarning, match="no fruit masks" if case == "no_masks" else "no fruit pixels"):
-        report = backend.fit(cap, progress=False)
+        report = fit(backend, cap, progress=False)
     assert np.isfinite(report.final_loss)
     r = backend.render(cap.cameras, 0)
     assert np.isfinite(r["rgb"]).all() and np.isfinite(r["fruit"]).all()
@@ -174,7 +186,7 @@ def test_export_with_the_support_test_keeps_the_same_cloud():
     field = NerfField(cfg, torch.tensor([-1.0, -1, -1]), torch.tensor([1.0, 1, 1]))
     field.seed_density(torch.tensor([[0.2, -0.3, 0.5], [-0.6, 0.1, 0.0]]), alpha=0.9, dilate=2)
 
-    class QueryOnly:  # the same field without the support test
+    class QueryOnly(Field):  # the same field without the support test
         def query(self, points):
             return field.query(points)
 
@@ -200,7 +212,7 @@ def test_support_test_keeps_points_whose_float32_alpha_rounds_to_one():
     with torch.no_grad():
         field.density.table.view(32, 32, 32)[10:20, 10:20, 10:20] = 30.0  # σ·r ≈ 27: float32 alpha is 1
 
-    class QueryOnly:
+    class QueryOnly(Field):
         def query(self, points):
             return field.query(points)
 

@@ -13,7 +13,7 @@ def test_every_subpackage_is_listed_in_pyproject():
 
 
 def test_conf_dir_is_found():
-    from fruitsplat.app import conf_dir
+    from fruitsplat.config import conf_dir
 
     assert (conf_dir() / "config.yaml").is_file()
     assert (conf_dir() / "data" / "folder.yaml").is_file()

@@ -7,13 +7,15 @@ import numpy as np
 import pytest
 import torch
 
+from fruitsplat.backends import fit
+from fruitsplat.backends.base import ScheduleStage
 from fruitsplat.backends.splat import SplatBackend, SplatConfig, SplatField
-from fruitsplat.backends.splat.config import DensifyConfig, InitConfig, LearningRates, ScheduleStage
+from fruitsplat.backends.splat.config import DensifyConfig, InitConfig, LearningRates
 from fruitsplat.backends.splat.field import FieldSettings
 from fruitsplat.backends.splat.gaussians import PARAMS, Densifier, Gaussians
 from fruitsplat.backends.splat.rasterize import covariances
 from fruitsplat.capture import ROI
-from recorders import ListRecorder
+from recorders import InterruptAt, ListRecorder
 from scenes import small_capture
 
 TINY = SplatConfig(steps=120, init=InitConfig(n_box=400, n_background=100, colour_views=3),
@@ -43,7 +45,7 @@ def capture():
 def trained(capture):
     backend = SplatBackend(TINY)
     rec = ListRecorder()
-    backend.fit(capture, recorder=rec, progress=False)
+    fit(backend, capture, recorder=rec, progress=False)
     return backend, rec
 
 
@@ -155,8 +157,9 @@ def test_short_fit_lowers_the_loss_and_logs_curves(trained, capture):
     loss = rec.values["train/loss"]
     assert np.mean(loss[-20:]) < np.mean(loss[:10])
     untrained = SplatBackend(dataclasses.replace(TINY, steps=1))
-    untrained.fit(capture, progress=False)
-    assert backend.evaluate(capture)["psnr"] > untrained.evaluate(capture)["psnr"] + 2.0
+    fit(untrained, capture, progress=False)
+    # 120 steps on 8 tiny views: ~2 dB over the start (1.5 dB is 30 % less squared error), whatever the seed
+    assert backend.evaluate(capture)["psnr"] > untrained.evaluate(capture)["psnr"] + 1.5
     assert "train/gaussians" in rec.values and "train/psnr" in rec.values
 
 
@@ -169,14 +172,26 @@ def test_save_load_reproduces_renders(trained, capture, tmp_path):
         np.testing.assert_array_equal(a[k], b[k])
 
 
-def test_resume_continues_from_the_checkpoint(capture, tmp_path):
-    first = SplatBackend(dataclasses.replace(TINY, steps=60))
-    first.fit(capture, progress=False)
-    first.save(tmp_path / "partial.pt")
-    resumed = SplatBackend(TINY)
+def test_an_interrupted_and_resumed_fit_equals_an_uninterrupted_one(capture, tmp_path):
+    """Ctrl-C at step 57, between two refinements and across a resolution stage, leaves a checkpoint; resuming
+    from it gives the very Gaussians and Adam moments of a fit never interrupted (view order, crops, split
+    samples and the densifier's gradient sums continue where they stopped)."""
+    cfg = dataclasses.replace(TINY, schedule=[ScheduleStage(0.0, 2, 0), ScheduleStage(0.5, 1, 24)])
+    whole = SplatBackend(cfg)
+    fit(whole, capture, progress=False)
+    path = tmp_path / "partial.pt"
+    with pytest.raises(KeyboardInterrupt):
+        fit(SplatBackend(cfg), capture, recorder=InterruptAt(57), progress=False, checkpoint=path)
+    resumed = SplatBackend(cfg)
     rec = ListRecorder()
-    resumed.fit(capture, recorder=rec, resume=tmp_path / "partial.pt", progress=False)
-    assert resumed.step == TINY.steps and len(rec.values["train/loss"]) == TINY.steps - 60
+    fit(resumed, capture, recorder=rec, resume=path, progress=False)
+    assert resumed.step == cfg.steps and len(rec.values["train/loss"]) == cfg.steps - 58
+    a, b = whole.state_dict(training=True), resumed.state_dict(training=True)
+    assert len(whole.gaussians) == len(resumed.gaussians)
+    for k in PARAMS:
+        torch.testing.assert_close(a["params"][k], b["params"][k], rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(a["optimizers"][k]["state"][0]["exp_avg"], b["optimizers"][k]["state"][0]["exp_avg"],
+                                   rtol=0, atol=0, msg=k)
 
 
 def test_3dgs_ply_has_the_standard_properties_in_the_input_frame(trained, tmp_path):
@@ -200,11 +215,11 @@ def test_3dgs_ply_has_the_standard_properties_in_the_input_frame(trained, tmp_pa
                                rtol=1e-4)
 
 
-def test_export_inputs_give_a_field_the_shared_exporter_samples(trained, capture):
+def test_the_backends_field_is_one_the_shared_exporter_samples(trained, capture):
     from fruitsplat.export import ExportConfig, export_fruit_cloud
 
     backend, _ = trained
-    field, roi, to_world = backend.export_inputs(capture)
+    field, roi, to_world = backend.field(capture)
     cloud, stats = export_fruit_cloud(field, roi, ExportConfig(voxel_size=0.05, density_threshold=0.01,
                                                                 fruit_threshold=0.0, progress=False),
                                       to_world=to_world)

@@ -1,46 +1,7 @@
-# Semantic NeRF, CPU default (README, "Backends"): dense grids + occupancy skipping; every knob of NerfConfig.
+# Semantic NeRF, CPU default (README, "Backends"): dense grids + occupancy skipping. Every value is
+# NerfConfig's default (fruitsplat/backends/nerf/config.py, the one source of truth); presets list what differs.
 defaults:
   - nerf_schema
 
 name: nerf
-box_scale: 1.5
-box_below: 0.5
-density_res: 160
-color_res: 128
-view_dependent: false
-color_channels: 12
-fruit_res: 128
-fruit_channels: 4
-hidden: 64
-fruit_hidden: 32
-init_alpha: 0.0001
-init_alpha_unseeded: 0.01
-sfm_init_alpha: 0.5
-sfm_init_dilate: 1
-samples_per_ray: 96
-rays_per_step: 2048
-steps: 1200
-lr_grid: 0.1
-lr_mlp: 0.001
-lr_decay: 0.1
-occupancy_res: 64
-occupancy_every: 50
-occupancy_warmup: 200
-occupancy_threshold: 0.01
-min_transmittance: 0.001
-weight_threshold: 0.0001
-fruit_weight: 1.0
-distortion_weight: 0.001
-tv_weight: 1e-05
-tv_every: 4
-outer_res: 64
-outer_samples: 24
-outer_far: 200.0
-background_logit: -8.0
-eval_every: 500
-checkpoint_every: 500
-eval_views: 2
-chunk_rays: 4096
-chunk_points: 262144
-threads: 0
-seed: 0
+preset: nerf

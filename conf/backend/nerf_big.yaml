@@ -2,7 +2,8 @@
 defaults:
   - nerf
 
-name: nerf_big
+name: nerf
+preset: nerf_big
 density_res: 256
 color_res: 192
 view_dependent: true

@@ -2,7 +2,8 @@
 defaults:
   - nerf
 
-name: nerf_tiny
+name: nerf
+preset: nerf_tiny
 steps: 150
 density_res: 48
 color_res: 32

@@ -3,7 +3,8 @@
 defaults:
   - splat
 
-name: splat_big
+name: splat
+preset: splat_big
 steps: 15000
 sh_degree: 3
 densify:

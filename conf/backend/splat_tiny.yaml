@@ -2,7 +2,8 @@
 defaults:
   - splat
 
-name: splat_tiny
+name: splat
+preset: splat_tiny
 steps: 150
 init:
   n_box: 1000

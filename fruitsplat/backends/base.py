@@ -1,45 +1,52 @@
-"""The protocols every backend implements (`Field`: what the exporter samples), and what backends share: the model frame, image metrics."""
+"""What every backend shares: the `Field` the exporter samples, the `Backend` the fit loop drives (with its
+config fields and registry), the model frame and the image metrics."""
 
 from __future__ import annotations
 
+import io
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from pathlib import Path
+from typing import ClassVar, Protocol
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
-from fruitsplat.capture import ROI
+from fruitsplat.capture import ROI, Cameras, Capture
+from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
+from fruitsplat.io.images import write_bytes_atomic
 
 
-@runtime_checkable
-class Field(Protocol):
+class Field(ABC):
     """A trained scene, queried at points of the frame it was trained in.
 
     `query` must be callable on any chunk of points and give the same values however the points are
     chunked. density is the volume density σ (1 / length unit of the training frame), fruit_prob is
-    P(fruit | x) in [0, 1], rgb in [0, 1].
-
-    A field may also offer `prefiltered(spacing) -> Field`: the field to sample on a grid of that spacing
-    (training-frame units). The exporter uses it when present, so fields of discrete primitives
-    (Gaussians thinner than a voxel) are not missed between grid points.
-
-    A field may also offer `fruit_support(points, fruit_threshold, min_density) -> (M,) bool`: False only
-    where fruit_prob < fruit_threshold or density < min_density for sure. The exporter then queries only
-    the points it marks, so the test must never drop a point the exporter would keep.
-
-    And `support_boxes(fruit_threshold, min_density) -> (lo, hi)`, (K, 3) each: boxes outside whose union
-    no point passes both tests. The exporter then walks only the grid bricks the boxes meet.
+    P(fruit | x) in [0, 1], rgb in [0, 1]. The other methods let the exporter skip work; their defaults
+    skip nothing, so a field needs only `query` to be exported correctly.
     """
 
+    @abstractmethod
     def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """points (M, 3) -> density (M,), fruit_prob (M,), rgb (M, 3)."""
-        ...
 
-    def bounds(self) -> ROI:
-        """Box (in the training frame) outside which the field is empty."""
-        ...
+    def prefiltered(self, spacing: float) -> "Field":
+        """The field to sample on a grid of this spacing (training-frame units). Fields of discrete primitives
+        (Gaussians thinner than a voxel) return a low-passed copy, so a grid cannot step over them."""
+        return self
+
+    def fruit_support(self, points: torch.Tensor, threshold: float, min_density: float) -> torch.Tensor | None:
+        """(M,) bool, False only where fruit_prob < threshold or density < min_density for sure: the exporter
+        queries only the points marked. None: no cheap test, query every point."""
+        return None
+
+    def support_boxes(self, threshold: float, min_density: float) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(lo, hi), (K, 3) each: boxes outside whose union no point passes both tests; the exporter walks only
+        the grid bricks they meet. None: anywhere."""
+        return None
 
 
 class Recorder(Protocol):
@@ -64,16 +71,164 @@ def resolve_device(name: str) -> torch.device:
 
 @dataclass
 class FitReport:
-    """What a backend's fit() returns."""
+    """What the fit loop returns."""
 
     steps: int
     seconds: float
     final_loss: float
-    times: object  # the backend's own per-part timing breakdown
+    times: dict  # mean seconds per step of each part a backend times ("render", "backward", ...) and "step"
     eval: dict = field(default_factory=dict)  # held-out metrics (psnr, fruit_iou) when an eval capture was given
 
 
-def evaluate_views(render, capture, limit: int | None = None) -> dict[str, float]:
+@dataclass
+class ScheduleStage:
+    """Train at 1/downscale resolution from `from_fraction` of the steps on, on random crops of `crop` pixels
+    (0: whole image)."""
+
+    from_fraction: float = 0.0
+    downscale: int = 1
+    crop: int = 0
+
+
+@dataclass
+class FitConfig:
+    """The fields of every backend config that the fit loop reads (each backend's config extends it)."""
+
+    name: str = ""  # the registered backend that reads this config
+    preset: str = ""  # which conf/backend file it came from (a label for results: splat, splat_tiny, ...)
+    steps: int = 1000
+    schedule: list[ScheduleStage] = field(default_factory=lambda: [ScheduleStage()])  # the resolution schedule
+    eval_every: int = 500  # steps between held-out evaluations (0: only at the end)
+    eval_views: int = 2  # held-out views rendered at each of them
+    checkpoint_every: int = 500  # steps between resumable checkpoints (when the fit is given a path)
+    threads: int = 0  # torch CPU threads; 0 keeps the process setting
+    seed: int = 0
+
+
+def stage_at(schedule: list[ScheduleStage], step: int, steps: int) -> ScheduleStage:
+    """The stage of the resolution schedule in force at `step` of `steps`."""
+    current = schedule[0]
+    for stage in schedule:
+        if step >= stage.from_fraction * steps:
+            current = stage
+    return current
+
+
+BACKENDS: dict[str, type["Backend"]] = {}
+
+
+def register_backend(name: str):
+    """Class decorator: the backend that a config with `name: <name>` builds (conf/backend/*.yaml)."""
+
+    def add(cls: type["Backend"]) -> type["Backend"]:
+        cls.name = name
+        BACKENDS[name] = cls
+        return cls
+
+    return add
+
+
+class Backend(ABC):
+    """A trainable scene model. The fit loop (`backends.loop.fit`) owns the training run; a backend owns what
+    is its own: building its model from a capture, one training step, rendering a view, the Field the
+    exporter samples, and its state for checkpoints.
+
+    Frames: `to_model` maps the capture's input frame into the model frame the backend trains in."""
+
+    name: ClassVar[str] = ""
+    config_type: ClassVar[type]
+    nan_hint: ClassVar[str] = "lower the backend's learning rates"  # what to try when the loss is not finite
+
+    def __init__(self, cfg: FitConfig | None = None, device: str | torch.device = "cpu"):
+        self.cfg = cfg if cfg is not None else self.config_type()
+        self.device = torch.device(device)
+        self.to_model: Similarity | None = None
+        self.step = 0  # steps done
+
+    # --- what a backend implements -----------------------------------------------------------------
+    @abstractmethod
+    def build(self, capture: Capture, generator: torch.Generator) -> None:
+        """A fresh model for `capture` (its working frame); sets `to_model`."""
+
+    @abstractmethod
+    def prepare(self, capture: Capture) -> None:
+        """The training data of `capture` in the backend's form, after build() or a resume. It must not draw
+        from the loop's generator, so that a resumed fit sees what an uninterrupted one saw."""
+
+    @abstractmethod
+    def train_step(self, step: int, stage: ScheduleStage, generator: torch.Generator) -> dict[str, float]:
+        """One optimisation step (loss, backward, update) at resolution `stage` -> {"loss": ..., and any other
+        figure worth a curve}; keys "seconds/<part>" are timings the loop averages."""
+
+    @abstractmethod
+    def learning_rates(self) -> list[tuple[dict, float]]:
+        """(optimizer param group, factor its learning rate falls by over the fit): the loop's decay schedule."""
+
+    @abstractmethod
+    def render(self, cameras: Cameras, i: int, world: bool = True) -> dict[str, np.ndarray]:
+        """One view -> rgb (H, W, 3), fruit (H, W) probability, depth (H, W) in world units, alpha (H, W).
+        `cameras` are in the input world frame (world=True) or already in the model frame."""
+
+    @abstractmethod
+    def field(self, capture: Capture) -> tuple[Field, ROI, Similarity]:
+        """(field, ROI in the model frame, model -> the capture's working frame) for `export_fruit_cloud`."""
+
+    @abstractmethod
+    def state_dict(self, training: bool) -> dict:
+        """The model's tensors; with `training`, also what resuming needs (optimizer moments, strategy state)."""
+
+    @abstractmethod
+    def load_state_dict(self, state: dict, training: bool) -> None:
+        """The inverse of state_dict (self.cfg and self.to_model are already restored)."""
+
+    def finish(self) -> None:
+        """Called once when the last step is done (e.g. a final cache for rendering)."""
+
+    def write_extras(self, out_dir: Path) -> list[Path]:
+        """Files of this backend's own format for a run folder (e.g. a 3DGS PLY); none by default."""
+        return []
+
+    # --- shared ------------------------------------------------------------------------------------
+    def evaluate(self, capture: Capture, limit: int | None = None) -> dict[str, float]:
+        """Mean PSNR and fruit-mask IoU over (up to `limit`) views of a capture in the input world frame."""
+        return evaluate_views(self.render, capture, limit)
+
+    def save(self, path: str | Path, rng: dict | None = None) -> Path:
+        """The model (with `rng`, the loop's generator states: a resumable checkpoint) -> `path`, atomically."""
+        state = {"backend": self.name, "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)),
+                 "step": self.step, "to_model": self.to_model.matrix().tolist(),
+                 "model": self.state_dict(training=rng is not None)}
+        if rng is not None:
+            state["rng"] = rng
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        write_bytes_atomic(Path(path), buffer.getvalue())
+        return Path(path)
+
+    def load(self, path: str | Path) -> "Backend":
+        """A saved model (finished or a checkpoint), ready to render and export."""
+        self._restore(path, training=False)
+        return self
+
+    def resume_from(self, path: str | Path) -> dict:
+        """A resumable checkpoint with all it needs to go on training; returns the fit loop's generator states."""
+        state = self._restore(path, training=True)
+        if "rng" not in state:
+            raise ConfigError(f"{path}: a finished model, not a resumable checkpoint")
+        return state["rng"]
+
+    def _restore(self, path: str | Path, training: bool) -> dict:
+        state = torch.load(Path(path), map_location=self.device, weights_only=False)
+        if state.get("backend") != self.name:
+            raise ConfigError(f"{path}: a {state.get('backend') or 'older'} checkpoint, not one of backend={self.name}")
+        self.cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(self.config_type), state["config"]))
+        self.to_model = Similarity.from_matrix(np.asarray(state["to_model"]))
+        self.step = state["step"]
+        self.load_state_dict(state["model"], training)
+        return state
+
+
+def evaluate_views(render, capture: Capture, limit: int | None = None) -> dict[str, float]:
     """Mean PSNR and fruit-mask IoU of `render(cameras, i) -> {"rgb", "fruit", ...}` over (up to `limit`)
     views of a capture, compared in the input world frame."""
     cap = capture.transformed(capture.to_input)

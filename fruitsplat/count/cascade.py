@@ -21,7 +21,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from fruitsplat.count.config import CountConfig, Fill, FruitConfig, VolumeMeasure
 from fruitsplat.count.templates import Template, make_template
-from fruitsplat.export import FruitCloud
+from fruitsplat.cloud import FruitCloud
 
 SINGLE, MULTI, MERGED, PRUNED = "single", "multi", "merged", "pruned"
 WARD_SAMPLE = 1500  # points of a cluster the ward tree is built on

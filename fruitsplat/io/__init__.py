@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Callable
 
 from fruitsplat.capture import Capture, select_views
 from fruitsplat.errors import DatasetError
@@ -11,47 +12,75 @@ from fruitsplat.io.colmap import find_model_dir, read_colmap
 from fruitsplat.io.nerfstudio import TRANSFORMS, LoadOptions, read_nerfstudio, write_nerfstudio
 from fruitsplat.io.sfm import SfMOptions, run_sfm
 
-__all__ = ["LoadOptions", "SfMOptions", "load_capture", "read_colmap", "read_nerfstudio", "run_sfm",
+__all__ = ["LoadOptions", "READERS", "SfMOptions", "load_capture", "register_reader", "read_colmap", "read_nerfstudio", "run_sfm",
            "write_nerfstudio"]
 log = logging.getLogger(__name__)
 
 
+READERS: dict[str, Callable[..., Capture]] = {}
+
+
+def register_reader(kind: str):
+    """Function decorator: the reader of `data.kind=<kind>`, (data config, scene, cameras, render, mask_dir) -> Capture."""
+
+    def add(read: Callable[..., Capture]) -> Callable[..., Capture]:
+        READERS[kind] = read
+        return read
+
+    return add
+
+
 def load_capture(data, scene=None, cameras=None, render=None, mask_dir: Path | None = None) -> Capture:
-    """Load the dataset a `data` config (conf/data/*.yaml, or `fruitsplat.config.DataConfig`) points at.
-
-    data.kind=synthetic generates (or reuses from `data.cache_dir`) the dataset of the `scene`,
-    `cameras` and `render` params (fruitsplat.synth.config) and then reads it like any folder.
-    `mask_dir`: masks kept outside the dataset, for data.resolution=auto to measure.
-    """
-    if data.kind == "synthetic":
-        from fruitsplat.synth.dataset import cached
-
-        if scene is None or cameras is None or render is None:
-            raise DatasetError("data.kind=synthetic needs the scene, cameras and render configs")
-        root = cached(scene, cameras, render, data.cache_dir)
-    else:
-        root = Path(data.path).expanduser()
-    if not root.exists():
-        raise DatasetError(f"data.path={root}: folder not found")
-    if data.kind in ("folder", "synthetic"):
-        capture = read_nerfstudio(root, data, mask_dir=mask_dir)
-    elif data.kind == "colmap":
-        if (root / TRANSFORMS).is_file():
-            log.info("%s: using %s (SfM or a previous run wrote it)", root, TRANSFORMS)
-            capture = read_nerfstudio(root, data, mask_dir=mask_dir)
-        elif find_model_dir(root) is not None:
-            capture = read_colmap(root, data, mask_dir=mask_dir)
-        elif data.sfm.run:
-            report = run_sfm(root, data.sfm)
-            print(f"SfM: registered {report.n_registered}/{report.n_images} images, {report.n_points} points, "
-                  f"{report.seconds:.1f} s -> {report.model_dir}")
-            capture = read_nerfstudio(root, data, mask_dir=mask_dir)
-        else:
-            raise DatasetError(f"{root}: no transforms.json and no COLMAP model, and data.sfm.run is false")
-    else:
-        raise DatasetError(f"data.kind must be 'folder', 'colmap' or 'synthetic', got {data.kind!r}")
-    if data.kind == "synthetic":
-        capture.source["format"] = "synthetic"
+    """Load the dataset a `data` config (conf/data/*.yaml, `fruitsplat.io.config`) points at, with the reader its
+    `kind` names, and keep the configured views. `mask_dir`: masks kept outside the dataset, for
+    data.resolution=auto to measure."""
+    read = READERS.get(data.kind)
+    if read is None:
+        raise DatasetError(f"data.kind={data.kind!r}: no such reader; registered: {', '.join(sorted(READERS))}")
+    capture = read(data, scene, cameras, render, mask_dir)
     views = data.views
     idx = select_views(len(capture), views.mode, views.n, views.every, views.seed)
     return capture if len(idx) == len(capture) else capture.subset(idx)
+
+
+def _root(data) -> Path:
+    root = Path(data.path).expanduser()
+    if not root.exists():
+        raise DatasetError(f"data.path={root}: folder not found")
+    return root
+
+
+@register_reader("folder")
+def _read_folder(data, scene, cameras, render, mask_dir) -> Capture:
+    """A FruitNeRF/nerfstudio folder (transforms.json)."""
+    return read_nerfstudio(_root(data), data, mask_dir=mask_dir)
+
+
+@register_reader("colmap")
+def _read_colmap_folder(data, scene, cameras, render, mask_dir) -> Capture:
+    """A COLMAP model, or unposed photos for which SfM runs first (and writes transforms.json for the next run)."""
+    root = _root(data)
+    if (root / TRANSFORMS).is_file():
+        log.info("%s: using %s (SfM or a previous run wrote it)", root, TRANSFORMS)
+        return read_nerfstudio(root, data, mask_dir=mask_dir)
+    if find_model_dir(root) is not None:
+        return read_colmap(root, data, mask_dir=mask_dir)
+    if not data.sfm.run:
+        raise DatasetError(f"{root}: no transforms.json and no COLMAP model, and data.sfm.run is false")
+    report = run_sfm(root, data.sfm)
+    print(f"SfM: registered {report.n_registered}/{report.n_images} images, {report.n_points} points, "
+          f"{report.seconds:.1f} s -> {report.model_dir}")
+    return read_nerfstudio(root, data, mask_dir=mask_dir)
+
+
+@register_reader("synthetic")
+def _read_synthetic(data, scene, cameras, render, mask_dir) -> Capture:
+    """The dataset of the `scene`, `cameras` and `render` params (fruitsplat.synth.config), generated into
+    `data.cache_dir` on first use, then read like any folder."""
+    from fruitsplat.synth.dataset import cached
+
+    if scene is None or cameras is None or render is None:
+        raise DatasetError("data.kind=synthetic needs the scene, cameras and render configs")
+    capture = read_nerfstudio(cached(scene, cameras, render, data.cache_dir), data, mask_dir=mask_dir)
+    capture.source["format"] = "synthetic"
+    return capture

@@ -24,15 +24,7 @@ from tqdm.auto import tqdm
 from fruitsplat.capture import Capture
 from fruitsplat.errors import ConfigError, DatasetError
 from fruitsplat.io.images import MASK_SUFFIXES, conform_mask, plain, read_mask, write_json, write_mask
-from fruitsplat.segment.config import (
-    SEGMENTERS,
-    ColorSegmentConfig,
-    FilesSegmentConfig,
-    GroundedSamSegmentConfig,
-    GtSegmentConfig,
-    SegmentConfig,
-    UnetSegmentConfig,
-)
+from fruitsplat.segment.config import SEGMENTERS, SegmentConfig
 
 
 
@@ -50,41 +42,68 @@ def mask_stem(name: str) -> str:
     return str(Path(name).with_suffix(""))
 
 
+SEGMENTERS_BUILT: dict[str, Callable[..., object]] = {}
+
+
+def register_segmenter(name: str):
+    """Function decorator: how `segment=<name>` is built, (cfg, fruit, device, training_data, weights_cache,
+    progress) -> an object with `segment_one(image (H, W, 3)) -> (H, W)`."""
+
+    def add(build: Callable[..., object]) -> Callable[..., object]:
+        SEGMENTERS_BUILT[name] = build
+        return build
+
+    return add
+
+
 def make_segmenter(cfg: SegmentConfig, fruit=None, device: str = "cpu", training_data: TrainingData | None = None,
                    weights_cache: Path | None = None, progress: bool = True):
-    """A segmenter object with `segment_one(image (H, W, 3)) -> (H, W)` for the computing segmenters."""
-    if isinstance(cfg, ColorSegmentConfig):
-        from fruitsplat.segment.color import ColorSegmenter
+    """The computing segmenter `cfg.name` names (gt and files read masks instead; see segment_capture)."""
+    build = SEGMENTERS_BUILT.get(cfg.name)
+    if build is None:
+        raise ConfigError(f"segment.name={cfg.name!r} has no segmenter; valid: {', '.join(SEGMENTERS)}")
+    return build(cfg, fruit, device, training_data, weights_cache, progress)
 
-        if fruit is None:
-            raise ConfigError("segment=color needs the fruit preset (fruit.colour)")
-        return ColorSegmenter(cfg, fruit.colour)
-    if isinstance(cfg, UnetSegmentConfig):
-        from fruitsplat.segment.unet import UnetSegmenter
 
-        seg = UnetSegmenter(cfg, device)
-        if cfg.weights:
-            return seg.load(cfg.weights)
-        if training_data is None:
-            raise ConfigError("segment=unet has no segment.weights and no training data: set segment.weights=FILE.pt "
-                              "or segment.train.source=synthetic|folder")
-        trained_on = {k: v for k, v in plain(cfg).items() if k not in ("weights", "cache")}
-        key = hashlib.sha256(json.dumps([trained_on, training_data.key], sort_keys=True).encode()).hexdigest()[:12]
-        cached = weights_cache / f"unet-{key}.pt" if weights_cache is not None else None
-        if cached is not None and cached.is_file():
-            return seg.load(cached)
-        images, masks = training_data.load()
-        losses = seg.fit(images, masks, progress=progress)
-        if not np.isfinite(losses[-1]):
-            raise FloatingPointError(f"U-Net training diverged (loss {losses[-1]}); lower segment.train.lr")
-        if cached is not None:
-            seg.save(cached)
-        return seg
-    if isinstance(cfg, GroundedSamSegmentConfig):
-        from fruitsplat.segment.grounded_sam import GroundedSamSegmenter
+@register_segmenter("color")
+def _colour_segmenter(cfg, fruit, device, training_data, weights_cache, progress):
+    from fruitsplat.segment.color import ColorSegmenter
 
-        return GroundedSamSegmenter(cfg, getattr(fruit, "prompt", ""), device)
-    raise ConfigError(f"segment.name={cfg.name!r} has no segmenter; valid: {', '.join(SEGMENTERS)}")
+    if fruit is None:
+        raise ConfigError("segment=color needs the fruit preset (fruit.colour)")
+    return ColorSegmenter(cfg, fruit.colour)
+
+
+@register_segmenter("unet")
+def _unet_segmenter(cfg, fruit, device, training_data, weights_cache, progress):
+    """Loaded from segment.weights, else trained on `training_data` once and kept in `weights_cache` by its config."""
+    from fruitsplat.segment.unet import UnetSegmenter
+
+    seg = UnetSegmenter(cfg, device)
+    if cfg.weights:
+        return seg.load(cfg.weights)
+    if training_data is None:
+        raise ConfigError("segment=unet has no segment.weights and no training data: set segment.weights=FILE.pt "
+                          "or segment.train.source=synthetic|folder")
+    trained_on = {k: v for k, v in plain(cfg).items() if k not in ("weights", "cache")}
+    key = hashlib.sha256(json.dumps([trained_on, training_data.key], sort_keys=True).encode()).hexdigest()[:12]
+    cached = weights_cache / f"unet-{key}.pt" if weights_cache is not None else None
+    if cached is not None and cached.is_file():
+        return seg.load(cached)
+    images, masks = training_data.load()
+    losses = seg.fit(images, masks, progress=progress)
+    if not np.isfinite(losses[-1]):
+        raise FloatingPointError(f"U-Net training diverged (loss {losses[-1]}); lower segment.train.lr")
+    if cached is not None:
+        seg.save(cached)
+    return seg
+
+
+@register_segmenter("grounded_sam")
+def _grounded_sam_segmenter(cfg, fruit, device, training_data, weights_cache, progress):
+    from fruitsplat.segment.grounded_sam import GroundedSamSegmenter
+
+    return GroundedSamSegmenter(cfg, getattr(fruit, "prompt", ""), device)
 
 
 def mask_folder(path: str, dataset_root: str | Path | None) -> Path:
@@ -127,9 +146,9 @@ def cache_folder(capture: Capture, cfg: SegmentConfig, fruit) -> Path | None:
              # a cheap fingerprint of the pixels: a changed or re-rendered image gives another key
              "pixels": np.round(capture.images.reshape(len(capture), -1, 3).mean(1)
                                 / (255.0 if capture.images.dtype == np.uint8 else 1.0), 5).tolist()}
-    if isinstance(cfg, ColorSegmentConfig) and fruit is not None:
+    if cfg.name == "color" and fruit is not None:
         parts["colour"] = plain(fruit.colour)
-    if isinstance(cfg, GroundedSamSegmentConfig):
+    if cfg.name == "grounded_sam":
         parts["prompt"] = cfg.prompt or getattr(fruit, "prompt", "")
     key = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:10]
     return Path(root) / f"semantics_{cfg.name}_{key}"
@@ -163,12 +182,12 @@ def segment_capture(capture: Capture, cfg: SegmentConfig, fruit=None, device: st
                     training_data: TrainingData | None = None, weights_cache: Path | None = None,
                     progress: bool = True) -> Capture:
     """The capture with masks (N, H, W) in [0, 1] from the configured segmenter."""
-    if isinstance(cfg, GtSegmentConfig):
+    if cfg.name == "gt":
         if capture.source.get("format") != "synthetic" or capture.masks is None:
             raise ConfigError(f"segment=gt takes a synthetic scene's exact masks, but {capture.source.get('path')} "
                               "is not a synthetic dataset with masks; use segment=files|color|unet|grounded_sam")
         return capture
-    if isinstance(cfg, FilesSegmentConfig):
+    if cfg.name == "files":
         if cfg.path is None:
             if capture.masks is None:
                 raise DatasetError(f"segment=files: the dataset at {capture.source.get('path')} has no masks "
@@ -200,7 +219,7 @@ def synthetic_training_data(train, scene, cameras, render, cache_dir: str, evalu
 
     def load() -> tuple[np.ndarray, np.ndarray]:
         from fruitsplat.io import load_capture
-        from fruitsplat.config import SyntheticDataConfig
+        from fruitsplat.io.config import SyntheticDataConfig
 
         images, masks = [], []
         for seed in train.seeds:

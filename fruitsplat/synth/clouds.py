@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from fruitsplat.deps import open3d as _open3d
-from fruitsplat.export import FruitCloud
+from fruitsplat.cloud import FruitCloud
 from fruitsplat.shapes import implicit
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from fruitsplat.capture import Capture, FruitSpec
-from fruitsplat.export import save_points
+from fruitsplat.cloud import save_points
 from fruitsplat.io.images import plain, write_bytes_atomic, write_image, write_json
 from fruitsplat.io.nerfstudio import FRUITS, SCENE, TRANSFORMS, write_nerfstudio
 from fruitsplat.synth.cameras import place_cameras

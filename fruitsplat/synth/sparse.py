@@ -27,6 +27,19 @@ def simulated_sfm(cameras: Cameras, depths: np.ndarray, n_points: int, noise_px:
         along = dirs @ cameras.forward[i]
         candidates.append(origins + dirs * (z[ok] / along)[:, None])
     points = np.concatenate(candidates)
+    points = points[views_seeing(cameras, depths, points, depth_tolerance) >= min_views]
+    points = points[rng.permutation(len(points))[:n_points]]
+    if len(points) == 0:
+        return points
+    # reprojection error of noise_px pixels at each point's distance from the nearest camera
+    dist = np.linalg.norm(points[:, None, :] - cameras.centres[None], axis=-1).min(1)
+    return points + rng.normal(size=points.shape) * (noise_px * dist / float(np.mean(cameras.fx)))[:, None]
+
+
+def views_seeing(cameras: Cameras, depths: np.ndarray, points: np.ndarray, depth_tolerance: float) -> np.ndarray:
+    """(P,) in how many views each point (P, 3) is visible: inside the image and at the depth (N, H, W) that view
+    saw there, within `depth_tolerance` of the depth (relative)."""
+    n, h, w = depths.shape
     seen = np.zeros(len(points), np.int64)
     for j in range(n):
         uv, z = cameras.project(j, points)
@@ -35,10 +48,4 @@ def simulated_sfm(cameras: Cameras, depths: np.ndarray, n_points: int, noise_px:
         d = np.zeros(len(points))
         d[inside] = depths[j, v[inside].astype(int), u[inside].astype(int)]
         seen += inside & (np.abs(d - z) <= depth_tolerance * np.maximum(z, 1e-9))
-    points = points[seen >= min_views]
-    points = points[rng.permutation(len(points))[:n_points]]
-    if len(points) == 0:
-        return points
-    # reprojection error of noise_px pixels at each point's distance from the nearest camera
-    dist = np.linalg.norm(points[:, None, :] - cameras.centres[None], axis=-1).min(1)
-    return points + rng.normal(size=points.shape) * (noise_px * dist / float(np.mean(cameras.fx)))[:, None]
+    return seen

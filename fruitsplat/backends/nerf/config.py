@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fruitsplat.backends.base import FitConfig
+
 
 @dataclass
-class NerfConfig:
+class NerfConfig(FitConfig):
     name: str = "nerf"
     box_scale: float = 1.5  # the modelled box is the ROI grown by this factor sideways (leaves around it) ...
     box_below: float = 0.5  # ... and down by this many ROI heights, so the ground under the tree is modelled
@@ -43,10 +45,5 @@ class NerfConfig:
     outer_samples: int = 24  # samples per ray beyond the box (from the camera for rays that miss it)
     outer_far: float = 200.0  # the farthest outer sample, in model units (ROI half-extents)
     background_logit: float = -8.0  # the world outside the box is never fruit
-    eval_every: int = 500
-    checkpoint_every: int = 500  # steps between resumable checkpoints (when fit is given a path)
-    eval_views: int = 2
     chunk_rays: int = 4096  # rays per chunk when rendering full images
     chunk_points: int = 262144  # points per chunk in query()
-    threads: int = 0  # torch CPU threads; 0 keeps the process setting
-    seed: int = 0

@@ -18,11 +18,21 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fruitsplat.backends.base import Field
 from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.backends.nerf.grid import DenseGrid
 
 
-class NerfField(nn.Module):
+def sample_offsets(rays: int, k: int, randomise: bool, generator: torch.Generator | None,
+                   device: torch.device) -> torch.Tensor:
+    """(rays, k) positions of the samples within their strata: random, or the strata's middles. Random ones are
+    drawn on the generator's own device (the fit loop's is on the CPU), so a seeded fit repeats on any device."""
+    if not randomise:
+        return torch.full((rays, k), 0.5, device=device)
+    return torch.rand(rays, k, generator=generator, device=generator.device if generator else device).to(device)
+
+
+class NerfField(nn.Module, Field):
     def __init__(self, cfg: NerfConfig, box_lo: torch.Tensor, box_hi: torch.Tensor):
         super().__init__()
         self.cfg = cfg
@@ -193,8 +203,7 @@ class NerfField(nn.Module):
         u0 = torch.where(t0 < 1, t0, 2 - 1 / t0.clamp_min(1))
         u1 = torch.full_like(u0, 2 - half / self.cfg.outer_far).maximum(u0 + 1e-6)
         edges = u0[:, None] + (u1 - u0)[:, None] * torch.linspace(0, 1, k + 1, device=origins.device)[None]
-        offsets = torch.rand(len(origins), k, generator=generator, device=origins.device) if randomise \
-            else torch.full((len(origins), k), 0.5, device=origins.device)
+        offsets = sample_offsets(len(origins), k, randomise, generator, origins.device)
         u = edges[:, :-1] + (edges[:, 1:] - edges[:, :-1]) * offsets
 
         def to_t(v: torch.Tensor) -> torch.Tensor:
@@ -216,8 +225,7 @@ class NerfField(nn.Module):
         near, far = self.ray_box(origins, dirs)
         hit = far > near
         span = (far - near).clamp_min(0)
-        offsets = torch.rand(len(origins), n, generator=generator, device=origins.device) if randomise \
-            else torch.full((len(origins), n), 0.5, device=origins.device)
+        offsets = sample_offsets(len(origins), n, randomise, generator, origins.device)
         frac = (torch.arange(n, device=origins.device)[None] + offsets) / n  # (R, N) in [0, 1)
         t = near[:, None] + span[:, None] * frac
         delta = (span / n)[:, None].expand(-1, n)

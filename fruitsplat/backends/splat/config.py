@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from fruitsplat.backends.base import FitConfig, ScheduleStage
 from fruitsplat.backends.splat.rasterize import RasterSettings
 
 
@@ -57,18 +58,9 @@ class DensifyConfig:
 
 
 @dataclass
-class ScheduleStage:
-    """Train at 1/downscale resolution from `from_fraction` of the steps on, on random crops of `crop` pixels (0: whole image)."""
-
-    from_fraction: float = 0.0
-    downscale: int = 1
-    crop: int = 0
-
-
-@dataclass
-class SplatConfig:
+class SplatConfig(FitConfig):
     name: str = "splat"
-    steps: int = 2000
+    steps: int = 1500
     sh_degree: int = 0  # spherical harmonics degree of the colour (0: view-independent)
     sh_every: int = 1000  # one more SH degree every this many steps, up to sh_degree
     init: InitConfig = field(default_factory=InitConfig)
@@ -82,12 +74,11 @@ class SplatConfig:
     fruit_weight: float = 0.5
     background: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # colour where no Gaussian covers a pixel
     eval_every: int = 1000
-    eval_views: int = 2
     checkpoint_every: int = 1000
     query_cutoff: float = 3.0  # the field view evaluates a Gaussian within this many standard deviations
     query_chunk: int = 4_000_000  # (point, Gaussian) pairs per chunk in query()
+    # the grids that find a point's Gaussians; measured on a trained apple model, 400k export points:
+    # (cell 0.5, 64 cells, factor 4) tested 39 pairs per point for 2.6 inside, (0.25, 512, 3) queries 2-2.7x faster
     query_cell_scale: float = 0.25  # finest lookup cell / the median Gaussian's box width: smaller tests fewer pairs
     query_max_cells: int = 512  # a Gaussian is listed on the finest lookup level where its box meets at most this many cells
     query_level_factor: int = 3  # cell size ratio between lookup levels
-    threads: int = 0  # torch CPU threads; 0 keeps the process setting
-    seed: int = 0

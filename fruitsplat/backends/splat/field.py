@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import torch
 
+from fruitsplat.backends.base import Field
 from fruitsplat.backends.splat.rasterize import covariances
 from fruitsplat.capture import ROI
 
@@ -33,7 +34,7 @@ class FieldSettings:
     cell_scale: float = 0.25  # finest cell edge / the median Gaussian box width
 
 
-class SplatField:
+class SplatField(Field):
     """The Gaussians' density, fruit probability and colour at arbitrary points of the model frame."""
 
     def __init__(self, means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
@@ -107,9 +108,6 @@ class SplatField:
         Gaussians whose own probability reaches it (the exporter walks only the grid bricks they meet)."""
         fruit = self.fruit >= threshold
         return self.means[fruit] - self.half[fruit], self.means[fruit] + self.half[fruit]
-
-    def bounds(self) -> ROI:
-        return self._bounds
 
     def prefiltered(self, spacing: float) -> "SplatField":
         """The field to sample on a grid of `spacing` (model units): every Gaussian widened by spacing / 2."""

@@ -153,6 +153,13 @@ class Densifier:
         self.grad_sum.index_add_(0, ids, ndc.norm(dim=-1))
         self.count.index_add_(0, ids, torch.ones_like(ids, dtype=self.count.dtype))
 
+    def state_dict(self) -> dict:
+        """The gradient sums since the last refinement and the opacity resets so far: what a resume needs."""
+        return {"grad_sum": self.grad_sum, "count": self.count, "resets": self.resets}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.grad_sum, self.count, self.resets = state["grad_sum"], state["count"], state["resets"]
+
     @torch.no_grad()
     def refine(self, g: Gaussians, step: int, generator: torch.Generator) -> dict[str, int]:
         """Clone / split / prune / reset as due at `step`; returns how many of each happened."""

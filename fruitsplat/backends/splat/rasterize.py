@@ -262,7 +262,6 @@ def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSe
     most rows are never evaluated. The scan sums log(1 - alpha) in float64, so long blocks keep their
     precision; the segmented exclusive cumsum runs along the contiguous row axis.
     """
-    n_blocks = bins.nbx * bins.nby
     B = s.block
     dev = basis.device
     counts = torch.bincount(bins.block, minlength=n_blocks)
@@ -318,7 +317,6 @@ def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: Ra
     n_ch = features.shape[1]
     background = torch.zeros(n_ch, dtype=features.dtype, device=features.device) if background is None else background
     bins = bin_gaussians(proj, W, H, B)
-    n_blocks = bins.nbx * bins.nby
     dev, dt = features.device, features.dtype
     basis = _pixel_basis(B, dt, dev)
     terms = _live_terms(proj, bins, basis, settings)

@@ -1,4 +1,5 @@
-"""Capture -> trained Gaussians: initialisation, the coarse-to-fine training loop, densification, checkpoints, 3DGS PLY.
+"""Capture -> trained Gaussians: initialisation, one coarse-to-fine training step with densification, checkpoint
+state, the 3DGS PLY.
 
 Training happens in the same model frame as the NeRF (ROI centre at the origin, largest ROI half-extent 1);
 the capture's `to_input` keeps the way back to the input world frame.
@@ -8,20 +9,17 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from kornia.metrics import ssim
-from omegaconf import OmegaConf
 from scipy.spatial.transform import Rotation
-from tqdm import tqdm
 
-from fruitsplat.backends.base import (FitReport, NullRecorder, Recorder, evaluate_views, model_frame_of, modelled_box,
-                                     psnr, working_to_model)
+from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, psnr, register_backend,
+                                     working_to_model)
+from fruitsplat.backends.loop import LOG_EVERY
 from fruitsplat.backends.splat.config import SplatConfig
 from fruitsplat.backends.splat.field import FieldSettings, SplatField
 from fruitsplat.backends.splat.gaussians import Densifier, Gaussians, init_gaussians, sphere_points
@@ -30,19 +28,6 @@ from fruitsplat.backends.splat.sh import sh_to_rgb
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.frames import Similarity
 from fruitsplat.io.images import write_bytes_atomic
-
-
-@dataclass
-class StepTimes:
-    """Seconds spent per part of a training step, summed over the run."""
-
-    render: float = 0.0
-    backward: float = 0.0
-    steps: int = 0
-
-    def per_step(self) -> dict:
-        n = max(self.steps, 1)
-        return {"render": self.render / n, "backward": self.backward / n}
 
 
 def view_camera(cams: Cameras, i: int, device: torch.device) -> Camera:
@@ -65,21 +50,24 @@ def initial_colours(points: np.ndarray, cap: Capture, views: int, rng: np.random
     return np.where(hits[:, None] > 0, total / np.maximum(hits, 1)[:, None], 0.5)
 
 
-class SplatBackend:
-    """Semantic Gaussian splatting backend: fit(capture) -> Gaussians; render(cameras, i); save/load; field view."""
+@register_backend("splat")
+class SplatBackend(Backend):
+    """Semantic Gaussian splatting: Gaussians with a fruit logit, rasterized coarse to fine, densified as gsplat does."""
+
+    config_type = SplatConfig
+    nan_hint = "lower backend.lr.means"
 
     def __init__(self, cfg: SplatConfig | None = None, device: str | torch.device = "cpu"):
-        self.cfg = cfg or SplatConfig()
-        self.device = torch.device(device)
+        super().__init__(cfg, device)
         self.gaussians: Gaussians | None = None
-        self.to_model: Similarity | None = None
         self.scene_scale = 1.0
-        self.step = 0
-        self._resets = 0
+        self.densifier: Densifier | None = None
 
     # --- set-up ------------------------------------------------------------------------------------
-    def _build(self, cap: Capture, gen: torch.Generator) -> None:
-        """Gaussians at the SfM points, else random in the modelled box; plus a background sphere. `cap` in the model frame."""
+    def build(self, capture: Capture, generator: torch.Generator) -> None:
+        """Gaussians at the SfM points, else random in the modelled box; plus a background sphere."""
+        self.to_model = model_frame_of(capture)
+        cap = capture.transformed(working_to_model(self.to_model, capture))
         c = self.cfg.init
         rng = np.random.default_rng(self.cfg.seed)
         lo, hi = modelled_box(cap.roi, c.box_scale, c.box_below)
@@ -92,11 +80,30 @@ class SplatBackend:
         far = np.linalg.norm(cap.cameras.centres - cap.roi.centre, axis=1).max()
         shell = sphere_points(c.n_background, cap.roi.centre, c.background_radius * far, rng) if c.n_background else np.zeros((0, 3))
         points = np.concatenate([inner, shell])
-        g = init_gaussians(points, initial_colours(points, cap, c.colour_views, rng), self.cfg.sh_degree, c, gen)
+        g = init_gaussians(points, initial_colours(points, cap, c.colour_views, rng), self.cfg.sh_degree, c, generator)
         self.gaussians = self._to_device(g)
         centres = cap.cameras.centres
         # gsplat's scene scale: the cameras' spread, which sets the step size of the means
         self.scene_scale = float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
+        self.gaussians.make_optimizers(self.cfg.lr, self.scene_scale)
+        self.densifier = Densifier(self.cfg.densify, self.scene_scale, self.cfg.steps)
+
+    def prepare(self, capture: Capture) -> None:
+        """Per downscale factor of the schedule: the capture in the model frame, its images (N, H, W, 3) and masks
+        (N, H, W) as tensors; and the order the views are visited in, fixed by the seed alone."""
+        cap = capture.transformed(working_to_model(self.to_model, capture))
+        self.levels = {}
+        for stage in self.cfg.schedule:
+            f = int(stage.downscale)
+            if f not in self.levels:
+                c = cap.downscaled(f)
+                masks = None if c.masks is None else torch.from_numpy(c.masks)
+                self.levels[f] = (c, torch.from_numpy(c.float_images()), masks)
+        self.order = torch.randperm(len(cap), generator=torch.Generator().manual_seed(self.cfg.seed))
+        self.background = torch.tensor(self.cfg.background, dtype=torch.float32, device=self.device)
+
+    def learning_rates(self) -> list[tuple[dict, float]]:
+        return [(self.gaussians.optimizers["means"].param_groups[0], self.cfg.lr.means_final)]
 
     def _to_device(self, g: Gaussians) -> Gaussians:
         return Gaussians({k: v.detach().to(self.device) for k, v in g.params.items()})
@@ -132,136 +139,44 @@ class SplatBackend:
         return {"rgb": rgb.clamp(0, 1).cpu().numpy(), "fruit": fruit.clamp(0, 1).cpu().numpy(),
                 "depth": (depth / self.to_model.scale).cpu().numpy(), "alpha": alpha.cpu().numpy()}
 
-    def evaluate(self, capture: Capture, limit: int | None = None) -> dict[str, float]:
-        """Mean PSNR and fruit-mask IoU over (up to `limit`) views of a capture in the input world frame."""
-        return evaluate_views(self.render, capture, limit)
-
     # --- training ----------------------------------------------------------------------------------
-    def fit(self, capture: Capture, recorder: Recorder | None = None, eval_capture: Capture | None = None,
-            resume: str | Path | None = None, progress: bool = True,
-            checkpoint: str | Path | None = None) -> FitReport:
-        """Train on `capture`; with `checkpoint`, a resumable checkpoint is written there every
-        cfg.checkpoint_every steps and when the run is interrupted (Ctrl-C)."""
-        cfg = self.cfg
-        recorder = recorder or NullRecorder()
-        if cfg.threads > 0:
-            torch.set_num_threads(cfg.threads)
-        torch.manual_seed(cfg.seed)
-        gen = torch.Generator().manual_seed(cfg.seed)
-        if capture.masks is None:
-            warnings.warn("splat: the capture has no fruit masks; training colour only, every Gaussian stays "
-                          "not-fruit and the count will be 0", stacklevel=2)
-        elif capture.masks.max() <= 0:
-            warnings.warn("splat: the fruit masks contain no fruit pixels at all; the count will be 0", stacklevel=2)
-        if resume is not None:
-            self.load(resume, optimizer=True)
-        else:
-            self.to_model = model_frame_of(capture)
-        model_cap = capture.transformed(working_to_model(self.to_model, capture))
-        if resume is None:
-            self._build(model_cap, gen)
-            self.gaussians.make_optimizers(cfg.lr, self.scene_scale)
-        times = StepTimes()
-        start = time.perf_counter()
-        bar = tqdm(range(self.step, cfg.steps), desc="fit splat", unit="step", disable=not progress,
-                   initial=self.step, total=cfg.steps)
-        try:
-            self._train(bar, model_cap, gen, recorder, eval_capture, times, checkpoint)
-        except KeyboardInterrupt:
-            if checkpoint is not None:
-                self.save(checkpoint)
-                print(f"splat: interrupted at step {self.step}; resumable checkpoint in {checkpoint}")
-            raise
-        bar.close()
-        self.step = cfg.steps
-        report = FitReport(cfg.steps, time.perf_counter() - start, self._last_loss, times)
-        if eval_capture is not None:
-            report.eval = self.evaluate(eval_capture)
-        return report
-
-    def _levels(self, cap: Capture) -> dict[int, tuple[Capture, torch.Tensor, torch.Tensor | None]]:
-        """Per downscale factor of the schedule: the capture, its images (N, H, W, 3) and masks (N, H, W) as tensors."""
-        out = {}
-        for stage in self.cfg.schedule:
-            f = int(stage.downscale)
-            if f not in out:
-                c = cap.downscaled(f)
-                masks = None if c.masks is None else torch.from_numpy(c.masks)
-                out[f] = (c, torch.from_numpy(c.float_images()), masks)
-        return out
-
-    def _stage(self, step: int):
-        current = self.cfg.schedule[0]
-        for stage in self.cfg.schedule:
-            if step >= stage.from_fraction * self.cfg.steps:
-                current = stage
-        return current
-
-    def _train(self, bar, cap: Capture, gen, recorder, eval_capture, times, checkpoint) -> None:
-        cfg = self.cfg
-        g = self.gaussians
-        levels = self._levels(cap)
-        densifier = Densifier(cfg.densify, self.scene_scale, cfg.steps)
-        densifier.resets = self._resets
-        bg = torch.tensor(cfg.background, dtype=torch.float32, device=self.device)
-        lr0 = g.optimizers["means"].param_groups[0].get("initial_lr", g.optimizers["means"].param_groups[0]["lr"])
-        g.optimizers["means"].param_groups[0]["initial_lr"] = lr0
-        order = torch.randperm(len(cap), generator=gen)
-        self._last_loss = math.nan
-        for step in bar:
-            self.step = step
-            stage = self._stage(step)
-            level_cap, images, masks = levels[int(stage.downscale)]
-            i = int(order[step % len(order)])
-            cam = view_camera(level_cap.cameras, i, self.device)
-            x0 = y0 = 0
-            h, w = cam.height, cam.width
-            if stage.crop and (stage.crop < w or stage.crop < h):
-                w, h = min(stage.crop, w), min(stage.crop, h)
-                x0 = int(torch.randint(cam.width - w + 1, (1,), generator=gen))
-                y0 = int(torch.randint(cam.height - h + 1, (1,), generator=gen))
-                cam = cam.crop(x0, y0, w, h)
-            target = images[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
-            t0 = time.perf_counter()
-            rgb, fruit, _, _, proj = self._render(cam, self._active_sh(step), bg, with_depth=False)
-            proj.means2d.retain_grad()
-            l1 = (rgb - target).abs().mean()
-            d_ssim = 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], cfg.ssim_window).mean()
-            loss = (1 - cfg.ssim_weight) * l1 + cfg.ssim_weight * d_ssim
-            if masks is not None:
-                m = masks[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
-                loss = loss + cfg.fruit_weight * F.binary_cross_entropy(fruit.clamp(1e-5, 1 - 1e-5), m)
-            t1 = time.perf_counter()
-            g.zero_grad()
-            loss.backward()
-            if proj.means2d.grad is not None:
-                densifier.accumulate(g, proj.ids, proj.means2d.grad, w, h)
-            g.step()
-            frac = step / max(cfg.steps - 1, 1)
-            g.optimizers["means"].param_groups[0]["lr"] = lr0 * cfg.lr.means_final**frac
-            changes = densifier.refine(g, step, gen)
-            self._resets = densifier.resets
-            times.render += t1 - t0
-            times.backward += time.perf_counter() - t1
-            times.steps += 1
-            loss_value = self._last_loss = float(loss.detach())
-            if not math.isfinite(loss_value):
-                raise FloatingPointError(f"splat: loss became {loss_value} at step {step}; lower backend.lr.means")
-            recorder.scalar("train/loss", step, loss_value)
-            if step % 50 == 0 or any(changes.values()):
-                batch_psnr = psnr(rgb.detach().clamp(0, 1), target)
-                recorder.scalar("train/psnr", step, batch_psnr)
-                recorder.scalar("train/gaussians", step, len(g))
-                bar.set_postfix(loss=f"{loss_value:.4f}", psnr=f"{batch_psnr:.1f}", n=len(g), res=f"{w}x{h}")
-            if eval_capture is not None and cfg.eval_every > 0 and (step + 1) % cfg.eval_every == 0:
-                for k, v in self.evaluate(eval_capture, limit=cfg.eval_views).items():
-                    recorder.scalar(f"eval/{k}", step, v)
-            if checkpoint is not None and cfg.checkpoint_every > 0 and (step + 1) % cfg.checkpoint_every == 0:
-                self.step = step + 1
-                self.save(checkpoint)
+    def train_step(self, step: int, stage: ScheduleStage, generator: torch.Generator) -> dict[str, float]:
+        cfg, g = self.cfg, self.gaussians
+        level_cap, images, masks = self.levels[int(stage.downscale)]
+        i = int(self.order[step % len(self.order)])
+        cam = view_camera(level_cap.cameras, i, self.device)
+        x0 = y0 = 0
+        h, w = cam.height, cam.width
+        if stage.crop and (stage.crop < w or stage.crop < h):
+            w, h = min(stage.crop, w), min(stage.crop, h)
+            x0 = int(torch.randint(cam.width - w + 1, (1,), generator=generator))
+            y0 = int(torch.randint(cam.height - h + 1, (1,), generator=generator))
+            cam = cam.crop(x0, y0, w, h)
+        target = images[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
+        t0 = time.perf_counter()
+        rgb, fruit, _, _, proj = self._render(cam, self._active_sh(step), self.background, with_depth=False)
+        proj.means2d.retain_grad()
+        l1 = (rgb - target).abs().mean()
+        d_ssim = 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], cfg.ssim_window).mean()
+        loss = (1 - cfg.ssim_weight) * l1 + cfg.ssim_weight * d_ssim
+        if masks is not None:
+            m = masks[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
+            loss = loss + cfg.fruit_weight * F.binary_cross_entropy(fruit.clamp(1e-5, 1 - 1e-5), m)
+        t1 = time.perf_counter()
+        g.zero_grad()
+        loss.backward()
+        if proj.means2d.grad is not None:
+            self.densifier.accumulate(g, proj.ids, proj.means2d.grad, w, h)
+        g.step()
+        self.densifier.refine(g, step, generator)
+        logs = {"loss": float(loss.detach()), "seconds/render": t1 - t0, "seconds/backward": time.perf_counter() - t1}
+        if step % LOG_EVERY == 0:
+            logs.update(psnr=psnr(rgb.detach().clamp(0, 1), target), gaussians=len(g), width=w)
+        return logs
 
     # --- the Field the exporter samples ------------------------------------------------------------
-    def field(self, bounds: ROI) -> SplatField:
+    def splat_field(self, bounds: ROI) -> SplatField:
+        """The Gaussians as a Field over `bounds` (model frame)."""
         g = self.gaussians
         rgb = sh_to_rgb(g.sh.detach(), None, 0)
         c = self.cfg
@@ -271,35 +186,34 @@ class SplatBackend:
         return SplatField(g.means.detach(), g.params["quats"].detach(), g.scales.detach(), g.opacities.detach(),
                           g.fruit_prob.detach(), rgb, bounds, settings)
 
-    def export_inputs(self, capture: Capture) -> tuple[SplatField, ROI, Similarity]:
-        """(field, ROI in the model frame, model -> the capture's working frame) for `export_fruit_cloud`."""
+    def field(self, capture: Capture) -> tuple[SplatField, ROI, Similarity]:
         to_model = working_to_model(self.to_model, capture)
         roi = capture.roi.transformed(to_model)
-        return self.field(roi), roi, to_model.inverse()
+        return self.splat_field(roi), roi, to_model.inverse()
 
     # --- checkpoints and files ---------------------------------------------------------------------
-    def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        state = {"config": OmegaConf.to_container(OmegaConf.structured(self.cfg)), "step": self.step,
-                 "to_model": self.to_model.matrix().tolist(), "scene_scale": self.scene_scale,
-                 "resets": self._resets, **self.gaussians.state_dict()}
-        tmp = path.with_name(f".{path.name}.tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
-        return path
+    def state_dict(self, training: bool) -> dict:
+        g = self.gaussians
+        state = {"params": {k: v.detach().cpu() for k, v in g.params.items()}, "scene_scale": self.scene_scale,
+                 "resets": self.densifier.resets if self.densifier else 0}
+        if training:
+            state["optimizers"] = {k: o.state_dict() for k, o in g.optimizers.items()}
+            state["densifier"] = self.densifier.state_dict()
+        return state
 
-    def load(self, path: str | Path, optimizer: bool = False) -> "SplatBackend":
-        state = torch.load(Path(path), map_location="cpu", weights_only=False)
-        self.cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(SplatConfig), state["config"]))
-        self.to_model = Similarity.from_matrix(np.asarray(state["to_model"]))
-        self.scene_scale, self.step, self._resets = state["scene_scale"], state["step"], state["resets"]
+    def load_state_dict(self, state: dict, training: bool) -> None:
+        self.scene_scale = state["scene_scale"]
         self.gaussians = Gaussians({k: v.to(self.device) for k, v in state["params"].items()})
-        if optimizer:
+        self.densifier = Densifier(self.cfg.densify, self.scene_scale, self.cfg.steps)
+        self.densifier.resets = state["resets"]
+        if training:
             self.gaussians.make_optimizers(self.cfg.lr, self.scene_scale)
             for k, opt in self.gaussians.optimizers.items():
                 opt.load_state_dict(state["optimizers"][k])
-        return self
+            self.densifier.load_state_dict(state["densifier"])
+
+    def write_extras(self, out_dir: Path) -> list[Path]:
+        return [self.save_ply(Path(out_dir) / "gaussians.ply")]
 
     def save_ply(self, path: str | Path) -> Path:
         """The Gaussians as a standard 3DGS PLY (input world frame), readable by common splat viewers,

@@ -1,0 +1,56 @@
+"""Every YAML file under conf/ composes into its typed config, and what it names can be built from it."""
+
+from pathlib import Path
+
+import pytest
+
+from fruitsplat.config import conf_dir
+from fruitsplat.config import compose
+
+CONF = Path(conf_dir())
+GROUPS = sorted(p.name for p in CONF.iterdir() if p.is_dir() and p.name != "experiment")
+NEEDS = {"data": ["data.path=/nonexistent"]}  # a required key without a default
+
+
+def options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("group,option", [(g, o) for g in GROUPS for o in options(g)])
+def test_every_option_of_every_group_composes(group, option):
+    from fruitsplat.backends import make_backend
+    from fruitsplat.segment.stage import make_segmenter
+
+    conf = compose("config", [f"{group}={option}", *NEEDS.get(group, [])])
+    node = getattr(conf, group)
+    assert type(node).__name__ != "DictConfig", f"{group}={option} was not typed by a schema"
+    if group == "backend":
+        backend = make_backend(node, "cpu")
+        assert backend.name == node.name and backend.cfg is node
+    if group == "segment" and option == "color":  # the others read files, need training data or downloaded weights
+        assert make_segmenter(node, conf.fruit) is not None
+
+
+@pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONF / "experiment").glob("*.yaml")))
+def test_every_experiment_composes(experiment):
+    compose("config", [f"+experiment={experiment}"])
+
+
+def test_the_synth_config_composes():
+    conf = compose("synth", ["out=/nonexistent"])
+    assert conf.out == "/nonexistent"
+
+
+def test_backend_presets_hold_only_what_differs_from_the_defaults():
+    """One source of truth: the base presets restate no dataclass default, so the two cannot drift apart."""
+    from dataclasses import asdict
+
+    from fruitsplat.backends.nerf import NerfConfig
+    from fruitsplat.backends.splat import SplatConfig
+
+    for option, cls in (("nerf", NerfConfig), ("splat", SplatConfig)):
+        composed = asdict(compose("config", [f"backend={option}"]).backend)
+        assert composed == asdict(cls(preset=option))
+        keys = {line.split(":")[0] for line in (CONF / "backend" / f"{option}.yaml").read_text().splitlines()
+                if line and not line.startswith(("#", " ", "-"))}
+        assert keys == {"defaults", "name", "preset"}, f"conf/backend/{option}.yaml restates {keys}"
