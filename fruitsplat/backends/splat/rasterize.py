@@ -262,6 +262,7 @@ def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSe
     most rows are never evaluated. The scan sums log(1 - alpha) in float64, so long blocks keep their
     precision; the segmented exclusive cumsum runs along the contiguous row axis.
     """
+    n_blocks = bins.nbx * bins.nby
     B = s.block
     dev = basis.device
     counts = torch.bincount(bins.block, minlength=n_blocks)
