@@ -117,6 +117,91 @@ def _quantiles(values: np.ndarray) -> dict:
     return {f"q{q:g}": float(v) for q, v in zip(qs, np.quantile(values, qs))}
 
 
+@dataclass
+class Thresholds:
+    """The export's tests in the field's frame: the grid spacing, the length `radius` mode measures opacity over
+    (None in alpha and raw modes), and the density a point needs, for fields that can skip the rest cheaply."""
+
+    voxel: float
+    voxel_world: float
+    step: float | None
+    min_density: float
+
+
+def thresholds(cfg: ExportConfig, fruit_radius: float | None, to_world: Similarity) -> Thresholds:
+    """The grid spacing (cfg.voxel_size, else fruit_radius / cfg.voxels_per_radius, world units) and the density
+    test, both in the field's frame."""
+    if cfg.voxel_size > 0:
+        voxel_world = cfg.voxel_size
+    elif fruit_radius:
+        voxel_world = fruit_radius / cfg.voxels_per_radius
+    else:
+        raise ConfigError("export.voxel_size is 0 and the fruit radius is unknown; set export.voxel_size or fruit.radius")
+    voxel = voxel_world / to_world.scale
+    radius = (fruit_radius or voxel_world * cfg.voxels_per_radius) / to_world.scale
+    step = {DensityMode.radius: radius, DensityMode.alpha: voxel}.get(cfg.density_mode)
+    # taken a hair low (and the threshold capped below 1), since the test itself runs in float32, where
+    # 1 - exp(-σ·step) rounds up to 1 for large σ
+    exact = cfg.density_threshold if step is None else -math.log1p(-min(cfg.density_threshold, 1 - 1e-6)) / step
+    return Thresholds(voxel, voxel_world, step, exact * (1 - 1e-3))
+
+
+class Grid:
+    """The export grid over an ROI: flat indices (x slowest) <-> points."""
+
+    def __init__(self, roi: ROI, voxel: float):
+        self.axes = grid_axes(roi, voxel)
+        self.shape = tuple(len(a) for a in self.axes)
+        self.size = int(np.prod(self.shape))
+        self._ax = [torch.as_tensor(a, dtype=torch.float32) for a in self.axes]
+
+    def points(self, idx: torch.Tensor) -> torch.Tensor:
+        """Flat grid indices (K,) -> points (K, 3)."""
+        plane = self.shape[1] * self.shape[2]
+        ix, rem = idx // plane, idx % plane
+        return torch.stack([self._ax[0][ix], self._ax[1][rem // self.shape[2]], self._ax[2][rem % self.shape[2]]], 1)
+
+
+def walk(grid: Grid, bricks: torch.Tensor | None, cfg: ExportConfig, bar):
+    """Flat grid indices in chunks of about chunk_points: the whole grid, or the occupied bricks."""
+    if bricks is None:
+        chunks = (torch.arange(s, min(s + cfg.chunk_points, grid.size)) for s in range(0, grid.size, cfg.chunk_points))
+    else:
+        per_batch = max(1, cfg.chunk_points // cfg.brick_voxels**3)
+        chunks = (brick_indices(bricks[b: b + per_batch], cfg.brick_voxels, grid.shape)
+                  for b in range(0, len(bricks), per_batch))
+    for idx in chunks:
+        bar.update(len(idx))
+        yield idx
+
+
+def supported(chunks, grid: Grid, field: Field, cfg: ExportConfig, min_density: float, device, tested: list):
+    """(flat indices, points) of the points the field's support test keeps, regrouped into full chunks, since a
+    field query costs the same per point but has a fixed cost per call. `tested` gets True once the field has a
+    support test."""
+    everywhere = cfg.fruit_threshold <= 0 and min_density <= 0  # even empty space passes: nothing to rule out
+    held, n_held = [], 0
+    for idx in chunks:
+        pts = grid.points(idx)
+        near = None if everywhere else field.fruit_support(pts.to(device), cfg.fruit_threshold, min_density)
+        if near is not None:
+            tested[:] = [True]
+            near = near.cpu()
+            idx, pts = idx[near], pts[near]
+        held.append((idx, pts))
+        n_held += len(pts)
+        if n_held >= cfg.chunk_points:
+            yield torch.cat([i for i, _ in held]), torch.cat([p for _, p in held])
+            held, n_held = [], 0
+    if n_held:
+        yield torch.cat([i for i, _ in held]), torch.cat([p for _, p in held])
+
+
+def opacity(density: torch.Tensor, step: float | None) -> torch.Tensor:
+    """The quantity the density threshold applies to: 1 - exp(-σ·step), or σ itself (raw mode)."""
+    return density if step is None else 1 - torch.exp(-density * step)
+
+
 @torch.no_grad()
 def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: float | None = None,
                        to_world: Similarity | None = None, device: str | torch.device = "cpu") -> tuple[FruitCloud, ExportStats]:
@@ -126,94 +211,31 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     converted into the field's frame with `to_world`). Returns the cloud in the world frame.
     """
     to_world = to_world or Similarity()
-    if cfg.voxel_size > 0:
-        voxel_world = cfg.voxel_size
-    elif fruit_radius:
-        voxel_world = fruit_radius / cfg.voxels_per_radius
-    else:
-        raise ConfigError("export.voxel_size is 0 and the fruit radius is unknown; set export.voxel_size or fruit.radius")
-    voxel = voxel_world / to_world.scale  # in the field's frame
-    # the length over which `radius` mode measures opacity, in the field's frame
-    radius = (fruit_radius or voxel_world * cfg.voxels_per_radius) / to_world.scale
-    step = {DensityMode.radius: radius, DensityMode.alpha: voxel}.get(cfg.density_mode)
-    # the density a point needs to pass the density test, for fields that can skip the rest cheaply; taken a
-    # hair low (and the threshold capped below 1), since the test itself runs in float32, where
-    # 1 - exp(-σ·step) rounds up to 1 for large σ
-    exact = cfg.density_threshold if step is None else -math.log1p(-min(cfg.density_threshold, 1 - 1e-6)) / step
-    min_density = exact * (1 - 1e-3)
-    field = field.prefiltered(voxel)  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
-    # a field that knows where fruit_prob cannot reach the threshold is queried only elsewhere, and walked
-    # only in the bricks its support boxes meet; unless the thresholds let even empty space pass
-    everywhere = cfg.fruit_threshold <= 0 and min_density <= 0
-    n_evaluated = 0
-    axes = grid_axes(roi, voxel)
-    shape = tuple(len(a) for a in axes)
-    n_grid = int(np.prod(shape))
-    if n_grid > cfg.max_grid_points:
-        raise ConfigError(f"export grid {shape} has {n_grid:.3g} points > export.max_grid_points={cfg.max_grid_points:.3g}; "
-                          "raise export.voxel_size or lower export.voxels_per_radius")
-    ax = [torch.as_tensor(a, dtype=torch.float32) for a in axes]
-
-    def grid_points(idx: torch.Tensor) -> torch.Tensor:
-        """Flat grid indices (K,) -> points (K, 3), x slowest."""
-        ix, rem = idx // (shape[1] * shape[2]), idx % (shape[1] * shape[2])
-        return torch.stack([ax[0][ix], ax[1][rem // shape[2]], ax[2][rem % shape[2]]], 1)
-
+    t = thresholds(cfg, fruit_radius, to_world)
+    field = field.prefiltered(t.voxel)  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
+    grid = Grid(roi, t.voxel)
+    if grid.size > cfg.max_grid_points:
+        raise ConfigError(f"export grid {grid.shape} has {grid.size:.3g} points > export.max_grid_points="
+                          f"{cfg.max_grid_points:.3g}; raise export.voxel_size or lower export.voxels_per_radius")
     # a field that can box in where fruit may be has the grid walked brick by brick, skipping the rest
-    boxes = None if everywhere or cfg.brick_voxels <= 0 else field.support_boxes(cfg.fruit_threshold, min_density)
-    bricks = None if boxes is None else occupied_bricks(*boxes, axes, voxel, cfg.brick_voxels)
-    tested = False  # whether the field's support test ruled out any query
-    keep_idx, keep_rgb, keep_prob = [], [], []
-    n_dense = 0
+    everywhere = cfg.fruit_threshold <= 0 and t.min_density <= 0
+    boxes = None if everywhere or cfg.brick_voxels <= 0 else field.support_boxes(cfg.fruit_threshold, t.min_density)
+    bricks = None if boxes is None else occupied_bricks(*boxes, grid.axes, t.voxel, cfg.brick_voxels)
     rng = np.random.default_rng(0)
     # the density distribution for the diagnostics, from random grid points (the support test would bias it)
-    pick = torch.from_numpy(rng.choice(n_grid, size=min(cfg.diagnostic_points, n_grid), replace=False))
-    sample_density = field.query(grid_points(pick).to(device))[0].float().cpu()
-    sample_measure = sample_density if step is None else 1 - torch.exp(-sample_density * step)
+    pick = torch.from_numpy(rng.choice(grid.size, size=min(cfg.diagnostic_points, grid.size), replace=False))
+    sample_measure = opacity(field.query(grid.points(pick).to(device))[0].float().cpu(), t.step)
     # a bounded reservoir of the dense points' fruit probabilities, so it does not grow with the grid
     prob_sample = []
-    per_chunk_sample = max(1, cfg.diagnostic_points // max(1, math.ceil(n_grid / cfg.chunk_points)))
-    n_to_walk = n_grid if bricks is None else brick_points(bricks, cfg.brick_voxels, shape)
+    per_chunk_sample = max(1, cfg.diagnostic_points // max(1, math.ceil(grid.size / cfg.chunk_points)))
+    n_to_walk = grid.size if bricks is None else brick_points(bricks, cfg.brick_voxels, grid.shape)
     bar = tqdm(total=n_to_walk, desc="export", unit="pt", unit_scale=True, disable=not cfg.progress)
-
-    def walk():
-        """Flat grid indices in chunks of about chunk_points: the whole grid, or the occupied bricks."""
-        if bricks is None:
-            chunks = (torch.arange(s, min(s + cfg.chunk_points, n_grid)) for s in range(0, n_grid, cfg.chunk_points))
-        else:
-            per_batch = max(1, cfg.chunk_points // cfg.brick_voxels**3)
-            chunks = (brick_indices(bricks[b: b + per_batch], cfg.brick_voxels, shape)
-                      for b in range(0, len(bricks), per_batch))
-        for idx in chunks:
-            bar.update(len(idx))
-            yield idx
-
-    def batches():
-        """(flat indices, points) in chunks; with a support test, the surviving points regrouped into full
-        chunks, since a field query costs the same per point but has a fixed cost per call."""
-        held, n_held = [], 0
-        for idx in walk():
-            pts = grid_points(idx)
-            near = None if everywhere else field.fruit_support(pts.to(device), cfg.fruit_threshold, min_density)
-            if near is not None:
-                nonlocal tested
-                tested = True
-                near = near.cpu()
-                idx, pts = idx[near], pts[near]
-            held.append((idx, pts))
-            n_held += len(pts)
-            if n_held >= cfg.chunk_points:
-                yield torch.cat([i for i, _ in held]), torch.cat([p for _, p in held])
-                held, n_held = [], 0
-        if n_held:
-            yield torch.cat([i for i, _ in held]), torch.cat([p for _, p in held])
-
-    for idx, pts in batches():
+    keep_idx, keep_rgb, keep_prob, tested = [], [], [], [False]
+    n_dense = n_evaluated = 0
+    for idx, pts in supported(walk(grid, bricks, cfg, bar), grid, field, cfg, t.min_density, device, tested):
         n_evaluated += len(pts)
-        density, fruit_prob, rgb = field.query(pts.to(device))
-        density, fruit_prob, rgb = density.float().cpu(), fruit_prob.float().cpu(), rgb.float().cpu()
-        measure = density if step is None else 1 - torch.exp(-density * step)
-        dense = measure >= cfg.density_threshold
+        density, fruit_prob, rgb = (v.float().cpu() for v in field.query(pts.to(device)))
+        dense = opacity(density, t.step) >= cfg.density_threshold
         kept = dense & (fruit_prob >= cfg.fruit_threshold)
         n_dense += int(dense.sum())
         keep_idx.append(idx[kept])
@@ -226,14 +248,14 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     # back into grid order (bricks walk it out of order), so a cloud does not depend on how it was walked
     idx = torch.cat([torch.zeros(0, dtype=torch.long), *keep_idx])
     order = torch.argsort(idx)
-    points = grid_points(idx[order]).double().numpy()
+    points = grid.points(idx[order]).double().numpy()
     rgb = torch.cat([torch.zeros(0, 3), *keep_rgb])[order].numpy()
     prob = torch.cat([torch.zeros(0), *keep_prob])[order].numpy()
-    cloud = FruitCloud(to_world.apply_points(points), rgb, prob, voxel_world)
-    stats = ExportStats(shape, n_grid, n_dense, len(points),
+    cloud = FruitCloud(to_world.apply_points(points), rgb, prob, t.voxel_world)
+    stats = ExportStats(grid.shape, grid.size, n_dense, len(points),
                         _quantiles(sample_measure.numpy()) if len(sample_measure) else {},
                         _quantiles(np.concatenate(prob_sample)) if prob_sample else {},
-                        n_evaluated if tested or bricks is not None else -1,
+                        n_evaluated if tested[0] or bricks is not None else -1,
                         n_to_walk if bricks is not None else -1)
     warn_if_sparse(stats, cfg)
     return cloud, stats
