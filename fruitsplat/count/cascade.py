@@ -27,6 +27,8 @@ SINGLE, MULTI, MERGED, PRUNED = "single", "multi", "merged", "pruned"
 WARD_SAMPLE = 1500  # points of a cluster the ward tree is built on
 REFINE_STEPS = 3  # sphere k-means iterations after the ward split
 HAUSDORFF_SAMPLE = 4000  # query points per direction of the robust Hausdorff distance
+SPHERE_FIT_MAX_EXTENTS = 2.0  # a fitted radius beyond twice the cluster's half-extent is a fragment's blow-up
+K_CAP_MARGIN = 1.5  # fruit counts tried in a split: up to 1.5x what volume and extent suggest, plus one
 
 
 @dataclass
@@ -289,7 +291,7 @@ def estimate_radius(cloud: FruitCloud, cfg: CountConfig) -> float:
         raise ValueError("count: no cluster is large enough to estimate the fruit size; set fruit.radius")
     radii, extents = np.asarray(radii), np.asarray(extents)
     # a sphere fit to a flat fragment can blow up: trust fits that agree with the cluster's own extent
-    ok = radii <= 2.0 * extents
+    ok = radii <= SPHERE_FIT_MAX_EXTENTS * extents
     return float(np.median(radii[ok] if ok.any() else extents))
 
 
@@ -365,7 +367,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
             continue
         if ratio > cfg.multi_volume_ratio or ext > cfg.multi_extent_radii * template.semi_axes.max():
             # upper bound on k from both measures keeps the search short
-            k_cap = int(min(cfg.max_k, max(2, math.ceil(max(ratio, ext / single_extent) * 1.5) + 1)))
+            k_cap = int(min(cfg.max_k, max(2, math.ceil(max(ratio, ext / single_extent) * K_CAP_MARGIN) + 1)))
             k, c, score, _ = split_cluster(p, template, cfg, fruit, v, k_cap)
             kind = MULTI if k > 1 else (MERGED if j in merged else SINGLE)
         else:

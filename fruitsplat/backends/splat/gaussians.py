@@ -100,6 +100,12 @@ class Gaussians:
                 "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()}}
 
 
+LONE_SCALE = 0.01  # model units: the scale of a Gaussian that has no neighbour to take its spacing from
+FRUIT_LOGIT_START = -2.0  # sigmoid 0.12: every Gaussian starts as "probably not fruit", the masks say otherwise
+FRUIT_LOGIT_NOISE = 0.1  # ... give or take a little, so identical starts do not stay identical
+SPLIT_SHRINK = 1.6  # a split Gaussian's two children are this much smaller (3DGS's factor: 0.8 · 2)
+
+
 # --- initialisation -------------------------------------------------------------------------------
 def init_gaussians(points: np.ndarray, colours: np.ndarray, sh_degree: int, cfg: InitConfig,
                    generator: torch.Generator) -> Gaussians:
@@ -110,7 +116,7 @@ def init_gaussians(points: np.ndarray, colours: np.ndarray, sh_degree: int, cfg:
         dist, _ = cKDTree(points).query(points, k=k + 1)
         spacing = np.maximum(dist[:, 1:].mean(1), 1e-7)
     else:
-        spacing = np.full(n, 0.01)
+        spacing = np.full(n, LONE_SCALE)
     quats = torch.zeros(n, 4)
     quats[:, 0] = 1
     logit = math.log(cfg.opacity / (1 - cfg.opacity))
@@ -121,7 +127,7 @@ def init_gaussians(points: np.ndarray, colours: np.ndarray, sh_degree: int, cfg:
         "opacity_logits": torch.full((n,), logit),
         "sh0": rgb_to_sh0(torch.from_numpy(colours).float().clamp(0, 1))[:, None, :],
         "sh_rest": torch.zeros(n, n_coeffs(sh_degree) - 1, 3),
-        "fruit_logits": torch.randn(n, generator=generator) * 0.1 - 2.0,
+        "fruit_logits": torch.randn(n, generator=generator) * FRUIT_LOGIT_NOISE + FRUIT_LOGIT_START,
     })
 
 
@@ -209,7 +215,7 @@ class Densifier:
             z = torch.randn(scales.shape, generator=generator).to(scales)
             child = dict(p)
             child["means"] = p["means"] + (rot @ (z * scales).unsqueeze(-1)).squeeze(-1)
-            child["log_scales"] = p["log_scales"] - math.log(1.6)
+            child["log_scales"] = p["log_scales"] - math.log(SPLIT_SHRINK)
             children.append(child)
         g.keep(~split)
         g.append({k: torch.cat([c[k] for c in children]) for k in PARAMS})

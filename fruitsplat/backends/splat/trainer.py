@@ -30,6 +30,10 @@ from fruitsplat.frames import Similarity
 from fruitsplat.io.images import write_bytes_atomic
 
 
+SCENE_SCALE_MARGIN = 1.1  # gsplat's: the cameras' spread a little enlarged
+PROB_EPS = 1e-5  # rendered fruit probabilities are kept this far from 0 and 1, where BCE's gradient is infinite
+
+
 def view_camera(cams: Cameras, i: int, device: torch.device) -> Camera:
     """The rasterizer's camera for view i of `cams` (OpenCV c2w)."""
     c2w = torch.as_tensor(cams.c2w[i], dtype=torch.float32, device=device)
@@ -83,8 +87,8 @@ class SplatBackend(Backend):
         g = init_gaussians(points, initial_colours(points, cap, c.colour_views, rng), self.cfg.sh_degree, c, generator)
         self.gaussians = self._to_device(g)
         centres = cap.cameras.centres
-        # gsplat's scene scale: the cameras' spread, which sets the step size of the means
-        self.scene_scale = float(1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max())
+        # gsplat's scene scale: the cameras' spread (with gsplat's 10 % margin), which sets the step size of the means
+        self.scene_scale = float(SCENE_SCALE_MARGIN * np.linalg.norm(centres - centres.mean(0), axis=1).max())
         self.gaussians.make_optimizers(self.cfg.lr, self.scene_scale)
         self.densifier = Densifier(self.cfg.densify, self.scene_scale, self.cfg.steps)
 
@@ -161,7 +165,7 @@ class SplatBackend(Backend):
         loss = (1 - cfg.ssim_weight) * l1 + cfg.ssim_weight * d_ssim
         if masks is not None:
             m = masks[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
-            loss = loss + cfg.fruit_weight * F.binary_cross_entropy(fruit.clamp(1e-5, 1 - 1e-5), m)
+            loss = loss + cfg.fruit_weight * F.binary_cross_entropy(fruit.clamp(PROB_EPS, 1 - PROB_EPS), m)
         t1 = time.perf_counter()
         g.zero_grad()
         loss.backward()
