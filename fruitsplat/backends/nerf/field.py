@@ -38,6 +38,7 @@ class NerfField(nn.Module, Field):
         self.cfg = cfg
         self.register_buffer("box_lo", box_lo.float())
         self.register_buffer("box_hi", box_hi.float())
+        self._support: tuple[int | None, torch.Tensor | None] = (None, None)  # (density version, its occupancy grid)
         # Density is parameterised per grid cell (σ = softplus(raw + shift) / cell): a raw value of a few
         # units already makes a cell opaque, so Adam's bounded steps reach solid surfaces in tens of
         # steps instead of hundreds. The shift makes the initial alpha of one sample step init_alpha.
@@ -135,7 +136,7 @@ class NerfField(nn.Module, Field):
     def _export_occupancy(self) -> torch.Tensor:
         """The occupancy grid of the current density, rebuilt only when the density has changed."""
         version = self.density.table._version
-        if getattr(self, "_support", (None,))[0] != version:
+        if self._support[0] != version:
             self._support = (version, self.occupancy_grid())
         return self._support[1]
 
