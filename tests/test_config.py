@@ -41,16 +41,27 @@ def test_the_synth_config_composes():
     assert conf.out == "/nonexistent"
 
 
-def test_backend_presets_hold_only_what_differs_from_the_defaults():
-    """One source of truth: the base presets restate no dataclass default, so the two cannot drift apart."""
-    from dataclasses import asdict
+def test_presets_hold_only_what_differs_from_the_defaults():
+    """One source of truth: a YAML built on a schema restates none of its dataclass defaults (beyond the keys
+    that say what it is), so the two cannot drift apart."""
+    import yaml
+    from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
 
-    from fruitsplat.backends.nerf import NerfConfig
-    from fruitsplat.backends.splat import SplatConfig
+    from fruitsplat.config import register_configs
 
-    for option, cls in (("nerf", NerfConfig), ("splat", SplatConfig)):
-        composed = asdict(compose("config", [f"backend={option}"]).backend)
-        assert composed == asdict(cls(preset=option))
-        keys = {line.split(":")[0] for line in (CONF / "backend" / f"{option}.yaml").read_text().splitlines()
-                if line and not line.startswith(("#", " ", "-"))}
-        assert keys == {"defaults", "name", "preset"}, f"conf/backend/{option}.yaml restates {keys}"
+    register_configs()
+    checked = 0
+    for group in GROUPS:
+        for option in options(group):
+            raw = yaml.safe_load((CONF / group / f"{option}.yaml").read_text()) or {}
+            parents = raw.get("defaults", [])
+            if not (len(parents) == 1 and str(parents[0]).endswith("_schema")):
+                continue  # built on another preset (e.g. splat_big on splat): its keys are what differs
+            node = ConfigStore.instance().load(f"{group}/{parents[0]}.yaml").node
+            default = OmegaConf.to_container(node)
+            restated = {k for k, v in raw.items()
+                        if k not in ("defaults", "name", "kind", "preset") and k in default and default[k] == v}
+            assert not restated, f"conf/{group}/{option}.yaml restates defaults: {sorted(restated)}"
+            checked += 1
+    assert checked >= 15

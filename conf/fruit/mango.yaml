@@ -5,12 +5,8 @@ defaults:
 
 name: mango
 shape: ellipsoid
-radius: null             # input-frame units; null: the dataset's, else measured from masks and depth
 # size_m: 0.08           # optional long diameter in metres: makes outputs metric (fruit.estimate.*: the measurement)
 axes: [0.7, 0.6, 1.0]
-size_spread: 0.2
-template_ply: null
-fill: surface
 prompt: mango            # open-vocabulary segmenters: a singular noun
 colour:                  # segment=color: HSV range, hue in degrees (lo > hi wraps through red)
   hue: [[20.0, 80.0]]

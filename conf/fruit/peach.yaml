@@ -4,13 +4,7 @@ defaults:
   - fruit_schema
 
 name: peach
-shape: sphere
-radius: null             # input-frame units; null: the dataset's, else measured from masks and depth
 # size_m: 0.08           # optional long diameter in metres: makes outputs metric (fruit.estimate.*: the measurement)
-axes: [1.0, 1.0, 1.0]
-size_spread: 0.2
-template_ply: null
-fill: surface
 prompt: peach            # open-vocabulary segmenters: a singular noun
 colour:                  # segment=color: HSV range, hue in degrees (lo > hi wraps through red)
   hue: [[5.0, 45.0]]

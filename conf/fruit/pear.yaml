@@ -5,12 +5,8 @@ defaults:
 
 name: pear
 shape: pear
-radius: null             # input-frame units; null: the dataset's, else measured from masks and depth
 # size_m: 0.08           # optional long diameter in metres: makes outputs metric (fruit.estimate.*: the measurement)
 axes: [0.62, 0.62, 1.0]
-size_spread: 0.2
-template_ply: null
-fill: surface
 prompt: pear            # open-vocabulary segmenters: a singular noun
 colour:                  # segment=color: HSV range, hue in degrees (lo > hi wraps through red)
   hue: [[50.0, 88.0]]

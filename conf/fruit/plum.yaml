@@ -5,12 +5,8 @@ defaults:
 
 name: plum
 shape: ellipsoid
-radius: null             # input-frame units; null: the dataset's, else measured from masks and depth
 # size_m: 0.08           # optional long diameter in metres: makes outputs metric (fruit.estimate.*: the measurement)
 axes: [0.9, 0.9, 1.0]
-size_spread: 0.2
-template_ply: null
-fill: surface
 prompt: plum            # open-vocabulary segmenters: a singular noun
 colour:                  # segment=color: HSV range, hue in degrees (lo > hi wraps through red)
   hue: [[260.0, 345.0]]

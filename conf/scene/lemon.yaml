@@ -3,7 +3,6 @@
 defaults:
   - scene_schema
 
-seed: 0
 fruit:
   name: lemon
   shape: ellipsoid
