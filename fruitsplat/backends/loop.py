@@ -54,7 +54,8 @@ def fit(backend: Backend, capture: Capture, recorder: Recorder | None = None, ev
     start = time.perf_counter()
     seconds: dict[str, float] = {}
     steps_run, loss = 0, math.nan
-    bar = tqdm(total=cfg.steps, initial=backend.step, desc=f"fit {backend.name}", unit="step", disable=not progress)
+    bar = tqdm(total=cfg.steps, initial=backend.step, desc=f"fit {backend.name}", unit="step",
+               disable=not progress or cfg.steps == 0)
     with deferred_interrupt() as interrupted:
         for step in range(backend.step, cfg.steps):
             for group, final in backend.learning_rates():
