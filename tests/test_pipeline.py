@@ -95,13 +95,14 @@ def test_empty_fruit_cloud_still_writes_metrics_saying_why(first_run):
 
 
 def test_interrupted_run_leaves_no_outputs_and_resumes_its_fit(first_run):
-    """Ctrl-C during the fit (a KeyboardInterrupt at step 60 of 150): no result file is written, the
-    fit's checkpoint is, and the same command then continues from step 60 and finishes the run."""
-    code = ("import sys; sys.argv = ['fruitsplat', *sys.argv[1:]]\n"
+    """Ctrl-C during the fit (SIGINT in the middle of step 60 of 150): the step is finished, no result file is
+    written, the fit's checkpoint is (after step 60), and the same command then continues from step 61 and
+    finishes the run."""
+    code = ("import signal, sys; sys.argv = ['fruitsplat', *sys.argv[1:]]\n"
             "from fruitsplat.backends.splat import gaussians\n"
             "refine = gaussians.Densifier.refine\n"
             "def interrupt(self, g, step, gen):\n"
-            "    if step == 60:\n        raise KeyboardInterrupt\n"
+            "    if step == 60:\n        signal.raise_signal(signal.SIGINT)\n"
             "    return refine(self, g, step, gen)\n"
             "gaussians.Densifier.refine = interrupt\n"
             "from fruitsplat.app import main\nmain()")
@@ -116,7 +117,8 @@ def test_interrupted_run_leaves_no_outputs_and_resumes_its_fit(first_run):
     assert len(list(cache.rglob("model.partial.pt"))) == 1
     out = fruitsplat(*args, cwd=work, cache=cache)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "60/150" in out.stderr and " 0/150" not in out.stderr  # tqdm starts where the fit stopped
+    # the bar starts where the fit stopped: its first frame (no rate yet) shows step 61
+    assert "61/150 [00:00<?" in out.stderr and " 0/150" not in out.stderr
     assert json.loads((run / "metrics.json").read_text())["truth"] == 20
     assert not list(cache.rglob("model.partial.pt"))
 
