@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from fruitsplat.backends import Field, fit
 from fruitsplat.backends.nerf import NerfBackend, NerfConfig, NerfField
-from recorders import InterruptAt, ListRecorder
+from recorders import ListRecorder, interrupted_and_resumed
 from scenes import small_capture
 
 TINY = NerfConfig(density_res=32, color_res=24, fruit_res=16, samples_per_ray=32, rays_per_step=256, steps=100,
@@ -90,14 +90,7 @@ def test_an_interrupted_and_resumed_fit_equals_an_uninterrupted_one(capture, tmp
     """Ctrl-C at step 37 leaves a checkpoint; resuming from it gives the very parameters, optimizer moments and
     occupancy of a fit never interrupted (the ray batches and sample jitter continue where they stopped)."""
     cfg = dataclasses.replace(TINY, steps=80, occupancy_warmup=30, occupancy_every=10)
-    whole = NerfBackend(cfg)
-    fit(whole, capture, progress=False)
-    path = tmp_path / "partial.pt"
-    with pytest.raises(KeyboardInterrupt):
-        fit(NerfBackend(cfg), capture, recorder=InterruptAt(37), progress=False, checkpoint=path)
-    resumed = NerfBackend(cfg)
-    rec = ListRecorder()
-    fit(resumed, capture, recorder=rec, resume=path, progress=False)
+    whole, resumed, rec = interrupted_and_resumed(lambda: NerfBackend(cfg), capture, 37, tmp_path / "partial.pt")
     assert len(rec.values["train/loss"]) == 80 - 38 and resumed.step == 80
     a, b = whole.state_dict(training=True), resumed.state_dict(training=True)
     for name in a["field"]:

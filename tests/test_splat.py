@@ -15,7 +15,7 @@ from fruitsplat.backends.splat.field import FieldSettings
 from fruitsplat.backends.splat.gaussians import PARAMS, Densifier, Gaussians
 from fruitsplat.backends.splat.rasterize import covariances
 from fruitsplat.capture import ROI
-from recorders import InterruptAt, ListRecorder
+from recorders import ListRecorder, interrupted_and_resumed
 from scenes import small_capture
 
 TINY = SplatConfig(steps=120, init=InitConfig(n_box=400, n_background=100, colour_views=3),
@@ -177,14 +177,7 @@ def test_an_interrupted_and_resumed_fit_equals_an_uninterrupted_one(capture, tmp
     from it gives the very Gaussians and Adam moments of a fit never interrupted (view order, crops, split
     samples and the densifier's gradient sums continue where they stopped)."""
     cfg = dataclasses.replace(TINY, schedule=[ScheduleStage(0.0, 2, 0), ScheduleStage(0.5, 1, 24)])
-    whole = SplatBackend(cfg)
-    fit(whole, capture, progress=False)
-    path = tmp_path / "partial.pt"
-    with pytest.raises(KeyboardInterrupt):
-        fit(SplatBackend(cfg), capture, recorder=InterruptAt(57), progress=False, checkpoint=path)
-    resumed = SplatBackend(cfg)
-    rec = ListRecorder()
-    fit(resumed, capture, recorder=rec, resume=path, progress=False)
+    whole, resumed, rec = interrupted_and_resumed(lambda: SplatBackend(cfg), capture, 57, tmp_path / "partial.pt")
     assert resumed.step == cfg.steps and len(rec.values["train/loss"]) == cfg.steps - 58
     a, b = whole.state_dict(training=True), resumed.state_dict(training=True)
     assert len(whole.gaussians) == len(resumed.gaussians)

@@ -51,9 +51,9 @@ def fit(backend: Backend, capture: Capture, recorder: Recorder | None = None, ev
     def rng_state() -> dict:
         return {"generator": generator.get_state(), "torch": torch.get_rng_state()}
 
-    start = time.perf_counter()
+    start, first_step = time.perf_counter(), backend.step
     seconds: dict[str, float] = {}
-    steps_run, loss = 0, math.nan
+    loss, saved_at = math.nan, None
     bar = tqdm(total=cfg.steps, initial=backend.step, desc=f"fit {backend.name}", unit="step",
                disable=not progress or cfg.steps == 0)
     with deferred_interrupt() as interrupted:
@@ -66,7 +66,7 @@ def fit(backend: Backend, capture: Capture, recorder: Recorder | None = None, ev
             loss = logs["loss"]
             if not math.isfinite(loss):
                 raise FloatingPointError(f"{backend.name}: loss became {loss} at step {step}; {backend.nan_hint}")
-            backend.step, steps_run = step + 1, steps_run + 1
+            backend.step = step + 1
             for key, value in logs.items():
                 if key.startswith("seconds/"):
                     seconds[key[8:]] = seconds.get(key[8:], 0.0) + value
@@ -81,16 +81,18 @@ def fit(backend: Backend, capture: Capture, recorder: Recorder | None = None, ev
                     recorder.scalar(f"eval/{key}", step, value)
             if checkpoint is not None and cfg.checkpoint_every > 0 and backend.step % cfg.checkpoint_every == 0:
                 backend.save(checkpoint, rng_state())
+                saved_at = backend.step
             bar.update(1)
             if interrupted() and backend.step < cfg.steps:
                 bar.close()
                 if checkpoint is not None:
-                    backend.save(checkpoint, rng_state())
+                    if saved_at != backend.step:
+                        backend.save(checkpoint, rng_state())
                     print(f"{backend.name}: interrupted at step {backend.step}; resumable checkpoint in {checkpoint}")
                 raise KeyboardInterrupt
     bar.close()
     backend.finish()
-    times = {k: v / max(steps_run, 1) for k, v in seconds.items()}
+    times = {k: v / max(backend.step - first_step, 1) for k, v in seconds.items()}
     report = FitReport(cfg.steps, time.perf_counter() - start, loss, times)
     if eval_capture is not None:
         report.eval = backend.evaluate(eval_capture)

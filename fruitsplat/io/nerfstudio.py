@@ -89,6 +89,12 @@ def _downscaled_folder(root: Path, rel: str, factor: int) -> Path:
     return root / Path(f"{parts[0]}_{factor}", *parts[1:])
 
 
+def frame_name(file_path: str) -> str:
+    """A frame's `file_path` -> the image's name in `Capture.names` (relative to its image folder)."""
+    parts = Path(file_path).parts
+    return str(Path(*parts[1:])) if len(parts) > 1 else file_path
+
+
 def _default_semantic_path(file_path: str) -> str:
     parts = Path(file_path).parts
     return str(Path("semantics", *parts[1:]).with_suffix(".png")) if len(parts) > 1 else ""
@@ -207,7 +213,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
             masks[idx] = mask
         c2ws.append(opengl_to_opencv_c2w(c2w_gl))
         intr.append((K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-        names.append(str(Path(*Path(rel).parts[1:])) if len(Path(rel).parts) > 1 else rel)
+        names.append(frame_name(rel))
         geometries[names[-1]] = geometry
 
     if missing_masks:

@@ -34,6 +34,7 @@ MATCHED = "matched.json"  # in .sfm_work: written once features and matches are 
 # be large enough that COLMAP's per-call start (threads, descriptor loading) stays small beside its work.
 EXTRACT_BATCH = 10  # images
 MATCH_BATCH = 300  # image pairs
+PROGRESS_MIN_IMAGES = 20  # fewer images take seconds: no progress bars
 
 
 class Matcher(str, Enum):
@@ -108,7 +109,7 @@ def prepare_images(image_dir: Path, names: list[str], out: Path, max_size: int) 
 
     out.mkdir(parents=True, exist_ok=True)
     sizes, focals = {}, []
-    for name in tqdm(names, desc="SfM: upright copies", unit="image", disable=len(names) < 20):
+    for name in tqdm(names, desc="SfM: upright copies", unit="image", disable=len(names) < PROGRESS_MIN_IMAGES):
         image = _imread(image_dir / name, cv2.IMREAD_COLOR)
         h, w = image.shape[:2]
         sizes[name] = (w, h)
@@ -169,7 +170,7 @@ def _extract(database: Path, folder: Path, names: list[str], mode, reader, extra
     import pycolmap
 
     single = mode == pycolmap.CameraMode.SINGLE
-    with tqdm(total=len(names), desc="SfM: features", unit="image", disable=len(names) < 20) as bar:
+    with tqdm(total=len(names), desc="SfM: features", unit="image", disable=len(names) < PROGRESS_MIN_IMAGES) as bar:
         # COLMAP's AUTO mode groups images into cameras within one call only, so it gets one call
         for batch in _batches(names, EXTRACT_BATCH) if single else [names]:
             pycolmap.extract_features(database, folder, image_names=batch, camera_mode=mode, reader_options=reader,
@@ -199,7 +200,7 @@ def _match_all_pairs(database: Path, names: list[str]) -> None:
     pair_file = database.parent / "pairs.txt"
     pairing = pycolmap.ImportedPairingOptions()
     pairing.match_list_path = str(pair_file)
-    with tqdm(total=len(pairs), desc="SfM: matching", unit="pair", disable=len(names) < 20) as bar:
+    with tqdm(total=len(pairs), desc="SfM: matching", unit="pair", disable=len(names) < PROGRESS_MIN_IMAGES) as bar:
         for batch in _batches(pairs, MATCH_BATCH):
             pair_file.write_text("".join(f"{a} {b}\n" for a, b in batch))
             pycolmap.match_image_pairs(database, pairing_options=pairing, device=pycolmap.Device.cpu)
@@ -270,7 +271,7 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
         log.info("SfM: features and matches of an earlier run of these photos and settings reused")
     shutil.rmtree(work / "sparse", ignore_errors=True)
     log.info("SfM: incremental mapping")
-    with tqdm(total=len(names), desc="SfM: registering", unit="image", disable=len(names) < 20) as bar:
+    with tqdm(total=len(names), desc="SfM: registering", unit="image", disable=len(names) < PROGRESS_MIN_IMAGES) as bar:
         # the mapper may start over from another pair, so the bar counts registrations and can pass the total
         models = pycolmap.incremental_mapping(database, copies.folder, work / "sparse", options=mapping_options(opts),
                                               initial_image_pair_callback=lambda: bar.update(2),

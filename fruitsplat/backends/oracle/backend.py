@@ -10,7 +10,6 @@ ceiling for a preset, seed and capture: fruit no view sees twice stay missing, a
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -25,6 +24,8 @@ from fruitsplat.backends.oracle.config import OracleConfig
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
+from fruitsplat.io.images import _imread
+from fruitsplat.io.nerfstudio import frame_name, load_json
 from fruitsplat.synth.sparse import views_seeing
 
 DENSE = 1e6  # the shell's density (1 / model units): opaque over any export step, whatever the threshold
@@ -150,8 +151,8 @@ def exact_maps(capture: Capture) -> tuple[np.ndarray, np.ndarray]:
     (N, H, W) bool of the capture's views, at the capture's image size."""
     root = Path(capture.source.get("path") or "")
     meta_path = root / "transforms.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    frames = {str(Path(*Path(f["file_path"]).parts[1:])): f for f in meta.get("frames", [])}
+    meta = load_json(meta_path) if meta_path.is_file() else {}
+    frames = {frame_name(f["file_path"]): f for f in meta.get("frames", [])}
     unit = float(meta.get("depth_unit_scale_factor", 0.0))
     missing = [n for n in capture.names if not {"depth_file_path", "instance_path"} <= set(frames.get(n, {}))]
     if not unit or missing:
@@ -161,10 +162,8 @@ def exact_maps(capture: Capture) -> tuple[np.ndarray, np.ndarray]:
     depths = np.empty((len(capture), capture.height, capture.width), np.float32)
     fruit = np.empty(depths.shape, bool)
     for k, name in enumerate(capture.names):
-        depth = cv2.imread(str(root / frames[name]["depth_file_path"]), cv2.IMREAD_UNCHANGED)
-        instance = cv2.imread(str(root / frames[name]["instance_path"]), cv2.IMREAD_UNCHANGED)
-        if depth is None or instance is None:
-            raise ConfigError(f"backend=oracle: could not read the depth or instance map of {root / name}")
+        depth = _imread(root / frames[name]["depth_file_path"], cv2.IMREAD_UNCHANGED)
+        instance = _imread(root / frames[name]["instance_path"], cv2.IMREAD_UNCHANGED)
         depths[k] = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST) * unit / capture.to_input.scale
         fruit[k] = cv2.resize(instance, size, interpolation=cv2.INTER_NEAREST) > 0
     return depths, fruit

@@ -95,9 +95,12 @@ class Gaussians:
         self._replace(lambda t, k: torch.cat([t, new[k].to(t)]),
                       lambda t, _: torch.cat([t, t.new_zeros((n_new, *t.shape[1:]))]))
 
-    def state_dict(self) -> dict:
-        return {"params": {k: v.detach().cpu() for k, v in self.params.items()},
-                "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()}}
+    def state_dict(self, optimizers: bool) -> dict:
+        """The parameters on the CPU; with `optimizers`, also the Adam moments."""
+        state = {"params": {k: v.detach().cpu() for k, v in self.params.items()}}
+        if optimizers:
+            state["optimizers"] = {k: o.state_dict() for k, o in self.optimizers.items()}
+        return state
 
 
 LONE_SCALE = 0.01  # model units: the scale of a Gaussian that has no neighbour to take its spacing from

@@ -197,23 +197,19 @@ class SplatBackend(Backend):
 
     # --- checkpoints and files ---------------------------------------------------------------------
     def state_dict(self, training: bool) -> dict:
-        g = self.gaussians
-        state = {"params": {k: v.detach().cpu() for k, v in g.params.items()}, "scene_scale": self.scene_scale,
-                 "resets": self.densifier.resets if self.densifier else 0}
+        state = {**self.gaussians.state_dict(optimizers=training), "scene_scale": self.scene_scale}
         if training:
-            state["optimizers"] = {k: o.state_dict() for k, o in g.optimizers.items()}
             state["densifier"] = self.densifier.state_dict()
         return state
 
     def load_state_dict(self, state: dict, training: bool) -> None:
         self.scene_scale = state["scene_scale"]
         self.gaussians = Gaussians({k: v.to(self.device) for k, v in state["params"].items()})
-        self.densifier = Densifier(self.cfg.densify, self.scene_scale, self.cfg.steps)
-        self.densifier.resets = state["resets"]
         if training:
             self.gaussians.make_optimizers(self.cfg.lr, self.scene_scale)
             for k, opt in self.gaussians.optimizers.items():
                 opt.load_state_dict(state["optimizers"][k])
+            self.densifier = Densifier(self.cfg.densify, self.scene_scale, self.cfg.steps)
             self.densifier.load_state_dict(state["densifier"])
 
     def write_extras(self, out_dir: Path) -> list[Path]:
