@@ -63,7 +63,12 @@ def test_masks_agree_with_instances_and_centres_project_into_masks(small):
     cap = read_nerfstudio(root)
     inst = np.stack([cv2.imread(str(root / "instances" / n), cv2.IMREAD_UNCHANGED).astype(np.int64) - 1
                      for n in cap.names])
-    np.testing.assert_array_equal(cap.masks == 1, inst >= 0)
+    # the masks are area fractions over the supersampled rays; the centre ray's instance is the hard mask
+    hard = inst >= 0
+    assert ((cap.masks > 0) & (cap.masks < 1)).any(), "supersampled masks must be soft at fruit edges"
+    assert (cap.masks[hard] > 0).mean() > 0.99 and hard[cap.masks == 1].mean() > 0.99
+    agree = ((cap.masks >= 0.5) & hard).sum() / ((cap.masks >= 0.5) | hard).sum()
+    assert agree > 0.8, agree
     t = cap.truth
     for k in np.flatnonzero(t.on_tree & (t.n_views > 0)):
         hit = False

@@ -364,7 +364,7 @@ def write_nerfstudio(capture: Capture, folder: str | Path, downscales: Sequence[
                      extra: dict[str, Any] | None = None, frame_extras: Sequence[dict] | None = None) -> Path:
     """Write a capture in the FruitNeRF layout (in its input world frame); returns transforms.json's path.
 
-    PNG images and 0/255 masks, optional images_<d>/ and semantics_<d>/ copies, and fruits.json /
+    PNG images and 8-bit masks (fruit fraction x 255), optional images_<d>/ and semantics_<d>/ copies, and fruits.json /
     scene.json when the capture has truth, a fruit spec or a stored ROI. `extra` adds top-level keys,
     `frame_extras` one dict of keys per frame (e.g. nerfstudio's depth_file_path).
     """

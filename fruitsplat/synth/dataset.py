@@ -32,7 +32,7 @@ from fruitsplat.synth.render import Renderer
 from fruitsplat.synth.scene import MAIN_TREE, Scene, build_scene
 from fruitsplat.synth.sparse import simulated_sfm
 
-GENERATOR_VERSION = 4  # bump when the generator's output changes for the same config
+GENERATOR_VERSION = 5  # bump when the generator's output changes for the same config
 DEPTH_SCALE = 1e-3  # metres per depth-PNG unit
 CONTACT_SHEET = "contact_sheet.png"
 TRUE_CAMERAS = "cameras_true.json"  # render=photo: the truth a loader must not see

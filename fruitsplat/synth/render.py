@@ -1,8 +1,10 @@
 """Scene + Cameras -> per view RGB, exact fruit mask, fruit instance ids and depth, by ray casting with open3d (Embree).
 
 Shading: Lambert + ambient with shadow rays toward the sun; albedo from per-triangle colours, the
-ground from world-space noise; a sky gradient behind. RGB may be supersampled; mask, instance ids and
-depth come from the ray through each pixel centre, so they are exact for that ray.
+ground from world-space noise; a sky gradient behind. With supersampling, RGB and the fruit mask are
+averages over the same sub-pixel rays, so the mask is the fruit's area fraction of each pixel, as soft
+as the image's fruit edges; instance ids and depth come from the ray through each pixel centre (exact
+for that ray, and the hard mask the evaluation uses: instance >= 0).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ GROUND_CONTRAST = 3.0  # gain on the noise that mixes dark and light ground: SfM
 @dataclass
 class View:
     rgb: np.ndarray  # (H, W, 3) float32 in [0, 1]
-    mask: np.ndarray  # (H, W) float32, 1 on fruit
+    mask: np.ndarray  # (H, W) float32 in [0, 1]: the fruit's share of the pixel's sub-pixel rays
     instance: np.ndarray  # (H, W) int32 fruit id, -1 elsewhere
     depth: np.ndarray  # (H, W) float32 metres along the optical axis, 0 for sky
 
@@ -54,6 +56,11 @@ class Renderer:
         rays = self._o3d.core.Tensor(np.hstack([origins, dirs]).astype(np.float32, copy=False))
         hits = self.rc.cast_rays(rays)
         return {k: hits[k].numpy() for k in ("t_hit", "primitive_ids", "primitive_normals")}
+
+    def _is_fruit(self, hits: dict) -> np.ndarray:
+        hit = np.isfinite(hits["t_hit"])
+        prim = np.where(hit, hits["primitive_ids"], 0).astype(np.int64)
+        return hit & (self.scene.mesh.label[prim] == FRUIT)
 
     def _shade(self, origins: np.ndarray, dirs: np.ndarray, hits: dict) -> np.ndarray:
         t = hits["t_hit"]
@@ -92,17 +99,19 @@ class Renderer:
         origins, dirs = (a.astype(np.float32) for a in cameras.rays(i))
         centre_hits = self._cast(origins, dirs)
         s = max(1, int(self.p.supersample))
+        is_fruit = self._is_fruit(centre_hits)
         if s == 1:
             rgb = self._shade(origins, dirs, centre_hits).reshape(h, w, 3)
+            mask = is_fruit.reshape(h, w).astype(np.float32)
         else:
             v, u = np.mgrid[0 : h * s, 0 : w * s]
             o_ss, d_ss = (a.astype(np.float32) for a in cameras.rays_at(i, (u.ravel() + 0.5) / s, (v.ravel() + 0.5) / s))
-            rgb = self._shade(o_ss, d_ss, self._cast(o_ss, d_ss)).reshape(h, s, w, s, 3).mean((1, 3))
+            hits = self._cast(o_ss, d_ss)
+            rgb = self._shade(o_ss, d_ss, hits).reshape(h, s, w, s, 3).mean((1, 3))
+            mask = self._is_fruit(hits).reshape(h, s, w, s).mean((1, 3), dtype=np.float32)
         t = centre_hits["t_hit"]
         hit = np.isfinite(t)
         prim = np.where(hit, centre_hits["primitive_ids"], 0).astype(np.int64)
-        is_fruit = hit & (self.scene.mesh.label[prim] == FRUIT)
         instance = np.where(is_fruit, self.scene.mesh.instance[prim], -1).astype(np.int32)
         depth = np.where(hit, t * (dirs @ cameras.forward[i].astype(np.float32)), 0.0).astype(np.float32)
-        return View(rgb.astype(np.float32), is_fruit.reshape(h, w).astype(np.float32),
-                    instance.reshape(h, w), depth.reshape(h, w))
+        return View(rgb.astype(np.float32), mask, instance.reshape(h, w), depth.reshape(h, w))
