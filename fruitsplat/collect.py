@@ -15,10 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
+from fruitsplat.evaluate import FALSE_CAUSES, MISS_CAUSES
 from fruitsplat.io.images import write_bytes_atomic, write_image
 
+CAUSE_COLUMNS = [f"fn_{c}" for c in MISS_CAUSES] + [f"fp_{c}" for c in FALSE_CAUSES]  # the diagnosis' counts
 COLUMNS = ["run", "overrides", "backend", "count", "truth", "precision", "recall", "f1", "heldout_psnr",
-           "heldout_fruit_iou", "fit_s", "export_s", "count_s", "total_s", "peak_rss_mb"]
+           "heldout_fruit_iou", *CAUSE_COLUMNS, "fit_s", "export_s", "count_s", "total_s", "peak_rss_mb"]
 
 
 def run_dirs(root: Path) -> list[Path]:
@@ -55,7 +57,14 @@ def row_of(run: Path, root: Path) -> dict:
             "heldout_psnr": heldout.get("psnr"), "heldout_fruit_iou": heldout.get("fruit_iou"),
             "fit_s": stages.get("fit", {}).get("seconds"), "export_s": stages.get("export", {}).get("seconds"),
             "count_s": stages.get("count", {}).get("seconds"), "total_s": m.get("seconds_total"),
-            "peak_rss_mb": m.get("peak_rss_mb")}
+            "peak_rss_mb": m.get("peak_rss_mb"), **cause_counts(m.get("diagnosis"))}
+
+
+def cause_counts(diagnosis: dict | None) -> dict:
+    """fn_<cause> and fp_<cause> columns from metrics.json's diagnosis (None for runs without one)."""
+    d = diagnosis or {}
+    return {**{f"fn_{c}": d["missed"].get(c) if d else None for c in MISS_CAUSES},
+            **{f"fp_{c}": d["false"].get(c) if d else None for c in FALSE_CAUSES}}
 
 
 def _fmt(v) -> str:

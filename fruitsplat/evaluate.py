@@ -16,6 +16,7 @@ from scipy.spatial.distance import cdist
 from fruitsplat.capture import Truth
 
 PAPER_GATE = 0.15  # the FruitNeRF code's greedy gate, in the dataset's own (input-frame) units
+VISIBLE_MIN_VIEWS = 3  # a fruit seen in fewer views cannot be placed in 3D by any method: "not seen"
 
 
 @dataclass
@@ -94,7 +95,7 @@ def truth_radius(truth: Truth, nominal: float | None = None) -> float:
 
 
 def evaluate(pred: np.ndarray, truth: Truth, fruit_radius: float, gate_diameters: float = 1.0,
-             visible_min_views: int = 3, paper_gate: float = PAPER_GATE) -> dict[str, dict]:
+             visible_min_views: int = VISIBLE_MIN_VIEWS, paper_gate: float = PAPER_GATE) -> dict[str, dict]:
     """All metrics of a run: Hungarian vs all truth and vs visible truth, and the paper's greedy matching."""
     gate = gate_diameters * 2 * fruit_radius
     all_truth = truth_centres(truth)
@@ -115,3 +116,96 @@ def match_map(pred: np.ndarray, truth, gate: float) -> dict[int, int]:
     d = cdist(pred, centres)
     rows, cols = linear_sum_assignment(np.where(d <= gate, d, gate * 1e3 + d))
     return {int(i): int(ids[j]) for i, j in zip(rows, cols) if d[i, j] <= gate}
+
+
+# --- why a fruit was missed, why a prediction is false -----------------------------------------------
+MISS_CAUSES = ("not_seen", "outside_roi", "no_point", "outlier", "pruned", "merged", "offset")
+FALSE_CAUSES = ("duplicate", "distractor", "fragment", "spurious")
+NEAR_RADII = 1.2  # exported points this many of a fruit's radii from its centre belong to it: its surface,
+# with room for the cloud's blur
+FRAGMENT_GATES = 2.0  # a false prediction this many match gates from a truth fruit is a piece of it
+
+
+@dataclass
+class Explained:
+    """A cause for every missed truth fruit and every false prediction."""
+
+    missed: list[dict]  # {"id", "cause", "views", "near_points"}, one per missed truth fruit
+    false: list[dict]  # {"index", "cause", "distance"}: prediction index, its cause, distance to the nearest fruit
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        return {"missed": {c: sum(m["cause"] == c for m in self.missed) for c in MISS_CAUSES},
+                "false": {c: sum(f["cause"] == c for f in self.false) for c in FALSE_CAUSES}}
+
+
+def explain(pred: np.ndarray, truth: Truth, gate: float, points: np.ndarray, point_cluster: np.ndarray,
+            cluster_k: list[int], inside_roi, min_views: int = VISIBLE_MIN_VIEWS) -> Explained:
+    """Causes of the misses and false positives of the Hungarian matching against all truth.
+
+    pred (P, 3) counted centres, in the order of their clusters; points (M, 3) the exported cloud and
+    point_cluster (M,) each point's cluster index (-1: removed as an outlier or DBSCAN noise); cluster_k the
+    fruit each cluster counted (0: pruned); inside_roi(points (K, 3)) -> (K,) bool, the run's ROI. A missed fruit
+    is, in this order: not_seen (< min_views views), outside_roi (of the run), no_point (no exported point within
+    NEAR_RADII radii), outlier (all its points removed), pruned (its points' cluster was dropped as too small),
+    merged (they lie in a cluster whose fruit matched another truth) or offset (their cluster counted, but no
+    centre within the gate). A false prediction is a duplicate (within the gate of a fruit matched to another
+    prediction), distractor (within the gate of a fruit that is not truth: fallen, on the neighbour tree, outside
+    the ROI), fragment (within FRAGMENT_GATES gates of a truth fruit) or spurious (nothing near: leaves, wood)."""
+    from scipy.spatial import cKDTree
+
+    pred = np.asarray(pred).reshape(-1, 3)
+    is_truth = truth.on_tree & truth.in_roi
+    rows = np.flatnonzero(is_truth)
+    matched = match_map(pred, truth, gate)  # prediction -> truth id
+    found = {v: k for k, v in matched.items()}  # truth id -> prediction
+    owner = np.repeat(np.arange(len(cluster_k)), cluster_k)  # prediction -> cluster
+    cluster_matched = np.zeros(len(cluster_k), bool)
+    cluster_matched[owner[list(matched)]] = True
+    tree = cKDTree(points) if len(points) else None
+    outside = ~np.asarray(inside_roi(truth.centres[rows]), bool) if len(rows) else np.zeros(0, bool)
+    missed = []
+    for row, out in zip(rows, outside):
+        fid = int(truth.ids[row])
+        if fid in found:
+            continue
+        near = (tree.query_ball_point(truth.centres[row], NEAR_RADII * float(truth.radii[row].max()))
+                if tree is not None else [])
+        labels = point_cluster[near] if len(near) else np.zeros(0, int)
+        if truth.n_views[row] < min_views:
+            cause = "not_seen"
+        elif out:
+            cause = "outside_roi"
+        elif not len(near):
+            cause = "no_point"
+        elif (labels < 0).all():
+            cause = "outlier"
+        else:
+            kept = labels[labels >= 0]
+            main = int(np.bincount(kept).argmax())
+            if cluster_k[main] == 0:
+                cause = "pruned"
+            elif cluster_matched[main]:
+                cause = "merged"
+            else:
+                cause = "offset"
+        missed.append({"id": fid, "cause": cause, "views": int(truth.n_views[row]), "near_points": len(near)})
+    false = []
+    if len(truth.centres):
+        d = cdist(pred, truth.centres) if len(pred) else np.empty((0, len(truth.centres)))
+        for i in range(len(pred)):
+            if i in matched:
+                continue
+            j = int(np.argmin(d[i]))
+            in_truth = d[i] <= gate
+            if (in_truth & is_truth).any():
+                cause = "duplicate"  # a truth fruit this close is matched: else the matching would have paired them
+            elif in_truth.any():
+                cause = "distractor"
+            elif (d[i, is_truth] <= FRAGMENT_GATES * gate).any():
+                cause = "fragment"
+            else:
+                cause = "spurious"
+            false.append({"index": i, "cause": cause, "distance": float(d[i, j])})
+    else:
+        false = [{"index": i, "cause": "spurious", "distance": None} for i in range(len(pred))]
+    return Explained(missed, false)

@@ -283,3 +283,51 @@ def warn_if_sparse(stats: ExportStats, cfg: ExportConfig, min_points: int = 100)
                f"{stats.n_kept} have fruit_prob >= export.fruit_threshold={cfg.fruit_threshold}; fruit_prob quantiles "
                f"among dense points: {stats.fruit_quantiles_dense}")
     warnings.warn(f"export: the fruit cloud has only {stats.n_kept} points; {why}", stacklevel=3)
+
+
+PROBE_DIRECTIONS = 128  # surface points per shell: a fruit of 8 voxels' radius has ~800 voxels of surface, so
+# a point every ~6 voxels, finer than any patch of fruit a view could show
+PROBE_SHELLS = (0.8, 1.0)  # radii of the shells probed, relative to the fruit's: a field's surface sits a little
+# inside the true one where the fruit is blurred
+
+
+def shell_directions(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    phi = k * math.pi * (3 - math.sqrt(5))
+    s = np.sqrt(1 - z**2)
+    return np.stack([s * np.cos(phi), s * np.sin(phi), z], 1)
+
+
+@torch.no_grad()
+def probe_surfaces(field: Field, centres: np.ndarray, radii: np.ndarray, cfg: ExportConfig, fruit_radius: float,
+                   to_world: Similarity, device: str | torch.device = "cpu") -> dict[str, np.ndarray]:
+    """What the export's tests see on the surfaces of K fruit (centres (K, 3) and radii (K,) in world units):
+    per fruit the best density quantity (the one export.density_threshold applies to), the best fruit_prob
+    among the points passing the density test (0 where none does) and the best fruit_prob anywhere on it."""
+    t = thresholds(cfg, fruit_radius, to_world)
+    field = field.prefiltered(t.voxel)
+    dirs = shell_directions(PROBE_DIRECTIONS)
+    offsets = np.concatenate([s * dirs for s in PROBE_SHELLS])  # (S, 3) on the unit sphere's shells
+    inv = to_world.inverse()
+    points = inv.apply_points((centres[:, None, :] + radii[:, None, None] * offsets[None]).reshape(-1, 3))
+    parts = [field.query(chunk.to(device)) for chunk in torch.from_numpy(points).float().split(cfg.chunk_points)]
+    density, fruit_prob = (torch.cat([p[k].float().cpu() for p in parts]) for k in (0, 1))
+    measure = opacity(density, t.step).reshape(len(centres), -1)
+    fruit_prob = fruit_prob.reshape(len(centres), -1)
+    dense = measure >= cfg.density_threshold
+    return {"density": measure.max(1).values.numpy(),
+            "fruit_prob_dense": torch.where(dense, fruit_prob, torch.zeros(())).max(1).values.numpy(),
+            "fruit_prob": fruit_prob.max(1).values.numpy()}
+
+
+def surface_verdict(density: float, fruit_prob_dense: float, fruit_prob: float, cfg: ExportConfig) -> str:
+    """Why the export kept no point of a fruit, from `probe_surfaces`: the field never made it dense (empty),
+    made it dense but never fruit (not_learned: fruit_prob < 0.5 everywhere dense), leans fruit but below the
+    threshold (below_threshold), or passes both tests somewhere (passes: the grid or a support test lost it)."""
+    if density < cfg.density_threshold:
+        return "empty"
+    if fruit_prob_dense >= cfg.fruit_threshold:
+        return "passes"
+    return "below_threshold" if fruit_prob_dense >= 0.5 else "not_learned"

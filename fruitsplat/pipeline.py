@@ -59,6 +59,7 @@ class RunResult:
     warnings: list[str] = field(default_factory=list)
     masks: dict = field(default_factory=dict)  # the segmenter's masks against the dataset's (when both exist)
     size: FruitSize | None = None  # the fruit radius used, in the capture's working frame
+    diagnosis: dict | None = None  # causes of the misses and false positives (diagnose_stage); None without truth
 
 
 def peak_rss_mb() -> float:
@@ -272,6 +273,38 @@ def evaluate_stage(result: CountResult, capture: Capture, conf) -> dict | None:
     return evaluate(result.centres, capture.truth, radius, paper_gate=PAPER_GATE / capture.to_input.scale)
 
 
+def diagnose_stage(result: CountResult, cloud: FruitCloud, capture: Capture, backend, conf, size: FruitSize,
+                   metrics: dict | None) -> dict | None:
+    """A cause for every missed truth fruit and false prediction (evaluate.explain); fruit with no exported point
+    also get what the export's tests saw on their surfaces (export.probe_surfaces), so a field that never learned
+    a fruit is told apart from a threshold that cut it."""
+    from fruitsplat.evaluate import explain
+    from fruitsplat.export import probe_surfaces, surface_verdict
+
+    if metrics is None:
+        return None
+    truth = capture.truth
+    point_cluster = result.labels if result.labels is not None else np.full(len(cloud), -1)
+    found = explain(result.centres, truth, metrics["hungarian"]["gate"], cloud.points, point_cluster,
+                    [c.k for c in result.clusters], capture.roi.contains)
+    empty = [m for m in found.missed if m["cause"] == "no_point"]
+    if empty:
+        rows = {int(k): j for j, k in enumerate(truth.ids)}
+        pick = np.array([rows[m["id"]] for m in empty])
+        field_, _, to_world = backend.field(capture)
+        export = working_lengths(conf.export, ("voxel_size",), capture.to_input)
+        seen = probe_surfaces(field_, truth.centres[pick], truth.radii[pick].max(1), export, size.radius, to_world,
+                              backend.device)
+        for j, m in enumerate(empty):
+            values = {k: round(float(v[j]), 4) for k, v in seen.items()}
+            m["field"] = {**values, "verdict": surface_verdict(values["density"], values["fruit_prob_dense"],
+                                                               values["fruit_prob"], export)}
+    counts = found.counts()
+    verdicts = [m["field"]["verdict"] for m in empty]
+    counts["no_point"] = {v: verdicts.count(v) for v in ("empty", "not_learned", "below_threshold", "passes")}
+    return {**counts, "fruit": found.missed, "predictions": found.false}
+
+
 def output_frame(capture: Capture, size: FruitSize) -> Similarity:
     """Working frame -> the frame of the run's files: the input frame, in metres when fruit.size_m was given."""
     if size.metres_per_unit is None:
@@ -359,6 +392,7 @@ def metrics_record(result: RunResult, conf) -> dict:
                   "units": "metres" if result.size and result.size.metres_per_unit else "input",
                   "to_output": output_frame(result.capture, result.size).matrix().tolist() if result.size else None},
         "fruit_size": result.size.summary() if result.size else None,
+        "diagnosis": result.diagnosis,
     }
 
 
@@ -405,8 +439,9 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
     if size.source == "masks+depth":
         timed("size", cross_check_size, cloud, conf, size)
     metrics = timed("evaluate", evaluate_stage, count, capture, conf)
+    diagnosis = timed("evaluate", diagnose_stage, count, cloud, capture, backend, conf, size, metrics)
     result = RunResult(capture, backend, cloud, stats, count, metrics, stages, heldout, out_dir, caught, mask_scores,
-                       size)
+                       size, diagnosis)
 
     to_output = output_frame(capture, size)
     save_points(out_dir / "fruit_points.ply", to_output.apply_points(cloud.points), cloud.colors,
@@ -423,6 +458,17 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
     return result
 
 
+def causes_line(counts: dict[str, int], no_point: dict[str, int] | None = None) -> str:
+    """{"merged": 3, "no_point": 2, ...} -> "no_point 2 (empty 1, not_learned 1), merged 3" (zeros left out)."""
+    parts = []
+    for cause, n in counts.items():
+        if not n:
+            continue
+        detail = ", ".join(f"{k} {v}" for k, v in (no_point or {}).items() if v) if cause == "no_point" else ""
+        parts.append(f"{cause} {n}" + (f" ({detail})" if detail else ""))
+    return ", ".join(parts) or "none"
+
+
 def summary(result: RunResult) -> str:
     """What a user reads at the end of a run."""
     lines = []
@@ -432,6 +478,9 @@ def summary(result: RunResult) -> str:
                      f"recall {m['recall']:.3f}, F1 {m['f1']:.3f}")
     else:
         lines.append(f"count        {result.count.count} (no ground truth)")
+    if result.diagnosis:
+        lines.append("missed       " + causes_line(result.diagnosis["missed"], result.diagnosis["no_point"]))
+        lines.append("false        " + causes_line(result.diagnosis["false"]))
     if result.masks:
         lines.append("masks        " + ", ".join(f"{k} {v:.3f}" for k, v in result.masks.items())
                      + " (segmenter vs the dataset's masks)")

@@ -16,6 +16,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 TP_COLOUR, FP_COLOUR, FN_COLOUR = (40, 200, 60), (230, 40, 40), (250, 200, 0)
+MISS_COLOURS = {  # one per evaluate.MISS_CAUSES
+    "not_seen": (120, 120, 120), "outside_roi": (90, 60, 30), "no_point": (250, 200, 0), "outlier": (255, 120, 200),
+    "pruned": (160, 80, 220), "merged": (0, 200, 230), "offset": (255, 140, 0)}
 
 
 def _blueprint() -> rrb.Blueprint:
@@ -111,6 +114,12 @@ class RunRecorder:
             ids = np.asarray(capture.truth.ids)[capture.truth.on_tree & capture.truth.in_roi]
             missed = np.array([j not in found for j in ids], bool)
             rec.log("world/centres/fn", rr.Points3D(truth[missed], colors=FN_COLOUR, radii=radius), static=True)
+            if result.diagnosis:  # the same misses, one entity per cause, to toggle them one by one
+                row_of = {int(k): n for n, k in enumerate(ids)}
+                for cause, colour in MISS_COLOURS.items():
+                    rows = [row_of[m["id"]] for m in result.diagnosis["fruit"] if m["cause"] == cause]
+                    rec.log(f"world/missed/{cause}", rr.Points3D(truth[rows].reshape(-1, 3), colors=colour,
+                                                                 radii=radius), static=True)
         else:
             rec.log("world/centres/predicted", rr.Points3D(centres, colors=TP_COLOUR, radii=radius), static=True)
         rec.log("summary", rr.TextDocument(metrics_markdown(record), media_type=rr.MediaType.MARKDOWN), static=True)

@@ -240,3 +240,30 @@ def test_template_from_ply_scan(tmp_path):
         empty = tmp_path / "empty.ply"
         o3d.io.write_point_cloud(str(empty), o3d.geometry.PointCloud())
         count_fruit(cloud_from_fruit(centres, semi, V), FruitConfig(radius=R, template_ply=str(empty)), CountConfig())
+
+
+class LabelledSpheresField(Field):
+    """Dense spheres whose fruit probability is set per sphere."""
+
+    def __init__(self, centres, radius, fruit_prob):
+        self.c, self.r = torch.as_tensor(centres, dtype=torch.float32), radius
+        self.p = torch.as_tensor(fruit_prob, dtype=torch.float32)
+
+    def query(self, points):
+        d, which = torch.cdist(points, self.c).min(1)
+        inside = (d <= self.r).float()
+        return inside * 5000.0, inside * self.p[which], torch.zeros(len(points), 3)
+
+
+def test_surface_probe_tells_an_empty_field_from_an_unlearned_fruit_and_a_threshold_cut():
+    from fruitsplat.export import probe_surfaces, surface_verdict
+
+    centres = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], float)  # world frame
+    sim = Similarity(2.0, np.eye(3), np.array([1.0, -1.0, 0.5]))  # world -> field frame
+    field = LabelledSpheresField(sim.apply_points(centres[:3]), 2 * R, [1.0, 0.7, 0.1])  # the 4th fruit is empty
+    cfg = ExportConfig(progress=False)
+    seen = probe_surfaces(field, centres, np.full(4, R), cfg, R, sim.inverse())
+    verdicts = [surface_verdict(*(float(seen[k][j]) for k in ("density", "fruit_prob_dense", "fruit_prob")), cfg)
+                for j in range(4)]
+    assert verdicts == ["passes", "below_threshold", "not_learned", "empty"]
+    np.testing.assert_allclose(seen["fruit_prob_dense"], [1.0, 0.7, 0.1, 0.0], atol=1e-6)

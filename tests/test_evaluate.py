@@ -41,3 +41,25 @@ def test_only_on_tree_in_roi_fruit_is_truth():
     assert res["hungarian"]["truth"] == 2 and res["hungarian"]["tp"] == 2 and res["hungarian"]["fp"] == 1
     assert res["hungarian_visible"]["truth"] == 1  # only fruit seen in >= 3 views
     assert res["greedy_paper"]["matching"] == "greedy"
+
+
+def test_every_miss_and_false_positive_gets_its_cause():
+    from fruitsplat.evaluate import explain
+
+    x = [0, 1, 2, 3, 4, 5, 5.15, 7, 8, 9]
+    truth = Truth(ids=np.arange(10) + 100, centres=np.array([[v, 0, 0] for v in x], float), radii=np.full((10, 3), 0.1),
+                  on_tree=np.arange(10) != 9, in_roi=np.ones(10, bool), n_views=np.array([9, 9, 1, 9, 9, 9, 9, 9, 9, 9]))
+    ring = np.array([[0, 0.05, 0], [0, -0.05, 0], [0, 0, 0.05]])
+    points = np.concatenate([ring + [c, 0, 0] for c in (0, 3, 4, 5, 5.15, 8)])
+    point_cluster = np.repeat([0, 1, -1, 2, 2, 3], 3)
+    cluster_k = [1, 0, 1, 1, 2, 1]  # cluster 1 pruned; cluster 4 holds two predictions
+    pred = np.array([[0.01, 0, 0], [5.02, 0, 0], [8.3, 0, 0], [0.1, 0, 0], [20, 0, 0], [9.05, 0, 0]])
+    found = explain(pred, truth, 0.2, points, point_cluster, cluster_k, inside_roi=lambda p: np.abs(p[:, 0] - 7) > 0.5)
+    causes = {m["id"] - 100: m["cause"] for m in found.missed}
+    assert causes == {1: "no_point", 2: "not_seen", 3: "pruned", 4: "outlier", 6: "merged", 7: "outside_roi",
+                      8: "offset"}
+    assert {f["index"]: f["cause"] for f in found.false} == {2: "fragment", 3: "duplicate", 4: "spurious",
+                                                             5: "distractor"}
+    counts = found.counts()
+    assert counts["missed"]["merged"] == 1 and sum(counts["missed"].values()) == 7
+    assert sum(counts["false"].values()) == 4

@@ -55,6 +55,12 @@ def test_default_command_runs_every_stage_and_writes_all_outputs(first_run):
     tp = sum(1 for r in rows if r["truth_id"] != "")
     assert tp == m["metrics"]["hungarian"]["tp"]  # the CSV's matches are the metrics' matches
     assert f"count        {m['count']} (truth 20)" in out.stdout and "outputs" in out.stdout
+    # every miss and every false positive has a cause
+    d, h = m["diagnosis"], m["metrics"]["hungarian"]
+    assert sum(d["missed"].values()) == h["fn"] == len(d["fruit"]) and sum(d["false"].values()) == h["fp"]
+    assert sum(d["no_point"].values()) == d["missed"]["no_point"]
+    assert all("field" in f for f in d["fruit"] if f["cause"] == "no_point")
+    assert "missed       " in out.stdout and "false        " in out.stdout
 
 
 def test_recording_holds_the_expected_entities(first_run):
@@ -64,7 +70,8 @@ def test_recording_holds_the_expected_entities(first_run):
     paths = set(entity_paths(work / "run1" / "run.rrd"))
     expected = {"/world/roi", "/world/fruit_cloud", "/world/clusters", "/world/dense", "/world/centres/tp",
                 "/world/centres/fp", "/world/centres/fn", "/heldout/rgb", "/heldout/fruit", "/heldout/depth",
-                "/summary", "/curves/train/loss", "/curves/train/gaussians", "/curves/eval/psnr"}
+                "/summary", "/curves/train/loss", "/curves/train/gaussians", "/curves/eval/psnr",
+                "/world/missed/no_point", "/world/missed/merged"}
     assert expected <= paths, expected - paths
     assert any(p.startswith("/world/cameras/") and p.endswith("/image") for p in paths)
 
@@ -134,6 +141,10 @@ def test_backend_sweep_and_collect(first_run, tmp_path):
     rows = collect(tmp_path / "sweep", record=True)
     assert len(rows) == 2
     assert {"backend=nerf_tiny", "backend=splat_tiny"} <= {o for r in rows for o in r["overrides"].split()}
+    from fruitsplat.evaluate import MISS_CAUSES
+
+    for r in rows:  # the miss causes' columns add up to the misses
+        assert sum(r[f"fn_{c}"] for c in MISS_CAUSES) == r["truth"] - round(r["recall"] * r["truth"])
     for name in ("collect.md", "collect.csv", "collect.png", "compare.rrd"):
         assert (tmp_path / "sweep" / name).is_file(), name
     from fruitsplat.record import entity_paths
