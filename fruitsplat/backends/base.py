@@ -103,6 +103,9 @@ class FitConfig:
     checkpoint_every: int = 500  # steps between resumable checkpoints (when the fit is given a path)
     threads: int = 0  # torch CPU threads; 0 keeps the process setting
     seed: int = 0
+    # the samplers of the trainable backends (backends/relevance.py):
+    fruit_share: float = 0.5  # share of the rays (NeRF) or crops (splat) drawn near fruit; 0: all uniform
+    fruit_dilate_radii: float = 1.0  # "near fruit": within this many fruit radii (pixels, measured on the masks)
 
 
 def stage_at(schedule: list[ScheduleStage], step: int, steps: int) -> ScheduleStage:

@@ -18,6 +18,7 @@ from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, mo
 from fruitsplat.backends.loop import LOG_EVERY
 from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.backends.nerf.field import NerfField
+from fruitsplat.backends.relevance import fruit_relevance
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
@@ -80,6 +81,8 @@ class NerfBackend(Backend):
         self.origins, self.dirs = capture_rays(model_cap.cameras)
         self.colours = torch.from_numpy(model_cap.float_images().reshape(-1, 3))
         self.targets = None if capture.masks is None else torch.from_numpy(capture.masks.reshape(-1)).float()
+        near = None if capture.masks is None else fruit_relevance(capture.masks, self.cfg.fruit_dilate_radii)
+        self.near_fruit = None if near is None else torch.from_numpy(np.flatnonzero(near.reshape(-1)))
 
     def learning_rates(self) -> list[tuple[dict, float]]:
         return [(group, self.cfg.lr_decay) for group in self.optimizer.param_groups]
@@ -90,7 +93,7 @@ class NerfBackend(Backend):
         if step >= cfg.occupancy_warmup and (step - cfg.occupancy_warmup) % cfg.occupancy_every == 0:
             self.occupancy = f.occupancy_grid()
         t0 = time.perf_counter()
-        idx = torch.randint(len(self.origins), (cfg.rays_per_step,), generator=generator)
+        idx = self._sample_rays(generator)
         o, d, c = (t[idx].to(self.device) for t in (self.origins, self.dirs, self.colours))
         t1 = time.perf_counter()
         out = f.render(o, d, self.occupancy, randomise=True, generator=generator)
@@ -111,6 +114,16 @@ class NerfBackend(Backend):
         if step % LOG_EVERY == 0:
             logs["psnr"] = psnr(out["rgb"].detach(), c)
         return logs
+
+    def _sample_rays(self, generator: torch.Generator) -> torch.Tensor:
+        """(rays_per_step,) ray indices: fruit_share of them among the pixels near fruit, the rest uniform."""
+        n = self.cfg.rays_per_step
+        near = self.near_fruit
+        n_near = int(round(self.cfg.fruit_share * n)) if near is not None and len(near) else 0
+        idx = torch.randint(len(self.origins), (n - n_near,), generator=generator)
+        if not n_near:
+            return idx
+        return torch.cat([idx, near[torch.randint(len(near), (n_near,), generator=generator)]])
 
     def finish(self) -> None:
         self.occupancy = self.nerf.occupancy_grid()

@@ -67,7 +67,8 @@ class SplatConfig(FitConfig):
     lr: LearningRates = field(default_factory=LearningRates)
     densify: DensifyConfig = field(default_factory=DensifyConfig)
     raster: RasterSettings = field(default_factory=RasterSettings)
-    schedule: list[ScheduleStage] = field(default_factory=lambda: [ScheduleStage(0.0, 4, 0), ScheduleStage(0.3, 2, 0),
+    # every stage crops to 128 px, so a step costs the same at any image size (at 256², 1/4 and 1/2 are whole views)
+    schedule: list[ScheduleStage] = field(default_factory=lambda: [ScheduleStage(0.0, 4, 128), ScheduleStage(0.3, 2, 128),
                                                                    ScheduleStage(0.6, 1, 128)])
     ssim_weight: float = 0.2  # loss = (1 - w)·L1 + w·(1 - SSIM) + fruit_weight·BCE
     ssim_window: int = 11

@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, psnr, register_backend,
                                      working_to_model)
 from fruitsplat.backends.loop import LOG_EVERY
+from fruitsplat.backends.relevance import fruit_relevance
 from fruitsplat.backends.splat.config import SplatConfig
 from fruitsplat.backends.splat.field import FieldSettings, SplatField
 from fruitsplat.backends.splat.gaussians import Densifier, Gaussians, init_gaussians, sphere_points
@@ -94,15 +95,20 @@ class SplatBackend(Backend):
 
     def prepare(self, capture: Capture) -> None:
         """Per downscale factor of the schedule: the capture in the model frame, its images (N, H, W, 3) and masks
-        (N, H, W) as tensors; and the order the views are visited in, fixed by the seed alone."""
+        (N, H, W) as tensors, and the pixels near fruit (N, H, W) bool where crops may centre (None without
+        masks); and the order the views are visited in, fixed by the seed alone."""
         cap = capture.transformed(working_to_model(self.to_model, capture))
         self.levels = {}
         for stage in self.cfg.schedule:
             f = int(stage.downscale)
             if f not in self.levels:
                 c = cap.downscaled(f)
-                masks = None if c.masks is None else torch.from_numpy(c.masks)
-                self.levels[f] = (c, torch.from_numpy(c.float_images()), masks)
+                masks = near = None
+                if c.masks is not None:
+                    masks = torch.from_numpy(c.masks)
+                    near = fruit_relevance(c.masks, self.cfg.fruit_dilate_radii)
+                self.levels[f] = (c, torch.from_numpy(c.float_images()), masks,
+                                  None if near is None else torch.from_numpy(near))
         self.order = torch.randperm(len(cap), generator=torch.Generator().manual_seed(self.cfg.seed))
         self.background = torch.tensor(self.cfg.background, dtype=torch.float32, device=self.device)
 
@@ -146,15 +152,14 @@ class SplatBackend(Backend):
     # --- training ----------------------------------------------------------------------------------
     def train_step(self, step: int, stage: ScheduleStage, generator: torch.Generator) -> dict[str, float]:
         cfg, g = self.cfg, self.gaussians
-        level_cap, images, masks = self.levels[int(stage.downscale)]
+        level_cap, images, masks, near = self.levels[int(stage.downscale)]
         i = int(self.order[step % len(self.order)])
         cam = view_camera(level_cap.cameras, i, self.device)
         x0 = y0 = 0
         h, w = cam.height, cam.width
         if stage.crop and (stage.crop < w or stage.crop < h):
             w, h = min(stage.crop, w), min(stage.crop, h)
-            x0 = int(torch.randint(cam.width - w + 1, (1,), generator=generator))
-            y0 = int(torch.randint(cam.height - h + 1, (1,), generator=generator))
+            x0, y0 = self._crop_corner(cam, w, h, None if near is None else near[i], generator)
             cam = cam.crop(x0, y0, w, h)
         target = images[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
         t0 = time.perf_counter()
@@ -177,6 +182,18 @@ class SplatBackend(Backend):
         if step % LOG_EVERY == 0:
             logs.update(psnr=psnr(rgb.detach().clamp(0, 1), target), gaussians=len(g), width=w)
         return logs
+
+    def _crop_corner(self, cam: Camera, w: int, h: int, near: torch.Tensor | None,
+                     generator: torch.Generator) -> tuple[int, int]:
+        """Top-left pixel of a w x h crop: with probability fruit_share centred on a random pixel near fruit
+        (`near` (H, W) bool; clamped into the image), else uniform."""
+        pick_fruit = self.cfg.fruit_share > 0 and near is not None and bool(near.any())
+        if pick_fruit and float(torch.rand((), generator=generator)) < self.cfg.fruit_share:
+            vs, us = torch.nonzero(near, as_tuple=True)
+            k = int(torch.randint(len(vs), (1,), generator=generator))
+            return (min(max(int(us[k]) - w // 2, 0), cam.width - w), min(max(int(vs[k]) - h // 2, 0), cam.height - h))
+        return (int(torch.randint(cam.width - w + 1, (1,), generator=generator)),
+                int(torch.randint(cam.height - h + 1, (1,), generator=generator)))
 
     # --- the Field the exporter samples ------------------------------------------------------------
     def splat_field(self, bounds: ROI) -> SplatField:
