@@ -1,0 +1,43 @@
+"""A finished run folder -> its count re-made from its model.pt with today's export, counter and diagnosis.
+
+    python experiments/diagnose_run.py RUN_DIR [overrides ...]
+
+Reads RUN_DIR/.hydra/config.yaml (overrides apply on top, e.g. count.dbscan_eps_voxels=2), loads the
+fitted model, and prints the summary with a cause for every miss and false positive; writes nothing.
+Use it to see why an older run missed fruit without fitting again.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from fruitsplat.backends import make_backend
+from fruitsplat.config import compose
+from fruitsplat.pipeline import (RunResult, StageRecord, count_stage, diagnose_stage, evaluate_stage, export_stage,
+                                 load_stage, segment_stage, size_stage, summary)
+
+
+def main(run: Path, overrides: list[str]) -> None:
+    saved = [o for o in OmegaConf.load(run / ".hydra" / "overrides.yaml") if not o.startswith("hydra.")]
+    conf = compose("config", [*saved, *overrides])
+    capture = segment_stage(load_stage(conf), conf, progress=False)
+    backend = make_backend(conf.backend, conf.device).load(run / "model.pt")
+    stages = {}
+    t0 = time.perf_counter()
+    size = size_stage(backend, capture, conf)
+    cloud, stats = export_stage(backend, capture, conf, size)
+    stages["export"] = StageRecord(time.perf_counter() - t0, 0.0)
+    t0 = time.perf_counter()
+    count = count_stage(cloud, capture, conf, size)
+    stages["count"] = StageRecord(time.perf_counter() - t0, 0.0)
+    metrics = evaluate_stage(count, capture, conf)
+    diagnosis = diagnose_stage(count, cloud, capture, backend, conf, size, metrics)
+    print(summary(RunResult(capture, backend, cloud, stats, count, metrics, stages, size=size, diagnosis=diagnosis)))
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]), sys.argv[2:])
