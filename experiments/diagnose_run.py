@@ -2,7 +2,7 @@
 
     python experiments/diagnose_run.py RUN_DIR [overrides ...]
 
-Reads RUN_DIR/.hydra/config.yaml (overrides apply on top, e.g. count.dbscan_eps_voxels=2), loads the
+Reads RUN_DIR/.hydra/overrides.yaml (overrides apply on top, e.g. export.fruit_threshold=0.5), loads the
 fitted model, and prints the summary with a cause for every miss and false positive; writes nothing.
 Use it to see why an older run missed fruit without fitting again.
 """
@@ -18,10 +18,10 @@ from omegaconf import OmegaConf
 from fruitsplat.backends import make_backend
 from fruitsplat.config import compose
 from fruitsplat.pipeline import (RunResult, StageRecord, count_stage, diagnose_stage, evaluate_stage, export_stage,
-                                 load_stage, segment_stage, size_stage, summary)
+                                 load_stage, segment_stage, size_stage)
 
 
-def main(run: Path, overrides: list[str]) -> None:
+def rediagnose(run: Path, overrides: list[str]) -> RunResult:
     saved = [o for o in OmegaConf.load(run / ".hydra" / "overrides.yaml") if not o.startswith("hydra.")]
     conf = compose("config", [*saved, *overrides])
     capture = segment_stage(load_stage(conf), conf, progress=False)
@@ -36,8 +36,10 @@ def main(run: Path, overrides: list[str]) -> None:
     stages["count"] = StageRecord(time.perf_counter() - t0, 0.0)
     metrics = evaluate_stage(count, capture, conf)
     diagnosis = diagnose_stage(count, cloud, capture, backend, conf, size, metrics)
-    print(summary(RunResult(capture, backend, cloud, stats, count, metrics, stages, size=size, diagnosis=diagnosis)))
+    return RunResult(capture, backend, cloud, stats, count, metrics, stages, size=size, diagnosis=diagnosis)
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), sys.argv[2:])
+    from fruitsplat.pipeline import summary
+
+    print(summary(rediagnose(Path(sys.argv[1]), sys.argv[2:])))
