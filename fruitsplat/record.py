@@ -91,7 +91,8 @@ class RunRecorder:
         rec.log("heldout/depth", rr.DepthImage(render["depth"].astype(np.float32), meter=1.0), static=True)
         o, d = capture.cameras.rays(0)
         solid = render["alpha"].reshape(-1) > 0.5
-        surface = o[solid] + d[solid] * render["depth"].reshape(-1, 1)[solid]
+        along_ray = render["depth"].reshape(-1) / (d @ capture.cameras.forward[0])  # depth is along the optical axis
+        surface = o[solid] + d[solid] * along_ray[solid, None]
         rec.log("world/dense", rr.Points3D(surface, colors=_u8(render["rgb"].reshape(-1, 3)[solid]),
                                            radii=0.5 * result.cloud.voxel_size), static=True)
         cloud = result.cloud

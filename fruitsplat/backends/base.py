@@ -169,8 +169,9 @@ class Backend(ABC):
 
     @abstractmethod
     def render(self, cameras: Cameras, i: int, world: bool = True) -> dict[str, np.ndarray]:
-        """One view -> rgb (H, W, 3), fruit (H, W) probability, depth (H, W) in world units, alpha (H, W).
-        `cameras` are in the input world frame (world=True) or already in the model frame."""
+        """One view -> rgb (H, W, 3), fruit (H, W) probability, depth (H, W) along the optical axis in world units
+        (as the synthetic depth maps), alpha (H, W). `cameras` are in the input world frame (world=True) or
+        already in the model frame."""
 
     @abstractmethod
     def field(self, capture: Capture) -> tuple[Field, ROI, Similarity]:

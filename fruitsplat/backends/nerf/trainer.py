@@ -140,8 +140,9 @@ class NerfBackend(Backend):
                  for oc, dc in zip(o.split(self.cfg.chunk_rays), d.split(self.cfg.chunk_rays))]
         h, w = cams.height, cams.width
         out = {k: torch.cat([p[k] for p in parts]).cpu().numpy() for k in ("rgb", "fruit_prob", "depth", "alpha")}
+        z = out["depth"] * (d.numpy() @ cams.forward[i])  # distance along the unit ray -> along the optical axis
         return {"rgb": out["rgb"].reshape(h, w, 3), "fruit": out["fruit_prob"].reshape(h, w),
-                "depth": out["depth"].reshape(h, w) / self.to_model.scale, "alpha": out["alpha"].reshape(h, w)}
+                "depth": z.reshape(h, w) / self.to_model.scale, "alpha": out["alpha"].reshape(h, w)}
 
     # --- the Field the exporter samples --------------------------------------------------------
     def field(self, capture: Capture) -> tuple[NerfField, ROI, Similarity]:
