@@ -47,3 +47,6 @@ class NerfConfig(FitConfig):
     background_logit: float = -8.0  # the world outside the box is never fruit
     chunk_rays: int = 4096  # rays per chunk when rendering full images
     chunk_points: int = 262144  # points per chunk in query()
+    # uniform rays: on the default apple tree, half of them near fruit cost F1 (0.910 -> 0.895; more merged pairs,
+    # fruit probability bleeding onto the crown's inside), experiments/results/recall.md
+    fruit_share: float = 0.0
