@@ -37,7 +37,10 @@ class ExportConfig:
     voxels_per_radius: float = 8.0
     density_mode: DensityMode = DensityMode.radius
     density_threshold: float = 0.5
-    fruit_threshold: float = 0.9  # FruitNeRF's sigmoid(logit) > 0.9
+    # FruitNeRF's 0.9 cut fruit whose surface leans fruit but is blended with its surroundings at the grid spacing
+    # (13 of 17 apples the splat missed); 0.5 lets a NeRF's fruit channel bleed onto leaves. 0.7 was at least as
+    # good as 0.9 on all six models measured, both backends, apple and plum (experiments/results/recall.md)
+    fruit_threshold: float = 0.7
     chunk_points: int = 262144  # grid points per field query: bounds peak memory
     brick_voxels: int = 16  # the grid is walked in bricks of this many voxels a side, skipping those the
     # field's support boxes miss (0: walk every point)
