@@ -325,7 +325,10 @@ def probe_surfaces(field: Field, centres: np.ndarray, radii: np.ndarray, cfg: Ex
             "fruit_prob": fruit_prob.max(1).values.numpy()}
 
 
-def surface_verdict(density: float, fruit_prob_dense: float, fruit_prob: float, cfg: ExportConfig) -> str:
+SURFACE_VERDICTS = ("empty", "not_learned", "below_threshold", "passes")
+
+
+def surface_verdict(density: float, fruit_prob_dense: float, cfg: ExportConfig) -> str:
     """Why the export kept no point of a fruit, from `probe_surfaces`: the field never made it dense (empty),
     made it dense but never fruit (not_learned: fruit_prob < 0.5 everywhere dense), leans fruit but below the
     threshold (below_threshold), or passes both tests somewhere (passes: the grid or a support test lost it)."""

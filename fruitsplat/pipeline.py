@@ -235,11 +235,15 @@ def working_lengths(cfg, names: tuple[str, ...], to_input) -> object:
     return replace(cfg, **{k: getattr(cfg, k) / to_input.scale for k in names if getattr(cfg, k)})
 
 
+def export_config(conf, capture: Capture):
+    """conf.export with its lengths in the capture's working units."""
+    return working_lengths(conf.export, ("voxel_size",), capture.to_input)
+
+
 def export_stage(backend, capture: Capture, conf, size: FruitSize) -> tuple[FruitCloud, ExportStats]:
     """The fruit cloud in the capture's working frame."""
     field_, roi, to_world = backend.field(capture)
-    export = working_lengths(conf.export, ("voxel_size",), capture.to_input)
-    return export_fruit_cloud(field_, roi, export, fruit_radius=size.radius, to_world=to_world)
+    return export_fruit_cloud(field_, roi, export_config(conf, capture), fruit_radius=size.radius, to_world=to_world)
 
 
 def count_stage(cloud: FruitCloud, capture: Capture, conf, size: FruitSize) -> CountResult:
@@ -279,7 +283,7 @@ def diagnose_stage(result: CountResult, cloud: FruitCloud, capture: Capture, bac
     also get what the export's tests saw on their surfaces (export.probe_surfaces), so a field that never learned
     a fruit is told apart from a threshold that cut it."""
     from fruitsplat.evaluate import explain
-    from fruitsplat.export import probe_surfaces, surface_verdict
+    from fruitsplat.export import SURFACE_VERDICTS, probe_surfaces, surface_verdict
 
     if metrics is None:
         return None
@@ -292,16 +296,15 @@ def diagnose_stage(result: CountResult, cloud: FruitCloud, capture: Capture, bac
         rows = {int(k): j for j, k in enumerate(truth.ids)}
         pick = np.array([rows[m["id"]] for m in empty])
         field_, _, to_world = backend.field(capture)
-        export = working_lengths(conf.export, ("voxel_size",), capture.to_input)
+        export = export_config(conf, capture)
         seen = probe_surfaces(field_, truth.centres[pick], truth.radii[pick].max(1), export, size.radius, to_world,
                               backend.device)
         for j, m in enumerate(empty):
             values = {k: round(float(v[j]), 4) for k, v in seen.items()}
-            m["field"] = {**values, "verdict": surface_verdict(values["density"], values["fruit_prob_dense"],
-                                                               values["fruit_prob"], export)}
+            m["field"] = {**values, "verdict": surface_verdict(values["density"], values["fruit_prob_dense"], export)}
     counts = found.counts()
     verdicts = [m["field"]["verdict"] for m in empty]
-    counts["no_point"] = {v: verdicts.count(v) for v in ("empty", "not_learned", "below_threshold", "passes")}
+    counts["no_point"] = {v: verdicts.count(v) for v in SURFACE_VERDICTS}
     return {**counts, "fruit": found.missed, "predictions": found.false}
 
 

@@ -263,7 +263,6 @@ def test_surface_probe_tells_an_empty_field_from_an_unlearned_fruit_and_a_thresh
     field = LabelledSpheresField(sim.apply_points(centres[:3]), 2 * R, [1.0, 0.7, 0.1])  # the 4th fruit is empty
     cfg = ExportConfig(progress=False)
     seen = probe_surfaces(field, centres, np.full(4, R), cfg, R, sim.inverse())
-    verdicts = [surface_verdict(*(float(seen[k][j]) for k in ("density", "fruit_prob_dense", "fruit_prob")), cfg)
-                for j in range(4)]
+    verdicts = [surface_verdict(float(seen["density"][j]), float(seen["fruit_prob_dense"][j]), cfg) for j in range(4)]
     assert verdicts == ["passes", "below_threshold", "not_learned", "empty"]
     np.testing.assert_allclose(seen["fruit_prob_dense"], [1.0, 0.7, 0.1, 0.0], atol=1e-6)
