@@ -39,7 +39,7 @@ VISIBLE_FRACTION = 0.05
 
 def crop(cloud: FruitCloud, roi) -> FruitCloud:
     keep = roi.contains(cloud.points)
-    return FruitCloud(cloud.points[keep], cloud.colors[keep], cloud.fruit_prob[keep], cloud.voxel_size)
+    return FruitCloud(cloud.points[keep], cloud.colors[keep], cloud.fruit_prob[keep], cloud.voxel_size, cloud.fill)
 
 
 def run_preset(preset: str, seed: int, n_cams: int, outliers: float) -> dict:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import tempfile
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,14 @@ import numpy as np
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.frames import Similarity
 from fruitsplat.io.images import write_bytes_atomic
+
+
+class Fill(str, Enum):
+    """What of a fruit an exported cloud holds."""
+
+    surface = "surface"  # a shell (splats, sharp surfaces)
+    solid = "solid"  # the inside too (a NeRF's density stays high inside fruit)
+    auto = "auto"  # the field's own (Field.fill); as a config value only
 
 
 @dataclass
@@ -22,12 +31,14 @@ class FruitCloud:
     colors: np.ndarray  # (M, 3) float32 in [0, 1]
     fruit_prob: np.ndarray  # (M,) float32
     voxel_size: float  # grid spacing the points were sampled at (world units)
+    fill: Fill = Fill.surface  # shells or solids: the field's (Field.fill)
 
     def __len__(self) -> int:
         return len(self.points)
 
     def transformed(self, sim: Similarity) -> "FruitCloud":
-        return FruitCloud(sim.apply_points(self.points), self.colors, self.fruit_prob, self.voxel_size * sim.scale)
+        return FruitCloud(sim.apply_points(self.points), self.colors, self.fruit_prob, self.voxel_size * sim.scale,
+                          self.fill)
 
 
 def save_cloud(cloud: FruitCloud, path: str | Path) -> Path:

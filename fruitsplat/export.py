@@ -254,7 +254,7 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     points = grid.points(idx[order]).double().numpy()
     rgb = torch.cat([torch.zeros(0, 3), *keep_rgb])[order].numpy()
     prob = torch.cat([torch.zeros(0), *keep_prob])[order].numpy()
-    cloud = FruitCloud(to_world.apply_points(points), rgb, prob, t.voxel_world)
+    cloud = FruitCloud(to_world.apply_points(points), rgb, prob, t.voxel_world, field.fill)
     stats = ExportStats(grid.shape, grid.size, n_dense, len(points),
                         _quantiles(sample_measure.numpy()) if len(sample_measure) else {},
                         _quantiles(np.concatenate(prob_sample)) if prob_sample else {},

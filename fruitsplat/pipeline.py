@@ -254,10 +254,11 @@ def count_stage(cloud: FruitCloud, capture: Capture, conf, size: FruitSize) -> C
 def cross_check_size(cloud: FruitCloud, conf, size: FruitSize, tolerance: float = 0.35) -> None:
     """The counter's own reading of the fruit radius from the cloud beside a measured one; a warning when
     they differ by more than `tolerance` (relative)."""
-    from fruitsplat.count.cascade import estimate_radius, sphere_fit_radius_ratio
+    from fruitsplat.count.cascade import cloud_fill, estimate_radius, sphere_fit_radius_ratio
 
     try:
-        size.cloud_radius = estimate_radius(cloud, conf.count) / sphere_fit_radius_ratio(conf.fruit)
+        size.cloud_radius = (estimate_radius(cloud, conf.count)
+                             / sphere_fit_radius_ratio(conf.fruit, cloud_fill(cloud, conf.fruit)))
     except ValueError:
         return
     ratio = size.cloud_radius / size.radius

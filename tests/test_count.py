@@ -25,6 +25,8 @@ def check(result, centres, tol_radii=0.35):
 class SpheresField(Field):
     """Analytic field: density 50/unit inside any sphere, fruit_prob 1 there, 0 elsewhere."""
 
+    fill = Fill.solid
+
     def __init__(self, centres, radii):
         self.c = torch.as_tensor(centres, dtype=torch.float32)
         self.r = torch.as_tensor(radii, dtype=torch.float32)
@@ -45,7 +47,8 @@ def test_analytic_field_through_exporter_and_counter():
     roi = ROI(tuple(np.array(b.lo) - R), tuple(np.array(b.hi) + R))
     cloud, stats = export_fruit_cloud(field, roi, ExportConfig(progress=False, chunk_points=50_000), fruit_radius=R)
     assert stats.n_kept == len(cloud) > 0
-    result = count_fruit(cloud, FruitConfig(radius=R, fill=Fill.solid), CountConfig())
+    assert cloud.fill == Fill.solid  # the field's, so the default (auto) counter reads solids
+    result = count_fruit(cloud, FruitConfig(radius=R), CountConfig())
     check(result, centres)
 
 
@@ -136,6 +139,22 @@ def test_touching_clusters(k):
     check(result, centres)
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_touching_solid_fruit_split_where_their_centroids_are(seed):
+    """What a NeRF exports: the visible part of each fruit filled in, sparsely and blurred. Split as shells, a
+    sphere fit to a filled group wanders and the centres of touching fruit pull together."""
+    rng = np.random.default_rng(seed)
+    centres, semi = layout([1, 2, 2, 3, 3, 4], R, 0.1, rng)
+    view = np.tile([0.3, -1.0, 0.2], (len(centres), 1))
+    cloud = cloud_from_fruit(centres, semi, V, solid=True, view_dirs=view / np.linalg.norm(view[0]), cap_cos=-0.3)
+    keep = rng.random(len(cloud)) < 0.5
+    sparse = FruitCloud(cloud.points[keep] + rng.normal(0, V, (keep.sum(), 3)), cloud.colors[keep],
+                        cloud.fruit_prob[keep], V, cloud.fill)
+    check(count_fruit(sparse, FruitConfig(radius=R), CountConfig()), centres, tol_radii=0.5)
+    as_shells = count_fruit(sparse, FruitConfig(radius=R, fill=Fill.surface), CountConfig())
+    assert match_hungarian(as_shells.centres, centres, gate=0.5 * R).tp < len(centres)
+
+
 def test_partially_seen_fruit_caps_only():
     rng = np.random.default_rng(2)
     centres, semi = layout([1, 1, 1, 2, 2, 3, 4], R, 0.0, rng)
@@ -157,7 +176,7 @@ def test_fragments_of_one_fruit_merge():
     # a leaf in front of each fruit: a slab through its middle removes a band of points
     rel = cloud.points - centres[np.argmin(np.linalg.norm(cloud.points[:, None] - centres[None], axis=-1), 1)]
     keep = np.abs(rel[:, 0]) > 0.25 * R
-    cut = FruitCloud(cloud.points[keep], cloud.colors[keep], cloud.fruit_prob[keep], V)
+    cut = FruitCloud(cloud.points[keep], cloud.colors[keep], cloud.fruit_prob[keep], V, cloud.fill)
     result = count_fruit(cut, FruitConfig(radius=R), CountConfig())
     check(result, centres)
     assert result.kinds().get("merged", 0) == 4

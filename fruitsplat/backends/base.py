@@ -15,6 +15,7 @@ import torch
 from omegaconf import OmegaConf
 
 from fruitsplat.capture import ROI, Cameras, Capture
+from fruitsplat.cloud import Fill
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
 from fruitsplat.io.images import write_bytes_atomic
@@ -26,8 +27,11 @@ class Field(ABC):
     `query` must be callable on any chunk of points and give the same values however the points are
     chunked. density is the volume density σ (1 / length unit of the training frame), fruit_prob is
     P(fruit | x) in [0, 1], rgb in [0, 1]. The other methods let the exporter skip work; their defaults
-    skip nothing, so a field needs only `query` to be exported correctly.
+    skip nothing, so a field needs only `query` to be exported correctly. `fill` says what of a fruit its export
+    holds, so the counter's templates match it.
     """
+
+    fill: ClassVar[Fill] = Fill.surface
 
     @abstractmethod
     def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

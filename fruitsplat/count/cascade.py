@@ -5,10 +5,12 @@ against the template; 5. split multi-fruit clusters by agglomerative (ward) clus
 k chosen by the smallest robust symmetric Hausdorff distance between the cluster and k templates;
 6. prune tiny clusters.
 
-Real exports are partial surfaces (one side of a fruit, cut by leaves). So the split compares like
-with like: each sub-fruit's template is the cap of the template that faces the same way as the
-points it explains, centred where a sphere fit to those points puts the fruit's centre; and k is
-only allowed where the sub-fruit centres are as far apart as non-overlapping fruit must be.
+Real exports are partial fruit (one side, cut by leaves), as shells or as solids (the cloud's `fill`:
+a NeRF's density stays high inside fruit, Gaussians sit on the surface). So the split compares like
+with like: each sub-fruit's template is the cap of the shell or solid template that faces the same way
+as the points it explains, centred where a sphere fit (shells) or the centroid (solids) of those points
+puts the fruit's centre; and k is only allowed where the sub-fruit centres are as far apart as
+non-overlapping fruit must be.
 """
 
 from __future__ import annotations
@@ -19,9 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from fruitsplat.count.config import CountConfig, Fill, FruitConfig, VolumeMeasure
+from fruitsplat.cloud import Fill, FruitCloud
+from fruitsplat.count.config import CountConfig, FruitConfig, VolumeMeasure
 from fruitsplat.count.templates import Template, make_template
-from fruitsplat.cloud import FruitCloud
 
 SINGLE, MULTI, MERGED, PRUNED = "single", "multi", "merged", "pruned"
 WARD_SAMPLE = 1500  # points of a cluster the ward tree is built on
@@ -56,6 +58,7 @@ class CountParams:
     merge_distance: float
     template_volume: float
     volume_voxel: float
+    fill: str = Fill.surface.value  # shells or solids, as the cascade read the cloud
 
 
 @dataclass
@@ -135,6 +138,13 @@ def fit_sphere_centre(points: np.ndarray, r_lo: float, r_hi: float) -> np.ndarra
     return c
 
 
+def fruit_centre(points: np.ndarray, fill: Fill, r_lo: float, r_hi: float) -> np.ndarray:
+    """Where a group of points puts its fruit's centre: a sphere fit for a shell (a cap's centroid lies near the
+    surface), the centroid for a solid (a sphere fit to a filled, fuzzy group wanders, and pulls the centres of
+    touching fruit together)."""
+    return fit_sphere_centre(points, r_lo, r_hi) if fill == Fill.surface else points.mean(0)
+
+
 def _cap_template(template_pts: np.ndarray, centre: np.ndarray, group: np.ndarray) -> np.ndarray:
     """The part of the template (moved to `centre`) that faces the way `group`'s points face from there."""
     rel = group - centre
@@ -168,7 +178,8 @@ def radius_bounds(template: Template, fruit: FruitConfig) -> tuple[float, float]
 
 def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, fruit: FruitConfig, voxel: float,
                   max_k: int) -> tuple[int, np.ndarray, float, list[float]]:
-    """Best k in 1..max_k: (k, centres (k, 3), score, scores per k with nan for invalid k)."""
+    """Best k in 1..max_k: (k, centres (k, 3), score, scores per k with nan for invalid k). The template's
+    fill says whether the points are shells or solids."""
     from scipy.cluster.hierarchy import fcluster, ward
 
     r_lo, r_hi = radius_bounds(template, fruit)
@@ -179,7 +190,10 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
     rng = np.random.default_rng(0)
     sample = points if len(points) <= WARD_SAMPLE else points[rng.choice(len(points), WARD_SAMPLE, replace=False)]
     tree = ward(sample) if max_k > 1 and len(sample) >= 2 else None
-    scores, best = [], (1, fit_sphere_centre(points, r_lo, r_hi)[None], math.inf)
+    def centre_of(group):
+        return fruit_centre(group, template.fill, r_lo, r_hi)
+
+    scores, best = [], (1, centre_of(points)[None], math.inf)
     for k in range(1, max_k + 1):
         if k > 1 and len(sample) < k * min_group:
             scores.append(math.nan)
@@ -197,14 +211,15 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
         if any(len(g) < min_group for g in groups):
             scores.append(math.nan)
             continue
-        centres = np.stack([fit_sphere_centre(g, r_lo, r_hi) for g in groups])
+        centres = np.stack([centre_of(g) for g in groups])
         for _ in range(REFINE_STEPS if k > 1 else 0):
-            # k-means for spheres: each point goes to the surface it lies nearest to, then refit
-            near = np.abs(np.linalg.norm(points[:, None] - centres[None], axis=-1) - template.mean_radius).argmin(1)
+            # k-means for spheres: each point goes to the surface (shells) or centre (solids) nearest to it
+            dist = np.linalg.norm(points[:, None] - centres[None], axis=-1)
+            near = (np.abs(dist - template.mean_radius) if template.fill == Fill.surface else dist).argmin(1)
             groups = [points[near == j] for j in range(k)]
             if any(len(g) < min_group for g in groups):
                 break
-            centres = np.stack([fit_sphere_centre(g, r_lo, r_hi) for g in groups])
+            centres = np.stack([centre_of(g) for g in groups])
         if any(len(g) < min_group for g in groups):
             scores.append(math.nan)
             continue
@@ -223,16 +238,16 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
 
 
 def _merge_fragments(points: np.ndarray, labels: np.ndarray, n: int, merge_distance: float,
-                     max_extent: float, single_extent: float, r_lo: float, r_hi: float) -> tuple[np.ndarray, set]:
+                     max_extent: float, single_extent: float, r_lo: float, r_hi: float,
+                     fill: Fill) -> tuple[np.ndarray, set]:
     """Union clusters whose centres are within merge_distance when each is smaller than one fruit
     and the union still fits in `max_extent`. Returns new labels and the ids that absorbed others.
 
-    A cluster's centre is where a sphere fit puts the fruit's centre, not the centroid of its points:
-    fragments of one fruit share that centre wherever the leaf cut them, while the centroids of two
-    caps can be a radius apart."""
+    A cluster's centre is fruit_centre's: for shells a sphere fit, not the centroid, since fragments of one
+    fruit share that centre wherever the leaf cut them, while the centroids of two caps can be a radius apart."""
     if n < 2:
         return labels, set()
-    centres = np.stack([fit_sphere_centre(points[labels == j], r_lo, r_hi) for j in range(n)])
+    centres = np.stack([fruit_centre(points[labels == j], fill, r_lo, r_hi) for j in range(n)])
     extents = np.array([principal_extent(points[labels == j]) for j in range(n)])
     owner = np.arange(n)  # cluster id -> the id it was merged into
     members = {j: [j] for j in range(n)}
@@ -266,6 +281,11 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.n
     return means, inverse
 
 
+def cloud_fill(cloud: FruitCloud, fruit: FruitConfig) -> Fill:
+    """Shells or solids: fruit.fill, or where that is auto the cloud's own (what its field makes)."""
+    return cloud.fill if fruit.fill == Fill.auto else Fill(fruit.fill)
+
+
 def estimate_radius(cloud: FruitCloud, cfg: CountConfig) -> float:
     """Fruit radius from the cloud itself: the median sphere-fit radius of the clusters that look like one fruit.
 
@@ -295,10 +315,11 @@ def estimate_radius(cloud: FruitCloud, cfg: CountConfig) -> float:
     return float(np.median(radii[ok] if ok.any() else extents))
 
 
-def sphere_fit_radius_ratio(fruit: FruitConfig) -> float:
-    """What `estimate_radius` reads on one whole fruit of radius 1 of this shape: the sphere fit of
-    an elongated fruit sees its mean radius, not its long semi-axis, so the estimate is divided by this."""
-    unit = make_template(fruit, 1.0, 1.0 / 8)
+def sphere_fit_radius_ratio(fruit: FruitConfig, fill: Fill) -> float:
+    """What `estimate_radius` reads on one whole fruit of radius 1 of this shape and fill: the sphere fit of
+    an elongated fruit sees its mean radius, not its long semi-axis, and the points of a solid lie inside
+    it, so the estimate is divided by this."""
+    unit = make_template(fruit, 1.0, 1.0 / 8, fill)
     c = fit_sphere_centre(unit.points, 0.0, np.inf)
     return float(np.median(np.linalg.norm(unit.points - c, axis=1)))
 
@@ -308,10 +329,11 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     from sklearn.cluster import DBSCAN
 
     v = cloud.voxel_size
+    fill = cloud_fill(cloud, fruit)
     estimated = False
     r = radius if radius else fruit.radius
     if not r:
-        r = estimate_radius(cloud, cfg) / sphere_fit_radius_ratio(fruit)
+        r = estimate_radius(cloud, cfg) / sphere_fit_radius_ratio(fruit, fill)
         estimated = True
     pts_in = cloud.points
     if r / v > cfg.max_voxels_per_radius:
@@ -321,18 +343,18 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
         pts, to_coarse = voxel_downsample(pts_in, v)
     else:
         pts, to_coarse = pts_in, np.arange(len(pts_in))
-    template = make_template(fruit, r, v)
+    template = make_template(fruit, r, v, fill)
     vol_voxel = cfg.volume_voxel_radii * r
     template_volume = volume_of(template.points, cfg.volume, vol_voxel)
 
     outlier_radius = cfg.outlier_radius or cfg.outlier_radius_voxels * v
-    per_neighbourhood = (math.pi * (outlier_radius / v) ** 2 if fruit.fill == Fill.surface
+    per_neighbourhood = (math.pi * (outlier_radius / v) ** 2 if fill == Fill.surface
                          else 4 / 3 * math.pi * (outlier_radius / v) ** 3)
     min_nb = cfg.outlier_min_neighbours or max(1, int(round(cfg.outlier_fill * per_neighbourhood)))
     eps = cfg.dbscan_eps or cfg.dbscan_eps_voxels * v
     merge_distance = cfg.merge_distance or cfg.merge_radii * r
     params = CountParams(r, estimated, v, outlier_radius, min_nb, eps, cfg.dbscan_min_samples, merge_distance,
-                         template_volume, vol_voxel)
+                         template_volume, vol_voxel, fill.value)
     result = CountResult(0, np.empty((0, 3)), [], params, len(pts_in), 0, np.full(len(pts_in), -1))
     if len(pts) == 0:
         return result
@@ -351,7 +373,8 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     single_extent = 2 * template.semi_axes.max() * (1 + fruit.size_spread)
     r_lo, r_hi = radius_bounds(template, fruit)
     labels, merged = _merge_fragments(kept, labels, n, merge_distance,
-                                      cfg.merge_max_extent_radii * template.semi_axes.max(), single_extent, r_lo, r_hi)
+                                      cfg.merge_max_extent_radii * template.semi_axes.max(), single_extent, r_lo, r_hi,
+                                      fill)
     # 4-6. per cluster: volume and extent test, split, prune
     centres, clusters = [], []
     out_labels = np.full(len(pts), -1)  # per counted point: index into clusters
@@ -371,7 +394,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
             k, c, score, _ = split_cluster(p, template, cfg, fruit, v, k_cap)
             kind = MULTI if k > 1 else (MERGED if j in merged else SINGLE)
         else:
-            k, c, score = 1, fit_sphere_centre(p, r_lo, r_hi)[None], math.nan
+            k, c, score = 1, fruit_centre(p, fill, r_lo, r_hi)[None], math.nan
             kind = MERGED if j in merged else SINGLE
         clusters.append(Cluster(kind, k, len(p), vol, ext, score, c))
         centres.append(c)

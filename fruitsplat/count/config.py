@@ -10,13 +10,9 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import List, Optional
 
+from fruitsplat.cloud import Fill
 from fruitsplat.segment.config import HsvRange
 from fruitsplat.size import SizeOptions
-
-
-class Fill(str, Enum):
-    surface = "surface"  # the exporter keeps a shell (splats, sharp NeRF surfaces)
-    solid = "solid"  # the exporter keeps the inside too
 
 
 class VolumeMeasure(str, Enum):
@@ -36,7 +32,7 @@ class FruitConfig:
     axes: List[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])  # semi-axes relative to radius
     size_spread: float = 0.2  # expected relative size variation between fruit
     template_ply: Optional[str] = None  # a fruit scan (PLY, any scale: normalised to `radius`) instead of `shape`
-    fill: Fill = Fill.surface  # how the exporter samples fruit: the template is sampled the same way
+    fill: Fill = Fill.auto  # shells or solids in the exported cloud (auto: what the field makes); templates match
     prompt: str = "apple"  # text prompt of open-vocabulary segmenters: a singular noun (the paper found it better)
     colour: HsvRange = field(default_factory=HsvRange)  # colour range of the `color` segmenter
 

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fruitsplat.count.config import Fill, FruitConfig
+from fruitsplat.cloud import Fill
+from fruitsplat.count.config import FruitConfig
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.shapes import implicit
 
@@ -20,6 +21,7 @@ class Template:
     points: np.ndarray  # (T, 3) world units, centred at the origin, long axis along z
     radius: float  # long semi-axis
     semi_axes: np.ndarray  # (3,) bounding semi-axes
+    fill: Fill = Fill.surface  # a shell or a solid
 
     @property
     def mean_radius(self) -> float:
@@ -32,19 +34,22 @@ def _grid_points(extent: np.ndarray, voxel: float) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
 
-def make_template(fruit: FruitConfig, radius: float, voxel: float) -> Template:
-    """Template of the fruit at `radius`, sampled on a grid of `voxel` like the exporter."""
+def make_template(fruit: FruitConfig, radius: float, voxel: float, fill: Fill | None = None) -> Template:
+    """Template of the fruit at `radius`, sampled on a grid of `voxel` like the exporter, as a shell or a
+    solid: `fill`, else fruit.fill where that is not auto, else a shell."""
+    fill = Fill(fill or fruit.fill)
+    fill = Fill.surface if fill == Fill.auto else fill
     if fruit.template_ply:
-        return _template_from_ply(fruit, radius, voxel)
+        return _template_from_ply(fruit, radius, voxel, fill)
     semi = radius * np.asarray(fruit.axes, dtype=np.float64)
     grid = _grid_points(semi, voxel)
     # distance to the surface measured along the gradient is approximated by scaling with the semi-axis
     value = implicit(fruit.shape, grid / semi) * semi.min()
-    keep = value <= 0 if fruit.fill == Fill.solid else np.abs(value) <= 0.5 * voxel
-    return Template(grid[keep], radius, semi)
+    keep = value <= 0 if fill == Fill.solid else np.abs(value) <= 0.5 * voxel
+    return Template(grid[keep], radius, semi, fill)
 
 
-def _template_from_ply(fruit: FruitConfig, radius: float, voxel: float) -> Template:
+def _template_from_ply(fruit: FruitConfig, radius: float, voxel: float, fill: Fill) -> Template:
     o3d = _open3d()
 
     mesh = o3d.io.read_triangle_mesh(fruit.template_ply)
@@ -61,4 +66,9 @@ def _template_from_ply(fruit: FruitConfig, radius: float, voxel: float) -> Templ
     semi = np.abs(pts).max(0)
     # snap to the grid so the template's density matches the exporter's
     snapped = np.unique(np.round(pts / voxel), axis=0) * voxel
-    return Template(snapped, radius, semi)
+    if fill == Fill.solid:  # fruit are convex enough that the scan's hull is its solid
+        from scipy.spatial import Delaunay
+
+        grid = _grid_points(semi, voxel)
+        snapped = np.unique(np.concatenate([snapped, grid[Delaunay(snapped).find_simplex(grid) >= 0]]), axis=0)
+    return Template(snapped, radius, semi, fill)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from fruitsplat.deps import open3d as _open3d
-from fruitsplat.cloud import FruitCloud
+from fruitsplat.cloud import Fill, FruitCloud
 from fruitsplat.shapes import implicit
 
 
@@ -42,13 +42,14 @@ def cloud_from_fruit(centres: np.ndarray, semi_axes: np.ndarray, voxel: float, s
             pts = pts[dirs @ view_dirs[k] > cap_cos]
         parts.append(pts)
     pts = np.unique(np.concatenate(parts), axis=0) if parts else np.empty((0, 3))
-    return FruitCloud(pts, np.tile(np.float32([0.8, 0.1, 0.1]), (len(pts), 1)), np.ones(len(pts), np.float32), voxel)
+    return FruitCloud(pts, np.tile(np.float32([0.8, 0.1, 0.1]), (len(pts), 1)), np.ones(len(pts), np.float32), voxel,
+                      Fill.solid if solid else Fill.surface)
 
 
 def with_points(cloud: FruitCloud, extra: np.ndarray) -> FruitCloud:
     pts = np.concatenate([cloud.points, extra])
     return FruitCloud(pts, np.concatenate([cloud.colors, np.full((len(extra), 3), 0.5, np.float32)]),
-                      np.ones(len(pts), np.float32), cloud.voxel_size)
+                      np.ones(len(pts), np.float32), cloud.voxel_size, cloud.fill)
 
 
 def uniform_outliers(cloud: FruitCloud, fraction: float, rng: np.random.Generator) -> FruitCloud:

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from fruitsplat.backends.base import Field
+from fruitsplat.cloud import Fill
 from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.backends.nerf.grid import DenseGrid
 
@@ -33,6 +34,10 @@ def sample_offsets(rays: int, k: int, randomise: bool, generator: torch.Generato
 
 
 class NerfField(nn.Module, Field):
+    # no ray ever reaches the inside of an opaque fruit to lower its density, so the export keeps the inside:
+    # on apple and plum the median distance of a fruit's points from their centre is 0.81 r (a ball: 0.79 r)
+    fill = Fill.solid
+
     def __init__(self, cfg: NerfConfig, box_lo: torch.Tensor, box_hi: torch.Tensor):
         super().__init__()
         self.cfg = cfg
