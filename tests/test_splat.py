@@ -93,6 +93,29 @@ def test_densify_respects_the_cap():
     assert len(g) <= 35
 
 
+def test_densify_grows_gaussians_the_fruit_masks_pull_both_ways():
+    """The fruit channel trains on detached geometry, so a Gaussian across a fruit's edge shows no screen-space
+    gradient; its fruit logit is pulled up by the views that see fruit through it and down by the others."""
+    g = random_gaussians(8)
+    g.make_optimizers(LearningRates(), 1.0)
+    logits = g.params["fruit_logits"].detach().clone()
+    d = Densifier(DensifyConfig(start=0, every=1, prune_opacity=0.0, max_gaussians=100, reset_every=0), 1.0, 10)
+    ids, no_screen_grad = torch.arange(8), torch.zeros(8, 2)
+    for sign in (1.0, -1.0, 1.0, -1.0):
+        fruit_grad = torch.tensor([sign, 1.0, 1.0, 1.0, sign * 1e-3, 0.1, 0.1, 0.1])
+        d.accumulate(g, ids, no_screen_grad, 2, 2, fruit_grad)
+    assert d.contested().tolist() == [True] + [False] * 7  # 1-3 agree; 4 is pulled both ways, but weakly
+    d.refine(g, 1, torch.Generator().manual_seed(0))
+    assert len(g) == 9
+    # clone or split, the contested Gaussian now has two descendants carrying its fruit logit; the rest one each
+    grown = g.params["fruit_logits"].detach()
+    assert [int(torch.isclose(grown, logits[j]).sum()) for j in range(8)] == [2] + [1] * 7
+    off = Densifier(DensifyConfig(start=0, every=1, prune_opacity=0.0, max_gaussians=100, reset_every=0,
+                                  fruit_room=0.0), 1.0, 10)
+    off.accumulate(g, torch.arange(len(g)), torch.zeros(len(g), 2), 2, 2, torch.ones(len(g)))
+    assert not off.contested().any()
+
+
 # --- the field view ------------------------------------------------------------------------------
 def brute_force(field_args, points):
     means, quats, scales, opacities, fruit, rgb = field_args

@@ -55,6 +55,12 @@ class DensifyConfig:
     reset_every: int = 1500  # steps between opacity resets (0: never)
     reset_opacity: float = 0.01
     max_gaussians: int = 30000  # hard cap: keeps the CPU step time predictable
+    # The fruit channel trains on detached geometry, so its error never reaches the screen-space gradient above.
+    # A Gaussian across a fruit's edge is pulled both ways by the masks of the views that see it: the sum of its
+    # fruit-logit gradients is under `fruit_agreement` times the sum of their sizes, while those sizes (per view)
+    # are above the median. Such Gaussians get up to `fruit_room` of the growth each refinement (0: none).
+    fruit_agreement: float = 0.5
+    fruit_room: float = 0.5
 
 
 @dataclass

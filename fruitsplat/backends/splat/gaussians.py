@@ -150,24 +150,59 @@ class Densifier:
         self.stop = int(cfg.stop_fraction * total_steps)
         self.grad_sum: torch.Tensor | None = None
         self.count: torch.Tensor | None = None
+        self.fruit_sum: torch.Tensor | None = None  # signed sum of fruit-logit gradients
+        self.fruit_abs: torch.Tensor | None = None  # sum of their sizes
         self.resets = 0
 
-    def accumulate(self, g: Gaussians, ids: torch.Tensor, grad2d: torch.Tensor, width: int, height: int) -> None:
-        """grad2d (V, 2) pixel gradients of the visible Gaussians `ids` (V,) in a width × height render."""
+    def accumulate(self, g: Gaussians, ids: torch.Tensor, grad2d: torch.Tensor, width: int, height: int,
+                   fruit_grad: torch.Tensor | None = None) -> None:
+        """grad2d (V, 2) pixel gradients of the visible Gaussians `ids` (V,) in a width × height render;
+        fruit_grad (V,) the gradients of their fruit logits."""
         n = len(g)
         if self.grad_sum is None or len(self.grad_sum) != n:
-            self.grad_sum = torch.zeros(n, device=g.means.device)
-            self.count = torch.zeros(n, device=g.means.device)
+            self.grad_sum, self.count, self.fruit_sum, self.fruit_abs = (
+                torch.zeros(n, device=g.means.device) for _ in range(4))
         ndc = grad2d * torch.tensor([width / 2, height / 2], device=grad2d.device, dtype=grad2d.dtype)
         self.grad_sum.index_add_(0, ids, ndc.norm(dim=-1))
         self.count.index_add_(0, ids, torch.ones_like(ids, dtype=self.count.dtype))
+        if fruit_grad is not None:
+            self.fruit_sum.index_add_(0, ids, fruit_grad)
+            self.fruit_abs.index_add_(0, ids, fruit_grad.abs())
 
     def state_dict(self) -> dict:
         """The gradient sums since the last refinement and the opacity resets so far: what a resume needs."""
-        return {"grad_sum": self.grad_sum, "count": self.count, "resets": self.resets}
+        return {"grad_sum": self.grad_sum, "count": self.count, "fruit_sum": self.fruit_sum,
+                "fruit_abs": self.fruit_abs, "resets": self.resets}
 
     def load_state_dict(self, state: dict) -> None:
         self.grad_sum, self.count, self.resets = state["grad_sum"], state["count"], state["resets"]
+        blank = None if self.grad_sum is None else torch.zeros_like(self.grad_sum)  # a checkpoint without them
+        self.fruit_sum, self.fruit_abs = state.get("fruit_sum", blank), state.get("fruit_abs", blank)
+
+    def contested(self) -> torch.Tensor:
+        """(N,) bool: Gaussians the fruit masks pull both ways, with fruit gradients above the median size."""
+        seen = self.count > 0
+        if self.fruit_abs is None or self.cfg.fruit_room <= 0 or not bool(seen.any()):
+            return torch.zeros_like(seen)
+        size = self.fruit_abs / self.count.clamp_min(1)
+        strong = size > size[seen].median()
+        return seen & strong & (self.fruit_sum.abs() < self.cfg.fruit_agreement * self.fruit_abs)
+
+    def _choose(self, avg: torch.Tensor, room: int) -> torch.Tensor:
+        """(N,) bool: the Gaussians to grow, at most `room`: the contested ones first, up to fruit_room of it
+        (largest fruit gradients first), then those above the screen-space threshold (largest first)."""
+        high = (avg > self.cfg.grad_threshold) & (self.count > 0)
+        fruit = self.contested() & ~high
+        n_fruit = min(int(fruit.sum()), int(self.cfg.fruit_room * room))
+        grow = high.clone()
+        if int(high.sum()) > room - n_fruit:
+            top = torch.topk(torch.where(high, avg, torch.full_like(avg, -1.0)), room - n_fruit).indices
+            grow = torch.zeros_like(high)
+            grow[top] = True
+        if n_fruit:
+            size = self.fruit_abs / self.count.clamp_min(1)
+            grow[torch.topk(torch.where(fruit, size, torch.full_like(size, -1.0)), n_fruit).indices] = True
+        return grow
 
     @torch.no_grad()
     def refine(self, g: Gaussians, step: int, generator: torch.Generator) -> dict[str, int]:
@@ -177,15 +212,10 @@ class Densifier:
         if step < cfg.start or step >= self.stop or step % cfg.every != 0 or self.grad_sum is None:
             return out
         avg = self.grad_sum / self.count.clamp_min(1)
-        high = avg > cfg.grad_threshold
         max_scale = g.scales.max(1).values
         small = max_scale <= cfg.small_scale * self.scene_scale
-        room = max(cfg.max_gaussians - len(g), 0)
-        grow = high & (self.count > 0)
-        if int(grow.sum()) > room:  # the cap: grow only the highest-gradient ones (a split adds one net Gaussian)
-            top = torch.topk(torch.where(grow, avg, torch.full_like(avg, -1.0)), room).indices
-            grow = torch.zeros_like(grow)
-            grow[top] = True
+        room = max(cfg.max_gaussians - len(g), 0)  # a clone or a split adds one net Gaussian
+        grow = self._choose(avg, room)
         clone, split = grow & small, grow & ~small
         out["cloned"], out["split"] = int(clone.sum()), int(split.sum())
         if out["cloned"]:
@@ -204,7 +234,7 @@ class Densifier:
             limit = math.log(cfg.reset_opacity / (1 - cfg.reset_opacity))
             g.params["opacity_logits"].data.clamp_(max=limit)
             self.resets += 1
-        self.grad_sum = self.count = None
+        self.grad_sum = self.count = self.fruit_sum = self.fruit_abs = None
         return out
 
     @staticmethod

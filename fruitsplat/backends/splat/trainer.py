@@ -15,6 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from kornia.metrics import ssim
+from torch.profiler import record_function
 from scipy.spatial.transform import Rotation
 
 from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, psnr, register_backend,
@@ -122,7 +123,8 @@ class SplatBackend(Backend):
     def _render(self, cam: Camera, sh_degree: int, background: torch.Tensor, with_depth: bool = True):
         """-> (rgb (H, W, 3), fruit (H, W), depth (H, W) model units or None, alpha (H, W), Projected)."""
         g = self.gaussians
-        proj = project(g.means, g.params["quats"], g.scales, g.opacities, cam, self.cfg.raster)
+        with record_function("fs/project"):
+            proj = project(g.means, g.params["quats"], g.scales, g.opacities, cam, self.cfg.raster)
         centre = -cam.R.T @ cam.t
         sh = g.sh.index_select(0, proj.ids)
         dirs = None
@@ -163,21 +165,29 @@ class SplatBackend(Backend):
             cam = cam.crop(x0, y0, w, h)
         target = images[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
         t0 = time.perf_counter()
-        rgb, fruit, _, _, proj = self._render(cam, self._active_sh(step), self.background, with_depth=False)
+        with record_function("fs/render"):
+            rgb, fruit, _, _, proj = self._render(cam, self._active_sh(step), self.background, with_depth=False)
         proj.means2d.retain_grad()
-        l1 = (rgb - target).abs().mean()
-        d_ssim = 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], cfg.ssim_window).mean()
-        loss = (1 - cfg.ssim_weight) * l1 + cfg.ssim_weight * d_ssim
-        if masks is not None:
-            m = masks[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
-            loss = loss + cfg.fruit_weight * F.binary_cross_entropy(fruit.clamp(PROB_EPS, 1 - PROB_EPS), m)
+        with record_function("fs/loss"):
+            l1 = (rgb - target).abs().mean()
+            d_ssim = 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], cfg.ssim_window).mean()
+            loss = (1 - cfg.ssim_weight) * l1 + cfg.ssim_weight * d_ssim
+            if masks is not None:
+                m = masks[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
+                loss = loss + cfg.fruit_weight * F.binary_cross_entropy(fruit.clamp(PROB_EPS, 1 - PROB_EPS), m)
         t1 = time.perf_counter()
-        g.zero_grad()
-        loss.backward()
-        if proj.means2d.grad is not None:
-            self.densifier.accumulate(g, proj.ids, proj.means2d.grad, w, h)
-        g.step()
-        self.densifier.refine(g, step, generator)
+        with record_function("fs/backward"):
+            g.zero_grad()
+            loss.backward()
+        with record_function("fs/densify"):
+            if proj.means2d.grad is not None:
+                fruit_grad = g.params["fruit_logits"].grad
+                self.densifier.accumulate(g, proj.ids, proj.means2d.grad, w, h,
+                                          None if fruit_grad is None else fruit_grad.index_select(0, proj.ids))
+        with record_function("fs/optimizer"):
+            g.step()
+        with record_function("fs/densify"):
+            self.densifier.refine(g, step, generator)
         logs = {"loss": float(loss.detach()), "seconds/render": t1 - t0, "seconds/backward": time.perf_counter() - t1}
         if step % LOG_EVERY == 0:
             logs.update(psnr=psnr(rgb.detach().clamp(0, 1), target), gaussians=len(g), width=w)
