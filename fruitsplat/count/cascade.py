@@ -24,12 +24,14 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 from fruitsplat.cloud import Fill, FruitCloud
 from fruitsplat.count.config import CountConfig, FruitConfig, VolumeMeasure
 from fruitsplat.count.templates import Template, make_template
+from fruitsplat.deps import open3d as _open3d
 
 SINGLE, MULTI, MERGED, PRUNED = "single", "multi", "merged", "pruned"
 WARD_SAMPLE = 1500  # points of a cluster the ward tree is built on
 REFINE_STEPS = 3  # sphere k-means iterations after the ward split
 HAUSDORFF_SAMPLE = 4000  # query points per direction of the robust Hausdorff distance
 SPHERE_FIT_MAX_EXTENTS = 2.0  # a fitted radius beyond twice the cluster's half-extent is a fragment's blow-up
+NORMAL_EQUATIONS_MIN_EIG = 1e-8  # smallest / largest eigenvalue of aᵀa the normal equations are trusted with
 K_CAP_MARGIN = 1.5  # fruit counts tried in a split: up to 1.5x what volume and extent suggest, plus one
 
 
@@ -101,6 +103,27 @@ def principal_extent(points: np.ndarray) -> float:
     return float(hi - lo)
 
 
+def dbscan(points: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
+    """DBSCAN labels (M,) of points (M, 3), -1 for noise; min_samples counts the point itself. open3d's, which
+    gives scikit-learn's partition about 4x faster on a million points."""
+    o3d = _open3d()
+
+    if len(points) == 0:
+        return np.zeros(0, int)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    return np.asarray(cloud.cluster_dbscan(eps, min_samples, print_progress=False), dtype=int)
+
+
+def _least_squares(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """argmin |a x - b| for a tall a (n, k) of small k: the normal equations, far cheaper than an SVD of a. They
+    square a's condition number, so a nearly degenerate a (points on a line or a tiny cap) goes to lstsq."""
+    ata = a.T @ a
+    eig = np.linalg.eigvalsh(ata)
+    if eig[0] > NORMAL_EQUATIONS_MIN_EIG * eig[-1]:
+        return np.linalg.solve(ata, a.T @ b)
+    return np.linalg.lstsq(a, b, rcond=None)[0]
+
+
 def fit_sphere_centre(points: np.ndarray, r_lo: float, r_hi: float) -> np.ndarray:
     """Centre of the sphere that best fits the points, with its radius kept in [r_lo, r_hi].
 
@@ -113,7 +136,7 @@ def fit_sphere_centre(points: np.ndarray, r_lo: float, r_hi: float) -> np.ndarra
     local = points - centroid  # centred coordinates keep the linear system well conditioned at any scale
     a = np.column_stack([2 * local, np.ones(len(points))])
     b = (local**2).sum(1)
-    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    sol = _least_squares(a, b)
     r2 = sol[3] + sol[:3] @ sol[:3]
     centre = sol[:3] + centroid
     r = math.sqrt(r2) if r2 > 0 else 0.0
@@ -131,7 +154,7 @@ def fit_sphere_centre(points: np.ndarray, r_lo: float, r_hi: float) -> np.ndarra
         dist = np.linalg.norm(d, axis=1) + 1e-12
         jac = -d / dist[:, None]
         res = dist - r_fix
-        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+        step = _least_squares(jac, -res)
         c = c + step
         if np.linalg.norm(step) < 1e-6 * r_fix:
             break
@@ -237,6 +260,16 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
     return best[0], best[1], best[2], scores
 
 
+def members_of(labels: np.ndarray) -> dict[int, np.ndarray]:
+    """label -> the indices (ascending) of its points, for every label >= 0: one sort instead of a pass over
+    all points per cluster."""
+    order = np.argsort(labels, kind="stable")
+    sorted_labels = labels[order]
+    values, starts = np.unique(sorted_labels, return_index=True)
+    groups = np.split(order, starts[1:])
+    return {int(v): g for v, g in zip(values, groups) if v >= 0}
+
+
 def _merge_fragments(points: np.ndarray, labels: np.ndarray, n: int, merge_distance: float,
                      max_extent: float, single_extent: float, r_lo: float, r_hi: float,
                      fill: Fill) -> tuple[np.ndarray, set]:
@@ -247,8 +280,9 @@ def _merge_fragments(points: np.ndarray, labels: np.ndarray, n: int, merge_dista
     fruit share that centre wherever the leaf cut them, while the centroids of two caps can be a radius apart."""
     if n < 2:
         return labels, set()
-    centres = np.stack([fruit_centre(points[labels == j], fill, r_lo, r_hi) for j in range(n)])
-    extents = np.array([principal_extent(points[labels == j]) for j in range(n)])
+    of = members_of(labels)
+    centres = np.stack([fruit_centre(points[of[j]], fill, r_lo, r_hi) for j in range(n)])
+    extents = np.array([principal_extent(points[of[j]]) for j in range(n)])
     owner = np.arange(n)  # cluster id -> the id it was merged into
     members = {j: [j] for j in range(n)}
     pairs = cKDTree(centres).query_pairs(merge_distance, output_type="ndarray")
@@ -258,7 +292,7 @@ def _merge_fragments(points: np.ndarray, labels: np.ndarray, n: int, merge_dista
         ra, rb = owner[a], owner[b]
         if ra == rb or extents[ra] > single_extent or extents[rb] > single_extent:
             continue
-        ext = principal_extent(points[np.isin(labels, members[ra] + members[rb])])
+        ext = principal_extent(points[np.concatenate([of[j] for j in members[ra] + members[rb]])])
         if ext <= max_extent:
             for j in members[rb]:
                 owner[j] = ra
@@ -283,7 +317,7 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.n
 
 def cloud_fill(cloud: FruitCloud, fruit: FruitConfig) -> Fill:
     """Shells or solids: fruit.fill, or where that is auto the cloud's own (what its field makes)."""
-    return cloud.fill if fruit.fill == Fill.auto else Fill(fruit.fill)
+    return Fill(cloud.fill if fruit.fill == Fill.auto else fruit.fill)
 
 
 def estimate_radius(cloud: FruitCloud, cfg: CountConfig) -> float:
@@ -292,16 +326,14 @@ def estimate_radius(cloud: FruitCloud, cfg: CountConfig) -> float:
     A first pass clusters with lengths derived from the voxel size only; clusters are mostly single
     fruit, so the median of their fitted radii is robust to the pairs and fragments among them.
     """
-    from sklearn.cluster import DBSCAN
-
     v = cloud.voxel_size
     pts = cloud.points
     if len(pts) < cfg.estimate_min_points:
         raise ValueError(f"count: {len(pts)} points are too few to estimate the fruit size; set fruit.radius")
-    labels = DBSCAN(eps=cfg.dbscan_eps_voxels * v, min_samples=cfg.dbscan_min_samples).fit_predict(pts)
+    labels = dbscan(pts, cfg.dbscan_eps_voxels * v, cfg.dbscan_min_samples)
     radii, extents = [], []
-    for j in range(labels.max() + 1):
-        p = pts[labels == j]
+    for idx in members_of(labels).values():
+        p = pts[idx]
         if len(p) < cfg.estimate_min_points:
             continue
         c = fit_sphere_centre(p, 0.0, np.inf)
@@ -326,8 +358,6 @@ def sphere_fit_radius_ratio(fruit: FruitConfig, fill: Fill) -> float:
 
 def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius: float | None = None) -> CountResult:
     """Run the cascade on a fruit cloud. `radius` (world units) overrides fruit.radius; with neither it is estimated."""
-    from sklearn.cluster import DBSCAN
-
     v = cloud.voxel_size
     fill = cloud_fill(cloud, fruit)
     estimated = False
@@ -367,7 +397,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
         return result
     kept = pts[keep]
     # 2. DBSCAN
-    labels = DBSCAN(eps=eps, min_samples=cfg.dbscan_min_samples).fit_predict(kept)
+    labels = dbscan(kept, eps, cfg.dbscan_min_samples)
     n = int(labels.max()) + 1
     # 3. merge fragments of one fruit
     single_extent = 2 * template.semi_axes.max() * (1 + fruit.size_spread)
@@ -378,8 +408,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     # 4-6. per cluster: volume and extent test, split, prune
     centres, clusters = [], []
     out_labels = np.full(len(pts), -1)  # per counted point: index into clusters
-    for j in np.unique(labels[labels >= 0]):
-        idx = np.flatnonzero(labels == j)
+    for j, idx in sorted(members_of(labels).items()):
         p = kept[idx]
         vol = volume_of(p, cfg.volume, vol_voxel)
         ext = principal_extent(p)
