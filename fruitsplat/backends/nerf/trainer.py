@@ -12,6 +12,7 @@ import time
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.profiler import record_function
 
 from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, psnr, register_backend,
                                      working_to_model)
@@ -91,23 +92,29 @@ class NerfBackend(Backend):
     def train_step(self, step: int, stage: ScheduleStage, generator: torch.Generator) -> dict[str, float]:
         cfg, f = self.cfg, self.nerf
         if step >= cfg.occupancy_warmup and (step - cfg.occupancy_warmup) % cfg.occupancy_every == 0:
-            self.occupancy = f.occupancy_grid()
+            with record_function("fs/occupancy"):
+                self.occupancy = f.occupancy_grid()
         t0 = time.perf_counter()
-        idx = self._sample_rays(generator)
-        o, d, c = (t[idx].to(self.device) for t in (self.origins, self.dirs, self.colours))
+        with record_function("fs/sample_rays"):
+            idx = self._sample_rays(generator)
+            o, d, c = (t[idx].to(self.device) for t in (self.origins, self.dirs, self.colours))
         t1 = time.perf_counter()
-        out = f.render(o, d, self.occupancy, randomise=True, generator=generator)
-        loss = F.mse_loss(out["rgb"], c)
-        if self.targets is not None:
-            m = self.targets[idx].to(self.device)
-            loss = loss + cfg.fruit_weight * F.binary_cross_entropy_with_logits(out["fruit_logit"], m)
-        loss = loss + cfg.distortion_weight * out["distortion"].mean()
-        if cfg.tv_weight > 0 and step % cfg.tv_every == 0:
-            loss = loss + cfg.tv_weight * f.density.total_variation()
+        with record_function("fs/render"):
+            out = f.render(o, d, self.occupancy, randomise=True, generator=generator)
+        with record_function("fs/loss"):
+            loss = F.mse_loss(out["rgb"], c)
+            if self.targets is not None:
+                m = self.targets[idx].to(self.device)
+                loss = loss + cfg.fruit_weight * F.binary_cross_entropy_with_logits(out["fruit_logit"], m)
+            loss = loss + cfg.distortion_weight * out["distortion"].mean()
+            if cfg.tv_weight > 0 and step % cfg.tv_every == 0:
+                loss = loss + cfg.tv_weight * f.density.total_variation()
         t2 = time.perf_counter()
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        with record_function("fs/backward"):
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        with record_function("fs/optimizer"):
+            self.optimizer.step()
         t3 = time.perf_counter()
         logs = {"loss": float(loss.detach()), "seconds/sampling": t1 - t0, "seconds/forward": t2 - t1,
                 "seconds/backward": t3 - t2}

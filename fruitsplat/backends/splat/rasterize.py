@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+from torch.profiler import record_function  # named scopes for experiments/profile_run.py; ~1 µs when off
 
 
 @dataclass
@@ -317,14 +318,17 @@ def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: Ra
     B, W, H = settings.block, cam.width, cam.height
     n_ch = features.shape[1]
     background = torch.zeros(n_ch, dtype=features.dtype, device=features.device) if background is None else background
-    bins = bin_gaussians(proj, W, H, B)
+    with record_function("fs/bin"):
+        bins = bin_gaussians(proj, W, H, B)
     dev, dt = features.device, features.dtype
     basis = _pixel_basis(B, dt, dev)
-    terms = _live_terms(proj, bins, basis, settings)
-    g, blk = bins.gaussian.index_select(0, terms.rows), bins.block.index_select(0, terms.rows)
-    coefs = _exponent_coefs(proj.means2d, proj.conics, proj.opacities, g, blk, bins.nbx, B)
-    out, t_final = _Composite.apply(coefs, features, g, blk, terms.live, terms.trans, terms.t_final, basis, n_geom,
-                                    background, settings.alpha_max)
+    with record_function("fs/live_terms"):
+        terms = _live_terms(proj, bins, basis, settings)
+    with record_function("fs/composite"):
+        g, blk = bins.gaussian.index_select(0, terms.rows), bins.block.index_select(0, terms.rows)
+        coefs = _exponent_coefs(proj.means2d, proj.conics, proj.opacities, g, blk, bins.nbx, B)
+        out, t_final = _Composite.apply(coefs, features, g, blk, terms.live, terms.trans, terms.t_final, basis,
+                                        n_geom, background, settings.alpha_max)
     # (C, P, n_blocks) -> (H, W, C), cropping the blocks' overhang past the image edge
     img = out.reshape(n_ch, B, B, bins.nby, bins.nbx).permute(3, 1, 4, 2, 0).reshape(bins.nby * B, bins.nbx * B, n_ch)
     alpha = 1 - t_final.reshape(B, B, bins.nby, bins.nbx).permute(2, 0, 3, 1).reshape(bins.nby * B, bins.nbx * B)
