@@ -408,7 +408,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     # 4-6. per cluster: volume and extent test, split, prune
     centres, clusters = [], []
     out_labels = np.full(len(pts), -1)  # per counted point: index into clusters
-    for j, idx in sorted(members_of(labels).items()):
+    for j, idx in members_of(labels).items():  # ascending labels
         p = kept[idx]
         vol = volume_of(p, cfg.volume, vol_voxel)
         ext = principal_extent(p)

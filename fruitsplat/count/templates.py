@@ -34,11 +34,9 @@ def _grid_points(extent: np.ndarray, voxel: float) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
 
-def make_template(fruit: FruitConfig, radius: float, voxel: float, fill: Fill | None = None) -> Template:
+def make_template(fruit: FruitConfig, radius: float, voxel: float, fill: Fill) -> Template:
     """Template of the fruit at `radius`, sampled on a grid of `voxel` like the exporter, as a shell or a
-    solid: `fill`, else fruit.fill where that is not auto, else a shell."""
-    fill = Fill(fill or fruit.fill)
-    fill = Fill.surface if fill == Fill.auto else fill
+    solid (`fill`, as the counter read the cloud: count.cascade.cloud_fill)."""
     if fruit.template_ply:
         return _template_from_ply(fruit, radius, voxel, fill)
     semi = radius * np.asarray(fruit.axes, dtype=np.float64)

@@ -19,9 +19,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from fruitsplat.backends.base import Field
-from fruitsplat.cloud import Fill
 from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.backends.nerf.grid import DenseGrid
+from fruitsplat.cloud import Fill
 
 
 def sample_offsets(rays: int, k: int, randomise: bool, generator: torch.Generator | None,

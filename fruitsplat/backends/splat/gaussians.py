@@ -184,7 +184,7 @@ class Densifier:
         seen = self.count > 0
         if self.fruit_abs is None or self.cfg.fruit_room <= 0 or not bool(seen.any()):
             return torch.zeros_like(seen)
-        size = self.fruit_abs / self.count.clamp_min(1)
+        size = self._fruit_size()
         strong = size > size[seen].median()
         return seen & strong & (self.fruit_sum.abs() < self.cfg.fruit_agreement * self.fruit_abs)
 
@@ -200,9 +200,13 @@ class Densifier:
             grow = torch.zeros_like(high)
             grow[top] = True
         if n_fruit:
-            size = self.fruit_abs / self.count.clamp_min(1)
+            size = self._fruit_size()
             grow[torch.topk(torch.where(fruit, size, torch.full_like(size, -1.0)), n_fruit).indices] = True
         return grow
+
+    def _fruit_size(self) -> torch.Tensor:
+        """(N,) mean size of each Gaussian's fruit-logit gradient over the views that saw it."""
+        return self.fruit_abs / self.count.clamp_min(1)
 
     @torch.no_grad()
     def refine(self, g: Gaussians, step: int, generator: torch.Generator) -> dict[str, int]:

@@ -15,8 +15,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from kornia.metrics import ssim
-from torch.profiler import record_function
 from scipy.spatial.transform import Rotation
+from torch.profiler import record_function
 
 from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, psnr, register_backend,
                                      working_to_model)
