@@ -7,7 +7,6 @@ Python"); `run_pipeline` chains them, times them, and writes every output atomic
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import json
 import math
@@ -66,11 +65,14 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def fit_key(conf) -> str:
-    """Hash of everything a fit depends on (data, synthetic scene, backend, seed): the fit cache key."""
-    parts = {k: plain(getattr(conf, k)) for k in ("data", "scene", "cameras", "render", "segment", "backend", "seed",
-                                                   "holdout_every")}
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+def fit_key(conf, capture: Capture, eval_masks: np.ndarray | None = None) -> str:
+    """The fit cache key: a digest of what the fit reads (the capture's content, and the masks that judge its
+    held-out views), how it fits (backend config, seed, held-out split) and the code that does it. Paths and
+    dataset configs are not in it: the same data gives the same key from anywhere, changed data another one."""
+    from fruitsplat.cache import capture_fingerprint, code_version, digest
+
+    how = {k: plain(getattr(conf, k)) for k in ("backend", "seed", "holdout_every")}
+    return digest(how, capture_fingerprint(capture, eval_masks), code_version())[:16]
 
 
 # --- stages ------------------------------------------------------------------------------------
@@ -161,29 +163,39 @@ def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, pro
     Returns (backend, held-out metrics, reused)."""
     from dataclasses import replace
 
-    from fruitsplat.backends import fit, make_backend
+    from fruitsplat.backends import make_backend
 
     backend = make_backend(conf.backend, conf.device)
     train, test = split_views(capture, conf.holdout_every)
     if test is not None and eval_masks is not None:
         test = replace(test, masks=eval_masks[heldout_views(len(capture), conf.holdout_every)])
-    done = partial = None
-    if cache_dir is not None:
-        key_dir = cache_dir / fit_key(conf)
+    if cache_dir is None:
+        return _fit(backend, train, test, recorder, progress, None, None, resume=False)
+    from fruitsplat.cache import entry_lock
+
+    # one job fits a key at a time; another that meets it waits, then reuses that fit
+    with entry_lock(cache_dir / fit_key(conf, capture, eval_masks), "fit") as key_dir:
         done, partial = key_dir / "model.pt", key_dir / "model.partial.pt"
         if conf.reuse and done.is_file():
             backend.load(done)
             heldout = json.loads((key_dir / "heldout.json").read_text()) if (key_dir / "heldout.json").is_file() else {}
             return backend, heldout, True
-    resume = partial if partial is not None and conf.reuse and partial.is_file() else None
-    report = fit(backend, train, recorder=recorder, eval_capture=test, resume=resume, progress=progress,
-                 checkpoint=partial)
+        return _fit(backend, train, test, recorder, progress, done, partial, resume=conf.reuse and partial.is_file())
+
+
+def _fit(backend, train: Capture, test: Capture | None, recorder, progress: bool, done: Path | None,
+         partial: Path | None, resume: bool):
+    """fit_stage's training: checkpoints to `partial`, the finished model to `done` (None: no cache)."""
+    from fruitsplat.backends import fit
+
+    report = fit(backend, train, recorder=recorder, eval_capture=test, resume=partial if resume else None,
+                 progress=progress, checkpoint=partial)
     if recorder is not None:  # the final held-out figures close the eval curves
         for k, v in report.eval.items():
             recorder.scalar(f"eval/{k}", report.steps, v)
     if done is not None:
-        backend.save(done)
         write_json(done.parent / "heldout.json", report.eval)
+        backend.save(done)  # last: a model.pt is only ever beside its own heldout.json
         partial.unlink(missing_ok=True)
     return backend, report.eval, False
 

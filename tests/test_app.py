@@ -55,7 +55,7 @@ def test_default_synthetic_data_is_generated_then_reused(tmp_path):
     assert "render apple" in first.stderr  # progress bar while generating
     second = run_app(*small, cwd=tmp_path)
     assert second.returncode == 0 and "render apple" not in second.stderr  # reused from the cache
-    assert len(list((tmp_path / "cache").iterdir())) == 1
+    assert len([p for p in (tmp_path / "cache").iterdir() if not p.name.startswith(".")]) == 1  # .lock files aside
 
 
 def test_synth_command_writes_dataset(tmp_path):

@@ -8,7 +8,6 @@ segment.path=<that folder>` reads them back anywhere.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -86,7 +85,9 @@ def _unet_segmenter(cfg, fruit, device, training_data, weights_cache, progress):
         raise ConfigError("segment=unet has no segment.weights and no training data: set segment.weights=FILE.pt "
                           "or segment.train.source=synthetic|folder")
     trained_on = {k: v for k, v in plain(cfg).items() if k not in ("weights", "cache")}
-    key = hashlib.sha256(json.dumps([trained_on, training_data.key], sort_keys=True).encode()).hexdigest()[:12]
+    from fruitsplat.cache import code_version, digest
+
+    key = digest(trained_on, training_data.key, code_version("fruitsplat.segment"))[:12]
     cached = weights_cache / f"unet-{key}.pt" if weights_cache is not None else None
     if cached is not None and cached.is_file():
         return seg.load(cached)
@@ -142,15 +143,15 @@ def cache_folder(capture: Capture, cfg: SegmentConfig, fruit) -> Path | None:
     root = capture.source.get("path")
     if not root:
         return None
-    parts = {"segment": plain(cfg), "names": list(capture.names), "shape": list(capture.images.shape),
-             # a cheap fingerprint of the pixels: a changed or re-rendered image gives another key
-             "pixels": np.round(capture.images.reshape(len(capture), -1, 3).mean(1)
-                                / (255.0 if capture.images.dtype == np.uint8 else 1.0), 5).tolist()}
+    from fruitsplat.cache import code_version, digest
+
+    parts = {"segment": plain(cfg), "names": list(capture.names)}
     if cfg.name == "color" and fruit is not None:
         parts["colour"] = plain(fruit.colour)
     if cfg.name == "grounded_sam":
         parts["prompt"] = cfg.prompt or getattr(fruit, "prompt", "")
-    key = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:10]
+    # the pixels themselves: an image edited, flipped or re-rendered in place gives another key
+    key = digest(parts, capture.images, code_version())[:10]
     return Path(root) / f"semantics_{cfg.name}_{key}"
 
 
@@ -229,8 +230,10 @@ def synthetic_training_data(train, scene, cameras, render, cache_dir: str, evalu
             masks.append(cap.masks)
         return np.concatenate(images), np.concatenate(masks)
 
-    key = json.dumps([plain(replace(scene, seed=0)), plain(replace(cameras, n_views=train.n_views)), plain(render)],
-                     sort_keys=True)
+    from fruitsplat.cache import code_version
+
+    key = json.dumps([plain(replace(scene, seed=0)), plain(replace(cameras, n_views=train.n_views)), plain(render),
+                      code_version("fruitsplat.synth")], sort_keys=True)
     return TrainingData(key, load)
 
 
@@ -247,4 +250,7 @@ def folder_training_data(path: str | None) -> TrainingData:
             raise DatasetError(f"segment.train.path={path}: no masks (semantics/) to train the U-Net on")
         return cap.float_images(), cap.masks
 
-    return TrainingData(str(Path(path).expanduser().resolve()), load)
+    from fruitsplat.cache import folder_fingerprint
+
+    # the folder's files, not its name: pairs edited in place train another U-Net
+    return TrainingData(folder_fingerprint(path), load)

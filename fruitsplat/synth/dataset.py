@@ -9,8 +9,6 @@ a temporary folder renamed into place at the end, so a dataset folder is always 
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import shutil
 import time
@@ -48,8 +46,10 @@ def params_dict(scene: SceneParams, cameras: CameraParams, render: RenderParams)
 
 
 def cache_key(scene: SceneParams, cameras: CameraParams, render: RenderParams) -> str:
-    blob = json.dumps(params_dict(scene, cameras, render), sort_keys=True).encode()
-    return hashlib.sha256(blob).hexdigest()[:12]
+    """The dataset cache key: the params and the generator's code (an edit to it may change every pixel)."""
+    from fruitsplat.cache import code_version, digest
+
+    return digest(params_dict(scene, cameras, render), code_version("fruitsplat.synth"))[:12]
 
 
 @dataclass
@@ -217,10 +217,9 @@ def cached(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParams,
     out = Path(cache_dir).expanduser() / f"{scene_p.fruit.name}-seed{scene_p.seed}-{key}"
     if (out / TRANSFORMS).is_file():
         return out
-    try:
-        generate(scene_p, camera_p, render_p, out, overwrite=False, progress=progress)
-    except OSError:
-        # a concurrent run (e.g. a parallel sweep) finished the same dataset first
+    from fruitsplat.cache import entry_lock
+
+    with entry_lock(out, "synthetic dataset"):  # a parallel sweep generates each dataset once
         if not (out / TRANSFORMS).is_file():
-            raise
+            generate(scene_p, camera_p, render_p, out, overwrite=False, progress=progress)
     return out
