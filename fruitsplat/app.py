@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 from pathlib import Path
@@ -13,6 +14,7 @@ from omegaconf.errors import MissingMandatoryValue
 from fruitsplat.capture import Capture
 from fruitsplat.config import conf_dir, register_configs
 from fruitsplat.errors import FruitsplatError
+from fruitsplat.validate import validate_config
 
 
 def summarize(capture: Capture) -> str:
@@ -49,11 +51,12 @@ def run(cfg: DictConfig, out_dir: Path | None = None) -> dict:
     """Run the configured stages into `out_dir` (default: the Hydra run directory)."""
     import torch
 
-    from fruitsplat.pipeline import load_stage, run_pipeline, segment_scores, segment_stage, summary
+    from fruitsplat.pipeline import clear_run_folder, load_stage, run_pipeline, segment_scores, segment_stage, summary
 
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     conf = OmegaConf.to_object(cfg)
+    validate_config(conf)
     if conf.stop_after is not None and conf.stop_after.value == "data":
         capture = load_stage(conf)
         print(summarize(capture))
@@ -71,6 +74,7 @@ def run(cfg: DictConfig, out_dir: Path | None = None) -> dict:
 
         out_dir = Path(HydraConfig.get().runtime.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    clear_run_folder(out_dir)  # before the recorder opens run.rrd
     from fruitsplat.io.images import write_bytes_atomic
 
     write_bytes_atomic(out_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
@@ -94,19 +98,36 @@ register_configs()
 
 @hydra.main(version_base=None, config_path=str(conf_dir()), config_name="config")
 def _hydra_main(cfg: DictConfig) -> None:
-    try:
+    with one_line_errors():
         run(cfg)
+
+
+@contextlib.contextmanager
+def one_line_errors():
+    """The command line's error handling: a problem with the input or the config (FruitsplatError, a missing key,
+    a file that cannot be read or written) is one line and exit status 2; Ctrl-C is one line and 130 (the same
+    command resumes); anything else is a bug of ours, one line and status 1, its traceback only in the log."""
+    try:
+        yield
     except MissingMandatoryValue as e:
         _fail(f"config key '{e.full_key}' is required; set it on the command line, e.g. {e.full_key}=...")
     except FruitsplatError as e:
         _fail(str(e))
+    except OSError as e:  # disk full, permission denied, a path that is a file: the user's to fix
+        _fail(f"{e.filename or ''}{': ' if e.filename else ''}{e.strerror or e}")
+    except KeyboardInterrupt:
+        _fail("interrupted; run the same command again to resume the fit from its last checkpoint", status=130)
+    except Exception as e:  # noqa: BLE001  (the last resort: never a traceback on the terminal)
+        logging.getLogger("fruitsplat").exception("internal error")
+        _fail(f"internal error ({type(e).__name__}: {e}); the traceback is in the run's log file, please report it",
+              status=1)
 
 
-def _fail(message: str) -> None:
-    """One clear line on stderr (and in the run's log file) instead of a traceback, exit status 2."""
+def _fail(message: str, status: int = 2) -> None:
+    """One clear line on stderr (and in the run's log file) instead of a traceback."""
     logging.getLogger("fruitsplat").debug("error: %s", message)
     print(f"fruitsplat: error: {message}", file=sys.stderr)
-    sys.exit(2)
+    sys.exit(status)
 
 
 def main() -> None:
@@ -117,13 +138,10 @@ def main() -> None:
 def _hydra_synth(cfg: DictConfig) -> None:
     from fruitsplat.synth.dataset import generate
 
-    try:
+    with one_line_errors():
         conf = OmegaConf.to_object(cfg)
+        validate_config(conf)
         report = generate(conf.scene, conf.cameras, conf.render, Path(conf.out), overwrite=conf.overwrite)
-    except MissingMandatoryValue as e:
-        _fail(f"config key '{e.full_key}' is required; set it on the command line, e.g. {e.full_key}=...")
-    except (FruitsplatError, FileExistsError, ValueError) as e:
-        _fail(str(e))
     print(
         f"wrote {report.path}: {report.n_fruit_truth} fruit on the tree in the ROI, {report.n_distractors} distractors; "
         f"{100 * report.visible_3plus:.1f}% seen in >= 3 views, {report.mean_fruit_px:.1f} px per seen fruit; "

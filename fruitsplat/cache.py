@@ -105,3 +105,22 @@ def entry_lock(entry: str | Path, what: str = "cache entry"):
             yield entry
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def load_tensors(path: Path, device, what: str) -> dict:
+    """A torch checkpoint of tensors, numbers, strings, lists and dicts only (`weights_only`): a file a user
+    hands in, or one in a cache anybody could write to, can never run code when it is read."""
+    import pickle
+
+    import torch
+
+    from fruitsplat.errors import DatasetError
+
+    try:
+        state = torch.load(Path(path), map_location=device, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise DatasetError(f"{path}: not {what}, or one holding objects beyond tensors ({first})") from None
+    if not isinstance(state, dict):
+        raise DatasetError(f"{path}: not {what} (a {type(state).__name__}, expected a dict)")
+    return state

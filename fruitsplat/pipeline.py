@@ -35,6 +35,12 @@ if TYPE_CHECKING:
     from fruitsplat.backends import Backend
 
 CAMERAS = "cameras.json"
+METRICS = "metrics.json"
+# Every file a run writes into its folder. A rerun into the same folder removes them first (metrics.json
+# before the rest) and writes metrics.json last, so a folder with a metrics.json holds one complete run and
+# a folder without one holds no result of a run that failed or was killed.
+RUN_FILES = (METRICS, "model.pt", "gaussians.ply", "fruit_points.ply", "clusters.ply", "fruits.csv", CAMERAS,
+             "run.rrd")
 
 
 @dataclass
@@ -413,12 +419,20 @@ def metrics_record(result: RunResult, conf) -> dict:
 
 
 # --- the chain ---------------------------------------------------------------------------------
+def clear_run_folder(out_dir: Path, keep: tuple[str, ...] = ()) -> None:
+    """Remove an earlier run's outputs from `out_dir` (see RUN_FILES but `keep`), its metrics.json first."""
+    for name in RUN_FILES:
+        if name not in keep:
+            (Path(out_dir) / name).unlink(missing_ok=True)
+
+
 def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> RunResult:
     """Every stage in order; outputs land in `out_dir` (the Hydra run directory)."""
     import torch
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    clear_run_folder(out_dir, keep=("run.rrd",) if recorder is not None else ())  # the recorder is writing it
     if conf.threads > 0:
         torch.set_num_threads(conf.threads)
     torch.manual_seed(conf.seed)
@@ -470,7 +484,7 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
     record = metrics_record(result, conf)
     if recorder is not None:
         recorder.result(result, record)
-    write_json(out_dir / "metrics.json", record)
+    write_json(out_dir / METRICS, {"status": "complete", **record})  # last: see RUN_FILES
     return result
 
 

@@ -6,6 +6,7 @@ import pytest
 
 from fruitsplat.config import conf_dir
 from fruitsplat.config import compose
+from fruitsplat.validate import validate_config
 
 CONF = Path(conf_dir())
 GROUPS = sorted(p.name for p in CONF.iterdir() if p.is_dir() and p.name != "experiment")
@@ -22,6 +23,7 @@ def test_every_option_of_every_group_composes(group, option):
     from fruitsplat.segment.stage import make_segmenter
 
     conf = compose("config", [f"{group}={option}", *NEEDS.get(group, [])])
+    validate_config(conf)  # every shipped option is inside its keys' domains
     node = getattr(conf, group)
     assert type(node).__name__ != "DictConfig", f"{group}={option} was not typed by a schema"
     if group == "backend":
@@ -33,11 +35,12 @@ def test_every_option_of_every_group_composes(group, option):
 
 @pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONF / "experiment").glob("*.yaml")))
 def test_every_experiment_composes(experiment):
-    compose("config", [f"+experiment={experiment}"])
+    validate_config(compose("config", [f"+experiment={experiment}"]))
 
 
 def test_the_synth_config_composes():
     conf = compose("synth", ["out=/nonexistent"])
+    validate_config(conf)
     assert conf.out == "/nonexistent"
 
 

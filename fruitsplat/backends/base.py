@@ -203,7 +203,8 @@ class Backend(ABC):
 
     def save(self, path: str | Path, rng: dict | None = None) -> Path:
         """The model (with `rng`, the loop's generator states: a resumable checkpoint) -> `path`, atomically."""
-        state = {"backend": self.name, "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)),
+        state = {"backend": self.name,
+                 "config": OmegaConf.to_container(OmegaConf.structured(self.cfg), enum_to_str=True),
                  "step": self.step, "to_model": self.to_model.matrix().tolist(),
                  "model": self.state_dict(training=rng is not None)}
         if rng is not None:
@@ -226,7 +227,9 @@ class Backend(ABC):
         return state["rng"]
 
     def _restore(self, path: str | Path, training: bool) -> dict:
-        state = torch.load(Path(path), map_location=self.device, weights_only=False)
+        from fruitsplat.cache import load_tensors
+
+        state = load_tensors(Path(path), self.device, "a fruitsplat model (model.pt or a fit checkpoint)")
         if state.get("backend") != self.name:
             raise ConfigError(f"{path}: a {state.get('backend') or 'older'} checkpoint, not one of backend={self.name}")
         self.cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(self.config_type), state["config"]))

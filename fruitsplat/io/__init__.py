@@ -67,9 +67,13 @@ def _read_colmap_folder(data, scene, cameras, render, mask_dir) -> Capture:
         return read_colmap(root, data, mask_dir=mask_dir)
     if not data.sfm.run:
         raise DatasetError(f"{root}: no transforms.json and no COLMAP model, and data.sfm.run is false")
-    report = run_sfm(root, data.sfm)
-    print(f"SfM: registered {report.n_registered}/{report.n_images} images, {report.n_points} points, "
-          f"{report.seconds:.1f} s -> {report.model_dir}")
+    from fruitsplat.cache import entry_lock
+
+    with entry_lock(root / TRANSFORMS, "SfM"):  # two jobs on one photo folder run SfM once
+        if not (root / TRANSFORMS).is_file():
+            report = run_sfm(root, data.sfm)
+            print(f"SfM: registered {report.n_registered}/{report.n_images} images, {report.n_points} points, "
+                  f"{report.seconds:.1f} s -> {report.model_dir}")
     return read_nerfstudio(root, data, mask_dir=mask_dir)
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -20,7 +21,6 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import DatasetError, SfMError
 from fruitsplat.io.colmap import SPARSE_PLY, sparse_points, transforms_from_reconstruction
 from fruitsplat.io.images import EXIF_FOCAL_35MM, EXIF_IFD, FULL_FRAME_WIDTH_MM, write_json
@@ -298,16 +298,15 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     staging = work / "best"
     staging.mkdir()
     rec.write(str(staging))
-    if model_dir.exists():
-        shutil.rmtree(model_dir)
     model_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging.rename(model_dir)
+    if model_dir.exists():  # aside, not deleted, until the new model is in place
+        os.replace(model_dir, work / "previous")
+    os.replace(staging, model_dir)
 
-    o3d = _open3d()
+    from fruitsplat.cloud import save_points  # cloud imports io: here, not at the top
 
     points = sparse_points(rec)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    o3d.io.write_point_cloud(str(root / SPARSE_PLY), cloud)
+    save_points(root / SPARSE_PLY, points, np.full((len(points), 3), 0.5, np.float32))
     meta = transforms_from_reconstruction(rec, model_dir)
     meta["colmap_model"] = str(model_dir.relative_to(root))
     meta["ply_file_path"] = SPARSE_PLY

@@ -8,7 +8,7 @@ tiles so a 12-megapixel photo needs no more memory than a 256² render.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +18,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from fruitsplat.errors import ConfigError, DatasetError
-from fruitsplat.io.images import write_bytes_atomic
+from fruitsplat.io.images import plain, write_bytes_atomic
 from fruitsplat.segment.config import UnetSegmentConfig, UnetTrainConfig
 
 
@@ -152,7 +152,7 @@ class UnetSegmenter:
         path = Path(path)
         buf = io.BytesIO()
         torch.save({"base_channels": self.cfg.base_channels, "depth": self.cfg.depth,
-                    "config": asdict(self.cfg), "state": self.model.state_dict()}, buf)
+                    "config": plain(self.cfg), "state": self.model.state_dict()}, buf)
         write_bytes_atomic(path, buf.getvalue())
         return path
 
@@ -160,7 +160,9 @@ class UnetSegmenter:
         path = Path(path).expanduser()
         if not path.is_file():
             raise DatasetError(f"segment.weights={path}: no such file (a U-Net saved by fruitsplat, .pt)")
-        blob = torch.load(path, map_location=self.device, weights_only=False)
+        from fruitsplat.cache import load_tensors
+
+        blob = load_tensors(path, self.device, "a U-Net saved by fruitsplat")
         if not isinstance(blob, dict) or "state" not in blob:
             raise DatasetError(f"{path}: not a fruitsplat U-Net checkpoint (expected keys state, depth, base_channels)")
         self.model = UNet(blob["base_channels"], blob["depth"]).to(self.device)

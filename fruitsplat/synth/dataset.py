@@ -9,6 +9,7 @@ a temporary folder renamed into place at the end, so a dataset folder is always 
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import time
@@ -22,6 +23,7 @@ from tqdm import tqdm
 
 from fruitsplat.capture import Capture, FruitSpec
 from fruitsplat.cloud import save_points
+from fruitsplat.errors import DatasetError
 from fruitsplat.io.images import plain, write_bytes_atomic, write_image, write_json
 from fruitsplat.io.nerfstudio import FRUITS, SCENE, TRANSFORMS, write_nerfstudio
 from fruitsplat.synth.cameras import place_cameras
@@ -82,8 +84,7 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
              overwrite: bool = False, progress: bool = True) -> SynthReport:
     """Generate the dataset into `out` (refuses to replace an existing one unless `overwrite`)."""
     out = Path(out)
-    if (out / TRANSFORMS).exists() and not overwrite:
-        raise FileExistsError(f"{out}: a dataset exists already; pass overwrite=True to replace it")
+    check_output_folder(out, overwrite)
     start = time.perf_counter()
     scene = build_scene(scene_p)
     photo = render_p.photo
@@ -152,15 +153,54 @@ def scene_record(scene: Scene, scene_p: SceneParams, camera_p: CameraParams, ren
             "roi": scene.roi.to_list(), "fruit": {"name": f.name, "shape": shape, "radius": f.radius, "axes": list(f.axes)}}
 
 
+def written_by_us(folder: Path) -> bool:
+    """Whether `folder` holds a dataset this generator wrote (its scene record says so)."""
+    for name in (SCENE, TRUE_SCENE):
+        try:
+            return json.loads((folder / name).read_text()).get("generator") == "fruitsplat.synth"
+        except (OSError, ValueError, AttributeError):
+            continue
+    return False
+
+
+def check_output_folder(out: Path, overwrite: bool) -> None:
+    """Refuse an output folder whose replacement would lose anything but a dataset of ours: `overwrite` replaces
+    only a folder this generator wrote, never one holding the working directory; a folder of anything else is
+    never touched."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise DatasetError(f"out={out}: a file is there, not a folder")
+    if not any(out.iterdir()):
+        return
+    if not written_by_us(out):
+        raise DatasetError(f"out={out}: the folder holds files that are not a fruitsplat-synth dataset; "
+                           "give an empty or new folder")
+    if not overwrite:
+        raise DatasetError(f"out={out}: a dataset exists already; pass overwrite=true to replace it")
+    cwd = Path.cwd().resolve()
+    if out.resolve() == cwd or out.resolve() in cwd.parents:
+        raise DatasetError(f"out={out}: holds the working directory; overwrite refuses to replace it")
+
+
 def _move_into_place(tmp: Path, out: Path, overwrite: bool) -> None:
-    if out.exists() and overwrite:
-        shutil.rmtree(out)
+    """tmp -> out; an old dataset at `out` (checked by check_output_folder) is moved aside first and deleted only
+    once the new one is in place, so a failure leaves one complete dataset there."""
     out.parent.mkdir(parents=True, exist_ok=True)
+    old = out.parent / f".{out.name}.old-{os.getpid()}"
+    if out.exists():
+        if any(out.iterdir()):
+            os.replace(out, old)
+        else:
+            out.rmdir()
     try:
         os.replace(tmp, out)
     except OSError:
         shutil.rmtree(tmp, ignore_errors=True)
+        if old.exists():
+            os.replace(old, out)
         raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _generate_photos(scene: Scene, cams, renderer: Renderer, scene_p: SceneParams, camera_p: CameraParams,

@@ -1,0 +1,246 @@
+"""A composed config -> nothing, or one ConfigError naming the first key whose value is outside its domain.
+
+Run before any stage, so a value that would spin for minutes, end in a traceback deep inside a library or
+silently count nothing fails at once with the key and what it takes. The rules are the domains of the keys,
+not tunings: `fruit.radius` must be a length, a threshold a fraction, a count of steps at least one.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from fruitsplat.errors import ConfigError
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def positive(v) -> bool:
+    return _number(v) and v > 0
+
+
+def non_negative(v) -> bool:
+    return _number(v) and v >= 0
+
+
+def fraction(v) -> bool:
+    return _number(v) and 0 <= v <= 1
+
+
+def open_fraction(v) -> bool:
+    return _number(v) and 0 < v < 1
+
+
+def at_least(n: int) -> Callable[[Any], bool]:
+    return lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= n
+
+
+def percentile(v) -> bool:
+    return _number(v) and 0 <= v <= 100
+
+
+def device(v) -> bool:
+    return isinstance(v, str) and re.fullmatch(r"auto|cpu|mps|cuda(:\d+)?", v) is not None
+
+
+def roi(v) -> bool:
+    if not isinstance(v, (list, tuple)) or len(v) != 6 or not all(_number(x) for x in v):
+        return False
+    return all(hi > lo for lo, hi in zip(v[:3], v[3:]))
+
+
+def resolution(v) -> bool:
+    if isinstance(v, str):
+        return v == "auto" or (v.isdigit() and int(v) >= 16)
+    return at_least(16)(v)
+
+
+@dataclass(frozen=True)
+class Rule:
+    pattern: str  # a dotted key; `*` stands for one level (any name or list index)
+    check: Callable[[Any], bool]
+    expected: str
+    optional: bool = False  # null is allowed (it means "unknown" or "derive it")
+
+
+RULES = (
+    Rule("device", device, "auto, cpu, cuda, cuda:N or mps"),
+    Rule("seed", at_least(0), "an integer >= 0"),
+    Rule("holdout_every", at_least(0), "an integer >= 0 (0: no held-out views)"),
+    Rule("threads", at_least(0), "an integer >= 0 (0: torch's default)"),
+    Rule("record_images", at_least(0), "an integer >= 0"),
+    # data
+    Rule("data.downscale", at_least(1), "an integer >= 1"),
+    Rule("data.resolution", resolution, "a long side in pixels >= 16, auto, or null", optional=True),
+    Rule("data.roi", roi, "[xmin, ymin, zmin, xmax, ymax, zmax] with each max > its min (a box of positive "
+         "volume)", optional=True),
+    Rule("data.roi_camera_fraction", positive, "a number > 0"),
+    Rule("data.views.n", at_least(1), "an integer >= 1", optional=True),
+    Rule("data.views.every", at_least(1), "an integer >= 1"),
+    Rule("data.resolution_auto.fruit_radius_px", positive, "pixels > 0"),
+    Rule("data.resolution_auto.min_long_side", at_least(16), "pixels >= 16"),
+    Rule("data.resolution_auto.max_long_side", at_least(16), "pixels >= 16"),
+    Rule("data.resolution_auto.views", at_least(1), "an integer >= 1"),
+    Rule("data.frame.ground_max_angle_deg", lambda v: _number(v) and 0 < v <= 90, "degrees in (0, 90]"),
+    Rule("data.frame.ground_inlier_distance", positive, "a number > 0"),
+    Rule("data.frame.ground_min_fraction", open_fraction, "a fraction in (0, 1)"),
+    Rule("data.frame.ransac_iterations", at_least(1), "an integer >= 1"),
+    Rule("data.frame.roi_visible_fraction", fraction, "a fraction in [0, 1]"),
+    Rule("data.frame.roi_grid", at_least(2), "an integer >= 2"),
+    Rule("data.sfm.min_registered_fraction", fraction, "a fraction in [0, 1]"),
+    Rule("data.sfm.max_image_size", at_least(16), "pixels >= 16"),
+    # synthetic scene and cameras
+    Rule("scene.fruit.radius", positive, "a length > 0 in metres"),
+    Rule("scene.fruit.count", at_least(0), "an integer >= 0"),
+    Rule("scene.fruit.axes.*", positive, "relative semi-axes > 0"),
+    Rule("scene.leaves.count", at_least(0), "an integer >= 0"),
+    Rule("scene.leaves.size", positive, "a length > 0 in metres"),
+    Rule("scene.tree.crown_radii.*", positive, "lengths > 0 in metres"),
+    Rule("cameras.n_views", at_least(1), "an integer >= 1"),
+    Rule("cameras.resolution", at_least(16), "pixels >= 16"),
+    Rule("cameras.aspect", positive, "width / height > 0"),
+    Rule("cameras.focal_mm", positive, "millimetres > 0"),
+    Rule("cameras.sensor_mm", positive, "millimetres > 0"),
+    Rule("cameras.distance", non_negative, "a distance >= 0 (0: fit the crown)"),
+    Rule("cameras.fill", open_fraction, "a fraction in (0, 1)"),
+    Rule("cameras.rings", at_least(1), "an integer >= 1"),
+    Rule("render.supersample", at_least(1), "an integer >= 1"),
+    Rule("render.min_visible_pixels", at_least(1), "an integer >= 1"),
+    Rule("render.sparse_points", at_least(0), "an integer >= 0"),
+    Rule("render.photo.width", at_least(16), "pixels >= 16"),
+    Rule("render.photo.height", at_least(16), "pixels >= 16"),
+    Rule("render.photo.jpeg_quality", lambda v: at_least(1)(v) and v <= 100, "an integer in [1, 100]"),
+    # the fruit being counted
+    Rule("fruit.radius", positive, "a length > 0 in the input frame's units, or null to measure it", optional=True),
+    Rule("fruit.size_m", positive, "the fruit's long diameter in metres (> 0), or null", optional=True),
+    Rule("fruit.axes.*", positive, "relative semi-axes > 0"),
+    Rule("fruit.size_spread", fraction, "a fraction in [0, 1]"),
+    Rule("fruit.estimate.views", at_least(1), "an integer >= 1"),
+    Rule("fruit.estimate.min_area_px", at_least(1), "pixels >= 1"),
+    Rule("fruit.estimate.bandwidth", positive, "a number > 0"),
+    Rule("fruit.estimate.max_blobs_per_view", at_least(1), "an integer >= 1"),
+    # export
+    Rule("export.voxel_size", non_negative, "a length >= 0 (0: from the fruit radius)"),
+    Rule("export.voxels_per_radius", positive, "a number > 0"),
+    Rule("export.fruit_threshold", fraction, "a probability in [0, 1]"),
+    Rule("export.density_threshold", non_negative, "a number >= 0"),
+    Rule("export.chunk_points", at_least(1), "an integer >= 1"),
+    Rule("export.brick_voxels", at_least(1), "an integer >= 1"),
+    Rule("export.max_grid_points", at_least(1), "an integer >= 1"),
+    Rule("export.diagnostic_points", at_least(0), "an integer >= 0"),
+    # count
+    Rule("count.max_voxels_per_radius", positive, "a number > 0"),
+    Rule("count.outlier_radius_voxels", positive, "a number > 0"),
+    Rule("count.outlier_radius", non_negative, "a length >= 0 (0: derived)"),
+    Rule("count.outlier_fill", fraction, "a fraction in [0, 1]"),
+    Rule("count.outlier_min_neighbours", at_least(0), "an integer >= 0"),
+    Rule("count.dbscan_eps_voxels", positive, "a number > 0"),
+    Rule("count.dbscan_eps", non_negative, "a length >= 0 (0: derived)"),
+    Rule("count.dbscan_min_samples", at_least(1), "an integer >= 1"),
+    Rule("count.merge_radii", non_negative, "a number >= 0"),
+    Rule("count.merge_distance", non_negative, "a length >= 0 (0: derived)"),
+    Rule("count.merge_max_extent_radii", positive, "a number > 0"),
+    Rule("count.volume_voxel_radii", positive, "a number > 0"),
+    Rule("count.multi_volume_ratio", positive, "a number > 0"),
+    Rule("count.multi_extent_radii", positive, "a number > 0"),
+    Rule("count.prune_volume_ratio", non_negative, "a number >= 0"),
+    Rule("count.min_points", at_least(1), "an integer >= 1"),
+    Rule("count.max_k", at_least(1), "an integer >= 1"),
+    Rule("count.min_separation_radii", non_negative, "a number >= 0"),
+    Rule("count.hausdorff_percentile", percentile, "a percentile in [0, 100]"),
+    Rule("count.estimate_min_points", at_least(1), "an integer >= 1"),
+    # backends (keys a backend lacks are skipped)
+    Rule("backend.eval_every", at_least(0), "an integer >= 0 (0: never)"),
+    Rule("backend.eval_views", at_least(1), "an integer >= 1"),
+    Rule("backend.checkpoint_every", at_least(0), "an integer >= 0 (0: never)"),
+    Rule("backend.threads", at_least(0), "an integer >= 0"),
+    Rule("backend.seed", at_least(0), "an integer >= 0"),
+    Rule("backend.fruit_share", fraction, "a fraction in [0, 1]"),
+    Rule("backend.fruit_weight", non_negative, "a weight >= 0"),
+    Rule("backend.schedule.*.from_fraction", fraction, "a fraction of the steps in [0, 1]"),
+    Rule("backend.schedule.*.downscale", at_least(1), "an integer >= 1"),
+    Rule("backend.schedule.*.crop", at_least(0), "pixels >= 0 (0: whole views)"),
+    Rule("backend.lr.*", positive, "a learning rate > 0"),
+    Rule("backend.init.n_box", at_least(1), "an integer >= 1"),
+    Rule("backend.init.n_background", at_least(0), "an integer >= 0"),
+    Rule("backend.init.opacity", open_fraction, "an opacity in (0, 1)"),
+    Rule("backend.densify.max_gaussians", at_least(1), "an integer >= 1"),
+    Rule("backend.densify.every", at_least(1), "an integer >= 1"),
+    Rule("backend.densify.stop_fraction", fraction, "a fraction of the steps in [0, 1]"),
+    Rule("backend.densify.fruit_agreement", fraction, "a fraction in [0, 1]"),
+    Rule("backend.densify.fruit_room", fraction, "a fraction in [0, 1]"),
+    Rule("backend.densify.prune_opacity", fraction, "an opacity in [0, 1]"),
+    Rule("backend.raster.alpha_min", open_fraction, "an opacity in (0, 1)"),
+    Rule("backend.raster.alpha_max", open_fraction, "an opacity in (0, 1)"),
+    Rule("backend.rays_per_step", at_least(1), "an integer >= 1"),
+    Rule("backend.samples_per_ray", at_least(2), "an integer >= 2"),
+    Rule("backend.lr_grid", positive, "a learning rate > 0"),
+    Rule("backend.lr_mlp", positive, "a learning rate > 0"),
+    Rule("backend.density_res", at_least(2), "an integer >= 2"),
+    Rule("backend.color_res", at_least(2), "an integer >= 2"),
+    Rule("backend.fruit_res", at_least(2), "an integer >= 2"),
+    Rule("backend.occupancy_res", at_least(2), "an integer >= 2"),
+)
+
+
+def leaves(node, prefix: str = ""):
+    """(dotted key, value) of every leaf of a nested dict/list, lists' items under their index."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from leaves(v, f"{prefix}{k}.")
+    elif isinstance(node, (list, tuple)):
+        yield prefix[:-1], node  # the list itself (data.roi), then its items
+        for i, v in enumerate(node):
+            yield from leaves(v, f"{prefix}{i}.")
+    else:
+        yield prefix[:-1], node
+
+
+def _matches(pattern: str, key: str) -> bool:
+    p, k = pattern.split("."), key.split(".")
+    return len(p) == len(k) and all(a == "*" or a == b for a, b in zip(p, k))
+
+
+def validate_values(tree: dict, rules=RULES) -> None:
+    """Check every leaf of a plain config tree against the rules its key matches; the first failure raises."""
+    for key, value in leaves(tree):
+        for rule in rules:
+            if not _matches(rule.pattern, key):
+                continue
+            if value is None and rule.optional:
+                continue
+            if not rule.check(value):
+                raise ConfigError(f"{key}={value!r}: expected {rule.expected}")
+
+
+def validate_config(conf) -> None:
+    """The structured config of a run (FruitsplatConfig) or of the generator (SynthConfig)."""
+    from fruitsplat.io.images import plain
+
+    tree = plain(conf)
+    rules = RULES
+    backend = tree.get("backend") or {}
+    if "steps" in backend:
+        from fruitsplat.backends import registered
+
+        # a backend that trains takes >= 1 step; one whose own default is 0 (the oracle) reads, never trains
+        kind = registered().get(backend.get("name"))
+        least = 0 if kind is not None and kind.config_type().steps == 0 else 1
+        rules = (*RULES, Rule("backend.steps", at_least(least), f"an integer >= {least}"))
+    validate_values(tree, rules)
+    export = tree.get("export") or {}
+    if export.get("density_mode") in ("radius", "alpha") and not open_fraction(export.get("density_threshold")):
+        raise ConfigError(f"export.density_threshold={export['density_threshold']!r}: expected an opacity in (0, 1) "
+                          f"with export.density_mode={export['density_mode']}")
+    raster = backend.get("raster") or {}
+    if "alpha_min" in raster and "alpha_max" in raster and not raster["alpha_min"] < raster["alpha_max"]:
+        raise ConfigError(f"backend.raster.alpha_min={raster['alpha_min']} must be below "
+                          f"backend.raster.alpha_max={raster['alpha_max']}")
+    auto = (tree.get("data") or {}).get("resolution_auto") or {}
+    if auto and auto["min_long_side"] > auto["max_long_side"]:
+        raise ConfigError(f"data.resolution_auto.min_long_side={auto['min_long_side']} is above "
+                          f"data.resolution_auto.max_long_side={auto['max_long_side']}")
