@@ -6,4 +6,8 @@
 import numpy  # noqa: F401  (must precede pycolmap)
 import cv2  # noqa: F401  (must precede pycolmap)
 
+from fruitsplat.deps import preload_libusb
+
+preload_libusb()  # before anything (our code, a test, a notebook) imports open3d; see fruitsplat.deps
+
 __version__ = "0.1.0"
