@@ -238,7 +238,7 @@ def validate_config(conf) -> None:
                           f"with export.density_mode={export['density_mode']}")
     raster = backend.get("raster") or {}
     if "alpha_min" in raster and "alpha_max" in raster and not raster["alpha_min"] < raster["alpha_max"]:
-        raise ConfigError(f"backend.raster.alpha_min={raster['alpha_min']} must be below "
+        raise ConfigError(f"backend.raster.alpha_min={raster['alpha_min']}: expected a value below "
                           f"backend.raster.alpha_max={raster['alpha_max']}")
     auto = (tree.get("data") or {}).get("resolution_auto") or {}
     if auto and auto["min_long_side"] > auto["max_long_side"]:

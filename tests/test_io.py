@@ -352,3 +352,42 @@ def test_large_photos_are_resized_one_at_a_time(tmp_path):
         tracemalloc.stop()
     assert small.images.shape == (6, 200, 300, 3) and small.images.dtype == np.uint8
     assert peak < 100 * 2**20, f"peak {peak / 2**20:.0f} MB"
+
+
+def test_rgba_images_are_composited_over_white_not_stripped(tmp_path):
+    from fruitsplat.io.images import read_image
+
+    bgra = np.zeros((4, 4, 4), np.uint8)
+    bgra[..., 2] = 200  # red
+    bgra[:, :2, 3] = 255  # left half opaque, right half transparent
+    cv2.imwrite(str(tmp_path / "a.png"), bgra)
+    rgb = read_image(tmp_path / "a.png")
+    assert np.allclose(rgb[:, :2], [200 / 255, 0, 0]) and np.allclose(rgb[:, 2:], 1.0)
+
+
+def test_mask_scale_follows_the_bit_depth_and_jpeg_binary_masks_survive(tmp_path):
+    mask16 = np.zeros((8, 8), np.uint16)
+    mask16[:4] = 200  # a 16-bit mask whose peak happens to be under 256 is still 16-bit
+    cv2.imwrite(str(tmp_path / "m16.png"), mask16)
+    assert np.allclose(read_mask(tmp_path / "m16.png")[:4], 200 / 65535)
+    binary = np.zeros((32, 32), np.uint8)
+    binary[8:24, 8:24] = 1  # 0/1 saved as JPEG: compression leaves it within a few levels of 0 and 1
+    cv2.imwrite(str(tmp_path / "m01.jpg"), binary, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    read = read_mask(tmp_path / "m01.jpg")
+    assert read[10:22, 10:22].all() and not read[:4].any()
+
+
+def test_opencv_undistortion_matches_opencv_without_k4_and_applies_nerfstudios_r8_term():
+    from fruitsplat.io.images import undistort
+
+    rng = np.random.default_rng(0)
+    image = rng.random((60, 80)).astype(np.float32)
+    K = np.array([[70.0, 0, 41], [0, 72.0, 29], [0, 0, 1]])
+    dist = {"k1": -0.12, "k2": 0.03, "k3": 0.01, "k4": 0.0, "p1": 0.001, "p2": -0.002}
+    ours, new_k = undistort(image, K, dist, "OPENCV", cv2.INTER_LINEAR)
+    coeffs = np.array([dist[k] for k in ("k1", "k2", "p1", "p2", "k3")])
+    m1, m2 = cv2.initUndistortRectifyMap(K, coeffs, None, new_k, (80, 60), cv2.CV_32FC1)
+    reference = cv2.remap(image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    assert np.abs(ours - reference).max() < 1e-3
+    with_k4, _ = undistort(image, K, {**dist, "k4": 0.05}, "OPENCV", cv2.INTER_LINEAR)
+    assert np.abs(with_k4 - ours).max() > 0.05  # the r^8 term moves the corners

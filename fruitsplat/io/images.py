@@ -1,8 +1,10 @@
 """Image and mask files -> float arrays (and back), lens undistortion, atomic writes, JSON-ready values.
 
-Mask rules (FruitNeRF layout): PNG masks may be 0/255 or 0/1 (anything > 1 is read as /255, 16-bit
-as /65535); JPG masks are binarised at > 125 because compression smears their edges; RGB masks use
-the first channel. JPEG (and TIFF, WebP) images and masks are turned upright by their EXIF orientation.
+Mask rules (FruitNeRF layout): PNG masks may be 0/1 or full-range (8-bit /255, 16-bit /65535); JPG masks are
+binarised at half their range (> 125, or > 0.5 for 0/1 masks, whose compression noise stays within a few levels)
+because compression smears their edges; RGB masks use the first channel. JPEG (and TIFF, WebP) images and masks
+are turned upright by their EXIF orientation. Images with alpha are composited over white (the convention of
+nerfstudio's RGBA datasets) rather than losing what alpha says.
 """
 
 from __future__ import annotations
@@ -24,6 +26,9 @@ from fruitsplat.errors import DatasetError
 JPEG_SUFFIXES = {".jpg", ".jpeg"}
 MASK_SUFFIXES = (".png", ".jpg", ".jpeg")  # mask files a folder of masks may hold
 JPEG_MASK_THRESHOLD = 125
+# A 0/1 mask saved as JPEG reads back as 0..~3 (compression noise); a 0/255 one never peaks this low.
+JPEG_BINARY_PEAK = 8
+ALPHA_BACKGROUND = 1.0  # white, what an image with alpha is composited over
 EXIF_SUFFIXES = JPEG_SUFFIXES | {".tif", ".tiff", ".webp"}  # formats that carry an EXIF orientation
 EXIF_ORIENTATION = 0x0112
 EXIF_IFD = 0x8769  # the Exif sub-IFD holding the focal lengths
@@ -70,17 +75,22 @@ def _imread(path: Path, flags: int) -> np.ndarray:
 
 
 def _read_rgb(path: Path) -> np.ndarray:
-    """RGB image file -> its (H, W, 3) uint8 or uint16 pixels; grey images are expanded, alpha is dropped."""
+    """RGB image file -> its (H, W, 3) uint8 or uint16 pixels; grey images are expanded, alpha composited."""
     image = _imread(path, cv2.IMREAD_UNCHANGED)
     if image.dtype not in (np.uint8, np.uint16):
         raise DatasetError(f"{path}: {image.dtype} pixels; expected an 8- or 16-bit image")
     if image.ndim == 2:
         return np.repeat(image[:, :, None], 3, axis=2)
-    return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    if image.shape[2] == 4:
+        full = 65535.0 if image.dtype == np.uint16 else 255.0
+        alpha = image[:, :, 3:].astype(np.float32) / full
+        rgb = image[:, :, :3].astype(np.float32) * alpha + ALPHA_BACKGROUND * full * (1 - alpha)
+        image = np.clip(np.rint(rgb), 0, full).astype(image.dtype)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def read_image(path: Path) -> np.ndarray:
-    """RGB image file -> float32 (H, W, 3) in [0, 1]; grey images are expanded, alpha is dropped."""
+    """RGB image file -> float32 (H, W, 3) in [0, 1]; grey images are expanded, alpha composited over white."""
     image = _read_rgb(path)
     return image.astype(np.float32) / (65535.0 if image.dtype == np.uint16 else 255.0)
 
@@ -97,12 +107,12 @@ def read_mask(path: Path) -> np.ndarray:
     if mask.ndim == 3:
         # cv2 loads BGR(A); "first channel" of an RGB mask is R.
         mask = mask[:, :, 2] if mask.shape[2] >= 3 else mask[:, :, 0]
-    if path.suffix.lower() in JPEG_SUFFIXES:
-        return (mask > JPEG_MASK_THRESHOLD).astype(np.float32)
     peak = float(mask.max()) if mask.size else 0.0
+    if path.suffix.lower() in JPEG_SUFFIXES:
+        return (mask > (0.5 if peak <= JPEG_BINARY_PEAK else JPEG_MASK_THRESHOLD)).astype(np.float32)
     if peak <= 1.0:
         return mask.astype(np.float32)
-    scale = 65535.0 if mask.dtype == np.uint16 and peak > 255 else 255.0
+    scale = 65535.0 if mask.dtype == np.uint16 else 255.0  # by the file's bit depth, not by its values
     return np.clip(mask.astype(np.float32) / scale, 0.0, 1.0)
 
 
@@ -198,7 +208,7 @@ def undistort(image: np.ndarray, K: np.ndarray, dist: dict[str, float], model: s
               interpolation: int) -> tuple[np.ndarray, np.ndarray]:
     """Remove lens distortion; returns the undistorted image and its pinhole K (same image size).
 
-    model: OPENCV (k1, k2, p1, p2, k3, k4, ...) or OPENCV_FISHEYE (k1..k4). The new K keeps every
+    model: OPENCV (nerfstudio's: radial k1..k4, tangential p1, p2) or OPENCV_FISHEYE (k1..k4). The new K keeps every
     output pixel valid (alpha = 0) so no black borders leak into training.
     """
     h, w = image.shape[:2]
@@ -207,8 +217,17 @@ def undistort(image: np.ndarray, K: np.ndarray, dist: dict[str, float], model: s
         new_k = cv2.fisheye.estimateNewCameraMatrixForUndistortRectify(K, coeffs, (w, h), np.eye(3), balance=0.0)
         map1, map2 = cv2.fisheye.initUndistortRectifyMap(K, coeffs, np.eye(3), new_k, (w, h), cv2.CV_32FC1)
     else:
-        coeffs = np.array([dist.get(k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")])
-        new_k, _ = cv2.getOptimalNewCameraMatrix(K, coeffs, (w, h), 0.0, (w, h))
-        map1, map2 = cv2.initUndistortRectifyMap(K, coeffs, None, new_k, (w, h), cv2.CV_32FC1)
+        # nerfstudio's OPENCV model is radial k1..k4 (r^2..r^8) plus tangential p1, p2; OpenCV's own k4 is a
+        # denominator term of its rational model, so the map is evaluated here and only the new K is OpenCV's
+        k1, k2, k3, k4, p1, p2 = (dist.get(k, 0.0) for k in ("k1", "k2", "k3", "k4", "p1", "p2"))
+        new_k, _ = cv2.getOptimalNewCameraMatrix(K, np.array([k1, k2, p1, p2, k3]), (w, h), 0.0, (w, h))
+        v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+        x, y = (u - new_k[0, 2]) / new_k[0, 0], (v - new_k[1, 2]) / new_k[1, 1]
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        map1 = (K[0, 0] * xd + K[0, 2]).astype(np.float32)
+        map2 = (K[1, 1] * yd + K[1, 2]).astype(np.float32)
     out = cv2.remap(image, map1, map2, interpolation, borderMode=cv2.BORDER_REPLICATE)
     return out, new_k

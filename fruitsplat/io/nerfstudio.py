@@ -9,6 +9,7 @@ that original frame. transforms.json is written last, so a folder without it is 
 from __future__ import annotations
 
 import json
+import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -72,13 +73,58 @@ def load_json(path: Path) -> dict[str, Any]:
     return data
 
 
+def _number(value, where: str, key: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: '{key}' is {value!r}; expected a number") from None
+
+
 def _intrinsic(frame: dict, meta: dict, key: str, where: str, fallback: str | None = None) -> float:
     for source in (frame, meta):
         if key in source:
-            return float(source[key])
+            return _number(source[key], where, key)
         if fallback and fallback in source:
-            return float(source[fallback])
+            return _number(source[fallback], where, fallback)
     raise DatasetError(f"{where}: missing intrinsic '{key}' (neither in the frame nor at the top level)")
+
+
+# A pre-downscaled copy (images_2/...) rounds each side on its own: its aspect can differ from the full image's by
+# one pixel in either side, far less than this, which a copy of another image shape exceeds.
+ASPECT_TOLERANCE = 0.02
+
+
+def check_intrinsics(where: str, w: float, h: float, fx: float, fy: float, cx: float, cy: float,
+                     dist: dict[str, float]) -> None:
+    """One camera's intrinsics as transforms.json gives them (pixels): a size of at least one pixel, positive
+    finite focal lengths, a principal point inside the image and finite distortion, or a DatasetError."""
+    values = {"w": w, "h": h, "fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, **dist}
+    bad = [k for k, v in values.items() if not math.isfinite(v)]
+    if bad:
+        raise DatasetError(f"{where}: {', '.join(f'{k}={values[k]}' for k in bad)}; expected finite numbers")
+    if w < 1 or h < 1:
+        raise DatasetError(f"{where}: image size w={w}, h={h}; expected at least 1 pixel each")
+    if fx <= 0 or fy <= 0:
+        raise DatasetError(f"{where}: focal length fl_x={fx}, fl_y={fy}; expected pixels > 0")
+    if not (0 < cx < w and 0 < cy < h):
+        raise DatasetError(f"{where}: principal point cx={cx}, cy={cy} lies outside the {w:g}x{h:g} image")
+
+
+def check_distinct_views(where, files: list[str], c2w: np.ndarray) -> None:
+    """Each image once and each pose once: a frame listed twice would sit in training and in the held-out views
+    at the same time, and cameras that all share one pose leave nothing to triangulate or to place the ROI by."""
+    seen: dict[str, int] = {}
+    for i, name in enumerate(files):
+        if name in seen:
+            raise DatasetError(f"{where}: frames {seen[name]} and {i} both use {name}; expected each image once")
+        seen[name] = i
+    flat = np.round(c2w[:, :3, :].reshape(len(c2w), -1), 9)
+    _, first, counts = np.unique(flat, axis=0, return_index=True, return_counts=True)
+    if len(c2w) > 1 and (counts > 1).any():
+        dup = int(first[np.argmax(counts > 1)])
+        same = [i for i in range(len(c2w)) if np.array_equal(flat[i], flat[dup])]
+        raise DatasetError(f"{where}: frames {', '.join(map(str, same))} ({', '.join(files[i] for i in same[:3])}) "
+                           "have the same transform_matrix; expected one pose per photo")
 
 
 def _downscaled_folder(root: Path, rel: str, factor: int) -> Path:
@@ -162,10 +208,15 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         fy = _intrinsic(frame, meta, "fl_y", where, fallback="fl_x")
         cx = _intrinsic(frame, meta, "cx", where)
         cy = _intrinsic(frame, meta, "cy", where)
+        dist = {k: _number(frame.get(k, meta.get(k, 0.0)), where, k) for k in DISTORTION_KEYS}
+        check_intrinsics(where, w_full, h_full, fx, fy, cx, cy, dist)
         h, w = image.shape[:2]
         sx, sy = w / w_full, h / h_full
         if not loaded_downscaled and (abs(sx - 1) > 1e-6 or abs(sy - 1) > 1e-6):
             raise DatasetError(f"{image_path}: image is {w}x{h} but transforms.json says {int(w_full)}x{int(h_full)}")
+        if loaded_downscaled and abs(sx / sy - 1) > ASPECT_TOLERANCE:
+            raise DatasetError(f"{image_path}: a {w}x{h} copy of a {int(w_full)}x{int(h_full)} image (another aspect "
+                               f"ratio): a stale {image_path.parent.name}/ folder? delete it, or set data.downscale=1")
         K = np.array([[fx * sx, 0, cx * sx], [0, fy * sy, cy * sy], [0, 0, 1.0]])
 
         mask = None
@@ -179,7 +230,6 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
                 if note:
                     notes.append(note)
 
-        dist = {k: float(frame.get(k, meta.get(k, 0.0))) for k in DISTORTION_KEYS}
         geometry = {"size": [w, h], "K": K.tolist(), "dist": dist, "model": model}
         if model in DISTORTED_MODELS and any(v != 0.0 for v in dist.values()):
             if not opts.undistort:
@@ -224,6 +274,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
     if len(notes) > 3:
         warnings.warn(f"... {len(notes) - 3} more masks were resized", stacklevel=2)
 
+    check_distinct_views(tf_path, [str(f["file_path"]) for f in frames], np.stack(c2ws))
     intr_arr = np.asarray(intr)
     cams = Cameras(np.stack(c2ws), *intr_arr.T, width=images.shape[2], height=images.shape[1])
     capture = Capture(
