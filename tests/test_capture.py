@@ -116,9 +116,13 @@ def test_roi_validation():
         ROI.from_list([0, 1])
 
 
-def test_cameras_validate_shapes():
-    cams = Cameras(np.eye(4)[None].repeat(2, 0), 50.0, 50.0, 32.0, 24.0, 64, 48)
-    assert cams.fx.shape == (2,)
+def test_cameras_broadcast_one_intrinsic_to_every_view_and_refuse_a_wrong_count():
+    cams = Cameras(np.eye(4)[None].repeat(2, 0), 50.0, [50.0, 51.0], 32.0, 24.0, 64, 48)
+    assert cams.fx.shape == (2,) and cams.fy.tolist() == [50.0, 51.0]
+    with pytest.raises(ValueError):
+        Cameras(np.eye(4)[None].repeat(2, 0), [50.0, 50.0, 50.0], 50.0, 32.0, 24.0, 64, 48)
+    with pytest.raises(ValueError):
+        Cameras(np.zeros((2, 3, 3)), 50.0, 50.0, 32.0, 24.0, 64, 48)  # 9 numbers are no 4x4 matrix
 
 
 def test_area_resized_masks_stay_fractions():

@@ -130,6 +130,46 @@ def test_interrupted_run_leaves_no_outputs_and_resumes_its_fit(first_run):
     assert not list(cache.rglob("model.partial.pt"))
 
 
+KILL_AT = {  # where `kill -9` strikes: the fit after its checkpoint at step 100, the first export or count call
+    "fit": ("from fruitsplat.backends.splat import gaussians\n"
+            "refine = gaussians.Densifier.refine\n"
+            "def refine_or_die(self, g, step, gen):\n"
+            "    if step == 120:\n        os.kill(os.getpid(), signal.SIGKILL)\n"
+            "    return refine(self, g, step, gen)\n"
+            "gaussians.Densifier.refine = refine_or_die\n"),
+    "export": ("import fruitsplat.pipeline as p\n"
+               "p.export_fruit_cloud = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)\n"),
+    "count": ("import fruitsplat.pipeline as p\n"
+              "p.count_fruit = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)\n"),
+}
+
+
+@pytest.mark.parametrize("stage", list(KILL_AT))
+def test_kill_9_in_a_stage_then_the_same_command_gives_the_uninterrupted_result(first_run, stage):
+    """SIGKILL (no handler runs, nothing is flushed) in the fit, the export or the count; the same command then
+    completes, and its count and centres equal those of run1, which ran the same config without interruption.
+    The fit's kill has a cache of its own, so its fit starts fresh, dies after its step-100 checkpoint and resumes;
+    the others reuse run1's finished fit."""
+    work, _ = first_run
+    run = work / f"run_killed_{stage}"
+    args = [*TINY, "record=false", f"hydra.run.dir={run}"]  # splat_tiny checkpoints every 50 steps
+    if stage == "fit":
+        args.append(f"fit_cache_dir={work / 'cache_killed' / 'fits'}")
+    code = ("import os, signal, sys; sys.argv = ['fruitsplat', *sys.argv[1:]]\n" + KILL_AT[stage]
+            + "from fruitsplat.app import main\nmain()")
+    killed = fruitsplat(*args, cwd=work, cache=work / "cache", code=code)
+    assert killed.returncode == -9, killed.stderr[-2000:]
+    assert not (run / "metrics.json").exists()
+    if stage == "fit":
+        assert len(list((work / "cache_killed").rglob("model.partial.pt"))) == 1
+    again = fruitsplat(*args, cwd=work, cache=work / "cache")
+    assert again.returncode == 0, again.stderr[-3000:]
+    done = json.loads((run / "metrics.json").read_text())
+    reference = json.loads((work / "run1" / "metrics.json").read_text())
+    assert done["status"] == "complete" and done["count"] == reference["count"] and done["f1"] == reference["f1"]
+    assert (run / "fruits.csv").read_text() == (work / "run1" / "fruits.csv").read_text()
+
+
 def test_backend_sweep_and_collect(first_run, tmp_path):
     """`fruitsplat -m backend=...` over both backends, collected into one table and one comparison recording."""
     from fruitsplat.collect import collect
