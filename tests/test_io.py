@@ -391,3 +391,14 @@ def test_opencv_undistortion_matches_opencv_without_k4_and_applies_nerfstudios_r
     assert np.abs(ours - reference).max() < 1e-3
     with_k4, _ = undistort(image, K, {**dist, "k4": 0.05}, "OPENCV", cv2.INTER_LINEAR)
     assert np.abs(with_k4 - ours).max() > 0.05  # the r^8 term moves the corners
+
+
+def test_a_roi_away_from_where_the_cameras_look_warns_with_its_numbers(tmp_path):
+    write_nerfstudio(small_capture(n_views=6), tmp_path / "ds")
+    with pytest.warns(UserWarning, match=r"\[10.0, 10.0, 10.0\] .. \[11.0, 11.0, 11.0\]\) does not contain the point"):
+        read_nerfstudio(tmp_path / "ds", LoadOptions(roi=[10, 10, 10, 11, 11, 11]))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_nerfstudio(tmp_path / "ds", LoadOptions(roi=[-3, -3, -1, 3, 3, 3]))

@@ -10,6 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# every test here runs the fruitsplat command end to end: minutes on 2 cores (pytest -m 'not slow' skips them)
+pytestmark = pytest.mark.slow
+
 TINY = ["scene.fruit.count=20", "scene.leaves.count=1000", "cameras.n_views=20", "cameras.resolution=64",
         "render.sparse_points=2000", "backend=splat_tiny", "holdout_every=5",
         # a 150-step fit is rough: low thresholds so the counter still gets a cloud to work on

@@ -7,6 +7,9 @@ from fruitsplat.io import SfMOptions, read_nerfstudio, run_sfm
 from fruitsplat.io.images import write_image
 from scenes import render_scene, ring_cameras
 
+# pycolmap SfM on rendered photos: over a minute on 2 cores (pytest -m 'not slow' skips them)
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def unposed(tmp_path_factory):

@@ -18,7 +18,8 @@ from typing import Any, List, Optional, Sequence
 import cv2
 import numpy as np
 
-from fruitsplat.capture import ROI, Cameras, Capture, FruitSpec, Truth, estimate_roi, resize_area
+from fruitsplat.capture import (ROI, Cameras, Capture, FruitSpec, Truth, estimate_roi, nearest_point_to_axes,
+                                resize_area)
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import DatasetError
 from fruitsplat.frames import Similarity, check_rigid, opencv_to_opengl_c2w, opengl_to_opencv_c2w
@@ -299,7 +300,20 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         except ValueError as e:
             raise DatasetError(f"data.roi: {e}") from None
         capture.source["roi"] = "data.roi"
+    if capture.source.get("roi") is not None:
+        warn_if_roi_misses_the_look_at(capture)
     return place_capture(capture, opts.frame, opts.roi_camera_fraction)
+
+
+def warn_if_roi_misses_the_look_at(capture: Capture) -> None:
+    """A given ROI that leaves out the point the cameras' axes converge on is most likely in another frame or
+    units than the cameras (a ROI from another SfM run): a warning with the numbers, since a capture along a row
+    of trees may rightly look past its ROI."""
+    look = nearest_point_to_axes(capture.cameras)
+    if np.all(np.isfinite(look)) and not capture.roi.contains(look[None])[0]:
+        lo, hi = np.round(capture.roi.lo, 3).tolist(), np.round(capture.roi.hi, 3).tolist()
+        warnings.warn(f"the ROI ({capture.source['roi']}: {lo} .. {hi}) does not contain the point the cameras look "
+                      f"at, {np.round(look, 3).tolist()}; is it in the cameras' frame and units?", stacklevel=2)
 
 
 def _working_long_side(root: Path, frames: list, meta: dict, opts: LoadOptions, use_masks: bool,
