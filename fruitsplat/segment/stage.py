@@ -8,6 +8,7 @@ segment.path=<that folder>` reads them back anywhere.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -198,8 +199,22 @@ def segment_capture(capture: Capture, cfg: SegmentConfig, fruit=None, device: st
         folder = mask_folder(cfg.path, capture.source.get("path"))
         return replace(capture, masks=read_mask_folder(folder, capture))
     folder = cache_folder(capture, cfg, fruit) if cfg.cache else None
-    if folder is not None and (folder / "segmenter.json").is_file():
-        return replace(capture, masks=read_mask_folder(folder, capture))
+    from fruitsplat.cache import entry_lock
+
+    with contextlib.ExitStack() as held:
+        if folder is not None:
+            try:  # two jobs on one dataset segment it once
+                held.enter_context(entry_lock(folder, "mask cache"))
+            except OSError:  # a read-only dataset still segments; it just is not cached
+                folder = None
+        if folder is not None and (folder / "segmenter.json").is_file():
+            return replace(capture, masks=read_mask_folder(folder, capture))
+        return _segment(capture, cfg, fruit, device, training_data, weights_cache, progress, folder)
+
+
+def _segment(capture: Capture, cfg: SegmentConfig, fruit, device: str, training_data, weights_cache, progress: bool,
+             folder: Path | None) -> Capture:
+    """segment_capture's computing part: masks from the segmenter, kept in `folder` when given."""
     segmenter = make_segmenter(cfg, fruit, device, training_data, weights_cache, progress)
     masks = compute_masks(segmenter, capture, progress, desc=f"segment ({cfg.name})")
     if folder is not None:
