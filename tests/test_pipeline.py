@@ -133,11 +133,11 @@ def test_interrupted_run_leaves_no_outputs_and_resumes_its_fit(first_run):
     assert not list(cache.rglob("model.partial.pt"))
 
 
-KILL_AT = {  # where `kill -9` strikes: the fit after its checkpoint at step 100, the first export or count call
+KILL_AT = {  # where `kill -9` strikes: the fit after its checkpoint at step 50, the first export or count call
     "fit": ("from fruitsplat.backends.splat import gaussians\n"
             "refine = gaussians.Densifier.refine\n"
             "def refine_or_die(self, g, step, gen):\n"
-            "    if step == 120:\n        os.kill(os.getpid(), signal.SIGKILL)\n"
+            "    if step == 60:\n        os.kill(os.getpid(), signal.SIGKILL)\n"
             "    return refine(self, g, step, gen)\n"
             "gaussians.Densifier.refine = refine_or_die\n"),
     "export": ("import fruitsplat.pipeline as p\n"
@@ -151,7 +151,7 @@ KILL_AT = {  # where `kill -9` strikes: the fit after its checkpoint at step 100
 def test_kill_9_in_a_stage_then_the_same_command_gives_the_uninterrupted_result(first_run, stage):
     """SIGKILL (no handler runs, nothing is flushed) in the fit, the export or the count; the same command then
     completes, and its count and centres equal those of run1, which ran the same config without interruption.
-    The fit's kill has a cache of its own, so its fit starts fresh, dies after its step-100 checkpoint and resumes;
+    The fit's kill has a cache of its own, so its fit starts fresh, dies after its step-50 checkpoint and resumes;
     the others reuse run1's finished fit."""
     work, _ = first_run
     run = work / f"run_killed_{stage}"
