@@ -85,9 +85,10 @@ def register_configs() -> None:
         cs.store(group="segment", name=f"{name}_schema", node=node)
 
 
-def compose(config_name: str = "config", overrides: list[str] | None = None):
+def compose(config_name: str = "config", overrides: list[str] | None = None, typed: bool = True):
     """The typed config object Hydra would build for `config_name` (config | synth) with these overrides,
-    for notebooks, tests and scripts that call the stages without the command line."""
+    for notebooks, tests and scripts that call the stages without the command line (`typed=False`: the
+    DictConfig Hydra hands the entry point)."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
     from omegaconf import OmegaConf
@@ -95,4 +96,4 @@ def compose(config_name: str = "config", overrides: list[str] | None = None):
     register_configs()
     with initialize_config_dir(str(conf_dir()), version_base=None):
         cfg = hydra_compose(config_name, overrides=list(overrides or []))
-    return OmegaConf.to_object(cfg)
+    return OmegaConf.to_object(cfg) if typed else cfg

@@ -35,8 +35,7 @@ def preload_libusb() -> str | None:
 
 
 def open3d():
-    """The open3d module (see preload_libusb for the system library its wheel needs)."""
-    preload_libusb()
+    """The open3d module (importing fruitsplat ran preload_libusb for the system library its wheel needs)."""
     try:
         import open3d as o3d
     except (OSError, ImportError) as e:  # "libusb-1.0.so.0: cannot open shared object file" is an ImportError

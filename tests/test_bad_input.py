@@ -38,24 +38,26 @@ def cli(entry: str, args: list[str], run_dir: Path, capsys) -> tuple[int, str]:
     tail = ["record=false"] if entry == "fruitsplat" else []
     sys.argv = [entry, *args, f"hydra.run.dir={run_dir}", *tail]
     try:
-        (app.main if entry == "fruitsplat" else app.synth_main)()
-        status = 0
-    except SystemExit as e:
-        status = e.code if isinstance(e.code, int) else 1
+        status = exit_status(app.main if entry == "fruitsplat" else app.synth_main)
     finally:
         sys.argv = argv
     return status, capsys.readouterr().err
 
 
+def exit_status(call) -> int:
+    """The status a console script would exit with after `call()`: 0 when it returns."""
+    try:
+        call()
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else 1
+    return 0
+
+
 @functools.lru_cache(maxsize=None)
 def composed(groups: tuple[str, ...]):
-    from hydra import compose, initialize_config_dir
+    from fruitsplat.config import compose
 
-    from fruitsplat.config import conf_dir, register_configs
-
-    register_configs()
-    with initialize_config_dir(str(conf_dir()), version_base=None):
-        return compose("config", overrides=list(groups))
+    return compose("config", list(groups), typed=False)
 
 
 def run(args: list[str], run_dir: Path, capsys) -> tuple[int, str]:
@@ -69,13 +71,12 @@ def run(args: list[str], run_dir: Path, capsys) -> tuple[int, str]:
     dotted = [a for a in args if a not in groups]
     cfg = OmegaConf.merge(composed(groups), OmegaConf.from_dotlist([*dotted, "record=false"]))
     capsys.readouterr()
-    try:
+
+    def command():
         with app.one_line_errors():
             app.run(cfg, run_dir)
-        status = 0
-    except SystemExit as e:
-        status = e.code if isinstance(e.code, int) else 1
-    return status, capsys.readouterr().err
+
+    return exit_status(command), capsys.readouterr().err
 
 
 def assert_one_line_error(status: int, err: str, *needles: str) -> str:

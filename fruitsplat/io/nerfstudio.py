@@ -121,9 +121,8 @@ def check_distinct_views(where, files: list[str], c2w: np.ndarray) -> None:
         seen[name] = i
     flat = np.round(c2w[:, :3, :].reshape(len(c2w), -1), 9)
     _, first, counts = np.unique(flat, axis=0, return_index=True, return_counts=True)
-    if len(c2w) > 1 and (counts > 1).any():
-        dup = int(first[np.argmax(counts > 1)])
-        same = [i for i in range(len(c2w)) if np.array_equal(flat[i], flat[dup])]
+    if (counts > 1).any():
+        same = np.flatnonzero((flat == flat[first[np.argmax(counts > 1)]]).all(1))
         raise DatasetError(f"{where}: frames {', '.join(map(str, same))} ({', '.join(files[i] for i in same[:3])}) "
                            "have the same transform_matrix; expected one pose per photo")
 

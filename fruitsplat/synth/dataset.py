@@ -129,7 +129,7 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
     write_json(tmp / FRUITS, fruit_records(scene, in_roi, n_views, f.name))
     write_json(tmp / SCENE, scene_record(scene, scene_p, camera_p, render_p))
     write_image(tmp / CONTACT_SHEET, contact_sheet(images, masks, render_p.contact_sheet_views))
-    _move_into_place(tmp, out, overwrite)
+    _move_into_place(tmp, out)
     return _report(scene, in_roi, n_views, pixels, out, render_seconds)
 
 
@@ -183,16 +183,14 @@ def check_output_folder(out: Path, overwrite: bool) -> None:
         raise DatasetError(f"out={out}: holds the working directory; overwrite refuses to replace it")
 
 
-def _move_into_place(tmp: Path, out: Path, overwrite: bool) -> None:
+def _move_into_place(tmp: Path, out: Path) -> None:
     """tmp -> out; an old dataset at `out` (checked by check_output_folder) is moved aside first and deleted only
-    once the new one is in place, so a failure leaves one complete dataset there."""
+    once the new one is in place, so a failure leaves one complete dataset there (a rename replaces an empty
+    folder by itself)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     old = out.parent / f".{out.name}.old-{os.getpid()}"
-    if out.exists():
-        if any(out.iterdir()):
-            os.replace(out, old)
-        else:
-            out.rmdir()
+    if out.is_dir() and any(out.iterdir()):
+        os.replace(out, old)
     try:
         os.replace(tmp, out)
     except OSError:
@@ -238,7 +236,7 @@ def _generate_photos(scene: Scene, cams, renderer: Renderer, scene_p: SceneParam
         "note": "the true cameras (OpenGL camera-to-world, metres); no loader reads this file"})
     write_json(tmp / TRUE_SCENE, scene_record(scene, scene_p, camera_p, render_p))
     write_image(tmp / CONTACT_SHEET, contact_sheet(np.stack(small), np.stack(small_masks), len(small)))
-    _move_into_place(tmp, out, overwrite)
+    _move_into_place(tmp, out)
     return _report(scene, in_roi, n_views, pixels, out, time.perf_counter() - start)
 
 
