@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -285,3 +287,30 @@ def test_surface_probe_tells_an_empty_field_from_an_unlearned_fruit_and_a_thresh
     verdicts = [surface_verdict(float(seen["density"][j]), float(seen["fruit_prob_dense"][j]), cfg) for j in range(4)]
     assert verdicts == ["passes", "below_threshold", "not_learned", "empty"]
     np.testing.assert_allclose(seen["fruit_prob_dense"], [1.0, 0.7, 0.1, 0.0], atol=1e-6)
+
+
+def nerf_export_clusters() -> tuple[FruitCloud, np.ndarray]:
+    """43 clusters of a NeRF's export of the default apple scene (seed 0, radius 1, voxel r/8) and their 86 fruit
+    centres: 19 clusters that a half-voxel margin alone splits into more fruit than they hold, 8 that hold 2-5
+    fruit and 16 single fruit. Stored as the steps between sorted grid indices (tests/data, 38 kB)."""
+    data = np.load(Path(__file__).parent / "data" / "nerf_apple_clusters.npz")
+    voxel = float(data["voxel_radii"])
+    grid = np.stack(np.unravel_index(np.cumsum(data["index_steps"]), data["span"]), 1)
+    points = grid * voxel
+    cloud = FruitCloud(points, np.ones((len(points), 3), np.float32), np.ones(len(points), np.float32), voxel,
+                       Fill.solid)
+    return cloud, data["truth"] * voxel
+
+
+def test_blur_of_a_solid_export_is_not_split_into_more_fruit():
+    """A NeRF's solid leaves a blurred boundary that more templates always shave a little; a split that only does
+    that counts one fruit twice. The extra fruit must beat one fruit's own score, and true splits still do."""
+    cloud, truth = nerf_export_clusters()
+    fruit = FruitConfig(radius=1.0)
+    tie_only = count_fruit(cloud, fruit, CountConfig(split_gain_solid=0.0))
+    default = count_fruit(cloud, fruit, CountConfig())
+    assert 0.1 < default.params.single_score < 0.5  # a blurred solid: neither an exact fit nor a miss
+    assert tie_only.params.single_score == 0.0  # not computed where it is not used
+    found = [match_hungarian(r.centres, truth, gate=2.0) for r in (tie_only, default)]
+    assert found[0].tp == found[1].tp == len(truth)  # every fruit found either way: the real splits survive
+    assert default.count < tie_only.count - 3  # and fewer fruit counted twice

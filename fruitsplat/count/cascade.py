@@ -2,7 +2,8 @@
 
 1. radius outlier removal; 2. DBSCAN; 3. merge fragments of one fruit; 4. volume and extent test
 against the template; 5. split multi-fruit clusters by agglomerative (ward) clustering for k = 1..N,
-k chosen by the smallest robust symmetric Hausdorff distance between the cluster and k templates;
+k chosen by the smallest robust symmetric Hausdorff distance between the cluster and k templates, where
+each extra fruit must lower it by a margin: half a voxel, and for solids half of one fruit's own score;
 6. prune tiny clusters.
 
 Real exports are partial fruit (one side, cut by leaves), as shells or as solids (the cloud's `fill`:
@@ -33,6 +34,8 @@ HAUSDORFF_SAMPLE = 4000  # query points per direction of the robust Hausdorff di
 SPHERE_FIT_MAX_EXTENTS = 2.0  # a fitted radius beyond twice the cluster's half-extent is a fragment's blow-up
 NORMAL_EQUATIONS_MIN_EIG = 1e-8  # smallest / largest eigenvalue of aᵀa the normal equations are trusted with
 K_CAP_MARGIN = 1.5  # fruit counts tried in a split: up to 1.5x what volume and extent suggest, plus one
+SINGLE_SCORE_SAMPLE = 64  # one-fruit clusters scored for the residual a split must beat; their median is stable
+SINGLE_SCORE_MIN = 5  # with fewer one-fruit clusters the residual is unknown and only the tie margin applies
 
 
 @dataclass
@@ -61,6 +64,7 @@ class CountParams:
     template_volume: float
     volume_voxel: float
     fill: str = Fill.surface.value  # shells or solids, as the cascade read the cloud
+    single_score: float = 0.0  # median Hausdorff score of one-fruit clusters (world units; 0: too few to tell)
 
 
 @dataclass
@@ -199,10 +203,18 @@ def radius_bounds(template: Template, fruit: FruitConfig) -> tuple[float, float]
     return template.semi_axes.min() * (1 - fruit.size_spread), template.semi_axes.max() * (1 + fruit.size_spread)
 
 
-def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, fruit: FruitConfig, voxel: float,
+def single_score(points: np.ndarray, template: Template, cfg: CountConfig, fruit: FruitConfig) -> float:
+    """Robust Hausdorff distance (world units) between one fruit's points (M, 3) and its template's cap."""
+    r_lo, r_hi = radius_bounds(template, fruit)
+    centre = fruit_centre(points, template.fill, r_lo, r_hi)
+    return _hausdorff(points, _cap_template(template.points, centre, points), cfg.hausdorff_percentile)
+
+
+def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, fruit: FruitConfig, margin: float,
                   max_k: int) -> tuple[int, np.ndarray, float, list[float]]:
-    """Best k in 1..max_k: (k, centres (k, 3), score, scores per k with nan for invalid k). The template's
-    fill says whether the points are shells or solids."""
+    """Best k in 1..max_k: (k, centres (k, 3), score, scores per k with nan for invalid k). A larger k must
+    lower the score by `margin` (world units). The template's fill says whether the points are shells or
+    solids."""
     from scipy.cluster.hierarchy import fcluster, ward
 
     r_lo, r_hi = radius_bounds(template, fruit)
@@ -255,7 +267,7 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
         union = np.concatenate([_cap_template(template.points, c, g) for c, g in zip(centres, groups)])
         score = _hausdorff(points, union, cfg.hausdorff_percentile)
         scores.append(score)
-        if score < best[2] - cfg.tie_voxels * voxel:
+        if score < best[2] - margin:
             best = (k, centres, score)
     return best[0], best[1], best[2], scores
 
@@ -405,22 +417,42 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     labels, merged = _merge_fragments(kept, labels, n, merge_distance,
                                       cfg.merge_max_extent_radii * template.semi_axes.max(), single_extent, r_lo, r_hi,
                                       fill)
-    # 4-6. per cluster: volume and extent test, split, prune
-    centres, clusters = [], []
-    out_labels = np.full(len(pts), -1)  # per counted point: index into clusters
+    # 4. volume and extent test
+    groups = []  # (label, point indices into kept, volume, extent, what the test says: pruned | single | multi)
     for j, idx in members_of(labels).items():  # ascending labels
         p = kept[idx]
         vol = volume_of(p, cfg.volume, vol_voxel)
         ext = principal_extent(p)
         ratio = vol / template_volume if template_volume > 0 else 0.0
         if len(p) < cfg.min_points or ratio < cfg.prune_volume_ratio:
+            test = PRUNED
+        elif ratio > cfg.multi_volume_ratio or ext > cfg.multi_extent_radii * template.semi_axes.max():
+            test = MULTI
+        else:
+            test = SINGLE
+        groups.append((j, idx, vol, ext, test))
+    # what one fruit's points score against its template in this cloud: the residual a split must beat
+    gain = cfg.split_gain_solid if fill == Fill.solid else cfg.split_gain_surface
+    singles = [idx for _, idx, _, _, test in groups if test == SINGLE]
+    picked = np.linspace(0, len(singles) - 1, min(len(singles), SINGLE_SCORE_SAMPLE)).round().astype(int)
+    one_fruit = (float(np.median([single_score(kept[singles[i]], template, cfg, fruit) for i in picked]))
+                 if gain > 0 and len(singles) >= SINGLE_SCORE_MIN else 0.0)
+    margin = max(cfg.tie_voxels * v, gain * one_fruit)
+    params.single_score = one_fruit
+    # 5-6. split, prune
+    centres, clusters = [], []
+    out_labels = np.full(len(pts), -1)  # per counted point: index into clusters
+    for j, idx, vol, ext, test in groups:
+        p = kept[idx]
+        if test == PRUNED:
             clusters.append(Cluster(PRUNED, 0, len(p), vol, ext, math.nan, np.empty((0, 3))))
             out_labels[keep[idx]] = len(clusters) - 1
             continue
-        if ratio > cfg.multi_volume_ratio or ext > cfg.multi_extent_radii * template.semi_axes.max():
+        if test == MULTI:
             # upper bound on k from both measures keeps the search short
+            ratio = vol / template_volume if template_volume > 0 else 0.0
             k_cap = int(min(cfg.max_k, max(2, math.ceil(max(ratio, ext / single_extent) * K_CAP_MARGIN) + 1)))
-            k, c, score, _ = split_cluster(p, template, cfg, fruit, v, k_cap)
+            k, c, score, _ = split_cluster(p, template, cfg, fruit, margin, k_cap)
             kind = MULTI if k > 1 else (MERGED if j in merged else SINGLE)
         else:
             k, c, score = 1, fruit_centre(p, fill, r_lo, r_hi)[None], math.nan

@@ -67,5 +67,11 @@ class CountConfig:
     min_separation_radii: float = 1.5  # two fruit centres are at least this far apart (non-overlap)
     hausdorff_percentile: float = 95.0  # robust Hausdorff: this percentile of the distances, not the max
     tie_voxels: float = 0.5  # a larger k must beat a smaller one by this many voxels
+    # ... and by this share of one fruit's own score (the median over clusters that hold one fruit). A solid's
+    # residual is its blurred boundary, which more templates always shave, so an extra fruit must explain more
+    # than that; a shell's residual is the part of the fruit nobody saw, which extra templates do not explain,
+    # and a gain there only stops real splits (experiments/results/recall.md)
+    split_gain_solid: float = 0.5
+    split_gain_surface: float = 0.0
     # size estimation when the fruit radius is unknown
     estimate_min_points: int = 30  # clusters used for the estimate need this many points
