@@ -151,10 +151,12 @@ RULES = (
     Rule("count.min_points", at_least(1), "an integer >= 1"),
     Rule("count.max_k", at_least(1), "an integer >= 1"),
     Rule("count.min_separation_radii", non_negative, "a number >= 0"),
+    Rule("count.min_separation_radii_solid", non_negative, "a number >= 0"),
     Rule("count.hausdorff_percentile", percentile, "a percentile in [0, 100]"),
     Rule("count.tie_voxels", non_negative, "a number >= 0"),
     Rule("count.split_gain_solid", non_negative, "a number >= 0 (0: the tie margin only)"),
     Rule("count.split_gain_surface", non_negative, "a number >= 0 (0: the tie margin only)"),
+    Rule("count.workers", at_least(0), "an integer >= 0 (0: one per CPU)"),
     Rule("count.estimate_min_points", at_least(1), "an integer >= 1"),
     # backends (keys a backend lacks are skipped)
     Rule("backend.eval_every", at_least(0), "an integer >= 0 (0: never)"),

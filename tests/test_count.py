@@ -314,3 +314,13 @@ def test_blur_of_a_solid_export_is_not_split_into_more_fruit():
     found = [match_hungarian(r.centres, truth, gate=2.0) for r in (tie_only, default)]
     assert found[0].tp == found[1].tp == len(truth)  # every fruit found either way: the real splits survive
     assert default.count < tie_only.count - 3  # and fewer fruit counted twice
+
+
+def test_splits_in_worker_processes_count_the_same_as_in_one():
+    """The splits are farmed out to processes when there are many; the count must not depend on it."""
+    cloud, _ = nerf_export_clusters()
+    fruit = FruitConfig(radius=1.0)
+    one, two = (count_fruit(cloud, fruit, CountConfig(workers=w)) for w in (1, 2))
+    assert sum(c.kind == "multi" for c in one.clusters) >= 16  # enough splits for the pool to be used
+    assert [(c.kind, c.k) for c in one.clusters] == [(c.kind, c.k) for c in two.clusters]
+    np.testing.assert_array_equal(one.centres, two.centres)

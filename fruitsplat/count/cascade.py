@@ -17,7 +17,11 @@ non-overlapping fruit must be.
 from __future__ import annotations
 
 import math
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
@@ -35,6 +39,7 @@ SPHERE_FIT_MAX_EXTENTS = 2.0  # a fitted radius beyond twice the cluster's half-
 NORMAL_EQUATIONS_MIN_EIG = 1e-8  # smallest / largest eigenvalue of aᵀa the normal equations are trusted with
 K_CAP_MARGIN = 1.5  # fruit counts tried in a split: up to 1.5x what volume and extent suggest, plus one
 SINGLE_SCORE_SAMPLE = 64  # one-fruit clusters scored for the residual a split must beat; their median is stable
+POOL_MIN_SPLITS = 16  # fewer splits than this take less time than starting worker processes (~1 s each)
 SINGLE_SCORE_MIN = 5  # with fewer one-fruit clusters the residual is unknown and only the tie margin applies
 
 
@@ -218,7 +223,7 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
     from scipy.cluster.hierarchy import fcluster, ward
 
     r_lo, r_hi = radius_bounds(template, fruit)
-    min_sep = cfg.min_separation_radii * r_lo
+    min_sep = (cfg.min_separation_radii_solid if template.fill == Fill.solid else cfg.min_separation_radii) * r_lo
     min_group = max(cfg.min_points, 3)
     # one ward tree on a subsample serves every k (cut at k clusters); the O(n^2) linkage stays cheap
     # and the other points join their nearest sub-cluster centroid
@@ -270,6 +275,25 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
         if score < best[2] - margin:
             best = (k, centres, score)
     return best[0], best[1], best[2], scores
+
+
+def _split_job(job: tuple[np.ndarray, int], template: Template, cfg: CountConfig, fruit: FruitConfig,
+               margin: float) -> tuple[int, np.ndarray, float, list[float]]:
+    points, max_k = job
+    return split_cluster(points, template, cfg, fruit, margin, max_k)
+
+
+def split_clusters(jobs: list[tuple[np.ndarray, int]], template: Template, cfg: CountConfig, fruit: FruitConfig,
+                   margin: float) -> list[tuple[int, np.ndarray, float, list[float]]]:
+    """split_cluster of each (points (M, 3), max_k), in order. The splits are independent and pure Python and
+    numpy, one core each, so with many of them they run in `cfg.workers` processes; the results are the same."""
+    workers = cfg.workers or len(os.sched_getaffinity(0))
+    work = partial(_split_job, template=template, cfg=cfg, fruit=fruit, margin=margin)
+    if workers <= 1 or len(jobs) < POOL_MIN_SPLITS:
+        return [work(job) for job in jobs]
+    # spawn, not fork: the parent may hold torch's thread pools, which a forked child can deadlock on
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        return list(pool.map(work, jobs))
 
 
 def members_of(labels: np.ndarray) -> dict[int, np.ndarray]:
@@ -439,7 +463,13 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
                  if gain > 0 and len(singles) >= SINGLE_SCORE_MIN else 0.0)
     margin = max(cfg.tie_voxels * v, gain * one_fruit)
     params.single_score = one_fruit
-    # 5-6. split, prune
+    # 5. split: an upper bound on k from both measures keeps each search short
+    k_caps = {j: int(min(cfg.max_k, max(2, math.ceil(max(vol / template_volume if template_volume > 0 else 0.0,
+                                                          ext / single_extent) * K_CAP_MARGIN) + 1)))
+              for j, _, vol, ext, test in groups if test == MULTI}
+    jobs = [(kept[idx], k_caps[j]) for j, idx, _, _, test in groups if test == MULTI]
+    splits = iter(split_clusters(jobs, template, cfg, fruit, margin))
+    # 6. prune, and the clusters in label order
     centres, clusters = [], []
     out_labels = np.full(len(pts), -1)  # per counted point: index into clusters
     for j, idx, vol, ext, test in groups:
@@ -449,10 +479,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
             out_labels[keep[idx]] = len(clusters) - 1
             continue
         if test == MULTI:
-            # upper bound on k from both measures keeps the search short
-            ratio = vol / template_volume if template_volume > 0 else 0.0
-            k_cap = int(min(cfg.max_k, max(2, math.ceil(max(ratio, ext / single_extent) * K_CAP_MARGIN) + 1)))
-            k, c, score, _ = split_cluster(p, template, cfg, fruit, margin, k_cap)
+            k, c, score, _ = next(splits)
             kind = MULTI if k > 1 else (MERGED if j in merged else SINGLE)
         else:
             k, c, score = 1, fruit_centre(p, fill, r_lo, r_hi)[None], math.nan

@@ -64,7 +64,9 @@ class CountConfig:
     min_points: int = 8  # clusters with fewer points are pruned
     # 5. split by agglomerative clustering, k chosen by symmetric Hausdorff to k templates
     max_k: int = 6
-    min_separation_radii: float = 1.5  # two fruit centres are at least this far apart (non-overlap)
+    min_separation_radii: float = 1.5  # two fruit centres are at least this far apart (non-overlap), in r_lo
+    # ... for solids: two centroids of one blurred fruit's halves lie 0.7-1.35 r apart, touching fruit's ~2 r
+    min_separation_radii_solid: float = 1.7
     hausdorff_percentile: float = 95.0  # robust Hausdorff: this percentile of the distances, not the max
     tie_voxels: float = 0.5  # a larger k must beat a smaller one by this many voxels
     # ... and by this share of one fruit's own score (the median over clusters that hold one fruit). A solid's
@@ -73,5 +75,6 @@ class CountConfig:
     # and a gain there only stops real splits (experiments/results/recall.md)
     split_gain_solid: float = 0.5
     split_gain_surface: float = 0.0
+    workers: int = 0  # processes that split clusters (0: one per CPU this process may use; 1: none)
     # size estimation when the fruit radius is unknown
     estimate_min_points: int = 30  # clusters used for the estimate need this many points
