@@ -1,11 +1,14 @@
 """Benchmark of the splatting backend: training-step time vs number of Gaussians and resolution, and a full fit.
 
     python experiments/bench_splat.py steps [--checkpoint model.pt] [--sizes 5000 20000 40000] [--res 64 128 256]
+                                            [--kernels torch c]
     python experiments/bench_splat.py fit [--repeats 3] [overrides for fruitsplat.config.compose ...]
 
 `steps` times one training step (render + loss + backward + Adam) on views of the default scene, with the
 Gaussians of a trained checkpoint randomly subsampled to each size (a sparser model is less opaque,
-so the small sizes are pessimistic); without a checkpoint, the SfM initialisation is used.
+so the small sizes are pessimistic); without a checkpoint, the SfM initialisation is used. With several
+`--kernels` (backend.raster.kernel: torch = the pure-torch compositing, c = the compiled kernel) every view is
+stepped with each in turn, so the ratio is measured side by side on the same views and Gaussians.
 `fit` fits the default scene from scratch and reports fit seconds, held-out PSNR / fruit IoU, the
 Gaussian count and peak memory (medians over the repeats). Both write splat_*.md / .json under
 experiments/results/.
@@ -51,19 +54,21 @@ def step_times(args, conf, capture) -> list[dict]:
         backend.gaussians.make_optimizers(backend.cfg.lr, 1.0)
         for res in args.res:
             cap = model_cap.downscaled(max(1, capture.width // res))
-            times = []
+            times = {k: [] for k in args.kernels}
             for i in range(args.views):
                 cam = view_camera(cap.cameras, i, backend.device)
                 target = torch.from_numpy(cap.image(i))
-                t0 = time.perf_counter()
-                rgb, fruit, _, _, proj = backend._render(cam, 0, torch.zeros(3))
-                loss = (rgb - target).abs().mean() + 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], 11).mean()
-                backend.gaussians.zero_grad()
-                loss.backward()
-                backend.gaussians.step()
-                times.append(time.perf_counter() - t0)
-            rows.append({"gaussians": len(backend.gaussians), "resolution": cap.width,
-                         "step_s": statistics.median(times), "visible": len(proj.ids)})
+                for k in args.kernels:
+                    backend.cfg.raster.kernel = k
+                    t0 = time.perf_counter()
+                    rgb, fruit, _, _, proj = backend._render(cam, 0, torch.zeros(3))
+                    loss = (rgb - target).abs().mean() + 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], 11).mean()
+                    backend.gaussians.zero_grad()
+                    loss.backward()
+                    backend.gaussians.step()
+                    times[k].append(time.perf_counter() - t0)
+            rows.append({"gaussians": len(backend.gaussians), "resolution": cap.width, "visible": len(proj.ids),
+                         **{f"step_s_{k}": statistics.median(t) for k, t in times.items()}})
             print(rows[-1], flush=True)
     return rows
 
@@ -89,6 +94,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[5000, 10000, 20000, 40000])
     ap.add_argument("--res", type=int, nargs="+", default=[64, 128, 256])
     ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--kernels", nargs="+", default=["auto"], choices=["auto", "torch", "c"])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
@@ -102,9 +108,16 @@ def main() -> None:
     if args.mode == "steps":
         rows = step_times(args, conf, capture)
         lines = ["# Splatting: one training step vs Gaussians and resolution\n", head,
-                 "Median over views of render + L1/SSIM loss + backward + Adam.\n",
-                 "| Gaussians | resolution | visible | s / step |", "| --- | --- | --- | --- |"]
-        lines += [f"| {r['gaussians']} | {r['resolution']}² | {r['visible']} | {r['step_s']:.3f} |" for r in rows]
+                 "Median over views of render + L1/SSIM loss + backward + Adam, per compositing kernel "
+                 "(`backend.raster.kernel`; with several, each view is stepped with each in turn).\n",
+                 "| Gaussians | resolution | visible | " + " | ".join(f"s / step ({k})" for k in args.kernels)
+                 + (f" | {args.kernels[0]} / {args.kernels[-1]} |" if len(args.kernels) > 1 else " |"),
+                 "| --- | --- | --- | " + " | ".join("---" for _ in args.kernels) + (" | --- |" if len(args.kernels) > 1 else " |")]
+        for r in rows:
+            cells = [f"{r[f'step_s_{k}']:.3f}" for k in args.kernels]
+            if len(args.kernels) > 1:
+                cells.append(f"{r[f'step_s_{args.kernels[0]}'] / r[f'step_s_{args.kernels[-1]}']:.2f}")
+            lines.append(f"| {r['gaussians']} | {r['resolution']}² | {r['visible']} | " + " | ".join(cells) + " |")
         name, payload = "splat_steps", rows
     else:
         runs = fit_runs(args, conf, capture)

@@ -17,3 +17,15 @@ def test_conf_dir_is_found():
 
     assert (conf_dir() / "config.yaml").is_file()
     assert (conf_dir() / "data" / "folder.yaml").is_file()
+
+
+def test_every_c_source_ships_as_package_data():
+    """kernel.py compiles composite.c on first use: a wheel without it would fall back to the slow path everywhere."""
+    from fnmatch import fnmatch
+
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    sources = list((ROOT / "fruitsplat").rglob("*.c"))
+    assert sources
+    for src in sources:
+        package = ".".join(src.parent.relative_to(ROOT).parts)
+        assert any(fnmatch(src.name, pattern) for pattern in data.get(package, [])), src

@@ -5,8 +5,11 @@ import math
 import pytest
 import torch
 
+from fruitsplat.backends.splat import kernel
 from fruitsplat.backends.splat.rasterize import Camera, RasterSettings, project, quat_to_rotmat, rasterize
 
+HAS_CC = kernel._compiler() is not None
+C_PATH = pytest.param("c", marks=pytest.mark.skipif(not HAS_CC, reason="no C compiler"))
 
 
 @pytest.fixture(autouse=True)
@@ -79,12 +82,14 @@ def fast_render(means, quats, scales, opacities, feats, cam, s, n_geom, backgrou
     return rasterize(proj, feats.index_select(0, proj.ids), cam, s, n_geom, background)
 
 
+@pytest.mark.parametrize("path", ["torch", C_PATH])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("block,depth_stage,t_min", [(4, 32, 1e-4), (5, 32, 1e-4), (4, 1, 0.05)])
-def test_forward_and_gradients_match_dense_reference(seed, block, depth_stage, t_min):
-    """depth_stage=1 makes pass 1 walk the rows in many stages; t_min=0.05 saturates many pixels, so
-    early termination and closing saturated blocks both matter."""
-    s = RasterSettings(block=block, depth_stage=depth_stage, t_min=t_min)
+def test_forward_and_gradients_match_dense_reference(seed, block, depth_stage, t_min, path):
+    """Both compositing paths: the pure-torch one and the compiled kernel. depth_stage=1 makes the torch path's
+    pass 1 walk the rows in many stages; t_min=0.05 saturates many pixels, so early termination and closing
+    saturated blocks both matter."""
+    s = RasterSettings(block=block, depth_stage=depth_stage, t_min=t_min, kernel=path)
     n_geom = 3
     background = torch.tensor([0.2, 0.4, 0.6, 0.0, 0.0])
     leaves = [t.clone().requires_grad_(True) for t in random_problem(seed)[:5]]
@@ -158,3 +163,78 @@ def test_float32_alpha_stays_exact_for_long_gaussians_far_from_their_mean_on_a_4
     _, alpha32 = fast_render(*(t.float() for t in args), cam32, s, 3, torch.zeros(4, dtype=torch.float32))
     assert float(alpha_ref.max()) > 0.05
     assert float((alpha32.double() - alpha_ref).abs().max()) < 1e-5 * float(alpha_ref.max())
+
+
+def crowded_problem(n=3000, seed=0):
+    """A float32 view the size of a training crop with thousands of overlapping Gaussians: long blocks, saturated
+    pixels, Gaussians on the alpha clamp."""
+    g = torch.Generator().manual_seed(seed)
+    means = (torch.rand(n, 3, generator=g) - 0.5) * torch.tensor([2.0, 2.0, 1.0]) + torch.tensor([0.0, 0.0, 3.0])
+    quats = torch.randn(n, 4, generator=g)
+    scales = torch.exp(torch.randn(n, 3, generator=g) * 0.6 - 2.6)
+    opacities = torch.rand(n, generator=g) * 0.98 + 0.01
+    feats = torch.rand(n, 5, generator=g)
+    cam = Camera(torch.eye(3).float(), torch.zeros(3).float(), fx=70.0, fy=70.0, cx=48.0, cy=40.0, width=96, height=80)
+    return [t.float() for t in (means, quats, scales, opacities, feats)], cam
+
+
+def test_kernel_matches_torch_path_in_float32_on_a_crowded_view():
+    """The trainer's case: float32 tensors, thousands of Gaussians per view. Both paths form the same float64
+    coefficients; they differ only in where float32 rounding happens."""
+    if not HAS_CC:
+        pytest.skip("no C compiler")
+    leaves, cam = crowded_problem()
+    bg = torch.tensor([0.1, 0.2, 0.3, 0.0, 0.0], dtype=torch.float32)
+    w = torch.rand(cam.height, cam.width, 5, generator=torch.Generator().manual_seed(1)).float()
+    out = {}
+    for path in ("torch", "c"):
+        params = [t.clone().requires_grad_(True) for t in leaves]
+        img, alpha = fast_render(*params, cam, RasterSettings(kernel=path), 3, bg)
+        loss = (img * w).sum() + alpha.sum()
+        out[path] = (img.detach(), alpha.detach(), torch.autograd.grad(loss, params))
+    assert float(out["torch"][1].mean()) > 0.5, "the view should be mostly covered"
+    torch.testing.assert_close(out["c"][0], out["torch"][0], atol=2e-5, rtol=1e-4)
+    torch.testing.assert_close(out["c"][1], out["torch"][1], atol=2e-5, rtol=1e-4)
+    for name, gc, gt in zip(("means", "quats", "scales", "opacities", "features"), out["c"][2], out["torch"][2]):
+        scale = float(gt.abs().max())
+        assert scale > 0, name
+        assert float((gc - gt).abs().max()) < 1e-3 * scale, name
+
+
+def test_without_a_compiler_auto_renders_with_torch_and_c_says_why(monkeypatch, tmp_path, capfd):
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setenv("FRUITSPLAT_CACHE", str(tmp_path))
+    kernel.load.cache_clear()
+    try:
+        means, quats, scales, opacities, feats, cam = random_problem(0)
+        auto, _ = fast_render(means, quats, scales, opacities, feats, cam, RasterSettings(kernel="auto"), 3, None)
+        torch_img, _ = fast_render(means, quats, scales, opacities, feats, cam, RasterSettings(kernel="torch"), 3, None)
+        assert torch.equal(auto, torch_img)
+        assert "no C compiler found" in capfd.readouterr().err
+        with pytest.raises(RuntimeError, match="backend.raster.kernel=c"):
+            fast_render(means, quats, scales, opacities, feats, cam, RasterSettings(kernel="c"), 3, None)
+        assert not list(tmp_path.rglob("*.so"))
+    finally:
+        kernel.load.cache_clear()
+
+
+@pytest.mark.skipif(not HAS_CC, reason="no C compiler")
+def test_an_edited_kernel_source_is_rebuilt_not_reused(monkeypatch, tmp_path):
+    """The library is cached by a digest of its source: a changed kernel must never load the old build."""
+    source = tmp_path / "composite.c"
+    source.write_text(kernel.SOURCE.read_text())
+    monkeypatch.setattr(kernel, "SOURCE", source)
+    monkeypatch.setenv("FRUITSPLAT_CACHE", str(tmp_path / "cache"))
+    kernel.load.cache_clear()
+    try:
+        assert kernel.load() is not None
+        first = set((tmp_path / "cache" / "kernels").glob("*.so"))
+        kernel.load.cache_clear()
+        assert kernel.load() is not None and set((tmp_path / "cache" / "kernels").glob("*.so")) == first  # reused
+        source.write_text(source.read_text() + "\n/* edited */\n")
+        kernel.load.cache_clear()
+        assert kernel.load() is not None
+        assert len(set((tmp_path / "cache" / "kernels").glob("*.so")) - first) == 1
+        assert not list((tmp_path / "cache" / "kernels").glob(".*"))  # no temporary left behind
+    finally:
+        kernel.load.cache_clear()

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch.profiler import record_function  # named scopes for experiments/profile_run.py; ~1 µs when off
 
+from fruitsplat.backends.splat import kernel
+
 
 @dataclass
 class Camera:
@@ -45,6 +47,10 @@ class RasterSettings:
     t_min: float = 1e-4  # a pixel stops compositing once its transmittance is below this
     fov_clamp: float = 1.3  # x/z, y/z are clamped to this multiple of the half field of view in the Jacobian
     depth_stage: int = 32  # pass 1 walks each block's rows in stages of this many, then doubling
+    # compositing on CPU tensors: "auto" = the compiled kernel (kernel.py) where a C compiler builds it, else the
+    # pure-torch path; "torch" = always the pure-torch path (the reference the kernel is tested against); "c" = the
+    # kernel or an error
+    kernel: str = "auto"
 
 
 @dataclass
@@ -307,6 +313,65 @@ def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSe
                      _cols(torch.cat(trans_out, 1), order), t_final)
 
 
+KERNEL_SCRATCH = 1 << 26  # doubles (512 MB): the backward's per-thread gradient copies stay under this
+
+
+def _ptr(t: torch.Tensor) -> int:
+    return t.data_ptr()
+
+
+class _KernelComposite(torch.autograd.Function):
+    """What `_live_terms` + `_Composite` compute, in one compiled pass per block (composite.c), in float64.
+
+    Takes the projected Gaussians themselves, means2d (V, 2), conics (V, 3), opacities (V,), feats (V, C), and every
+    binned row: gauss (R,) and start (n_blocks + 1), the first row of each block. There is no pass 1: the kernel
+    stops a pixel where its transmittance falls below t_min and a block where all of its pixels have, and nothing
+    R-sized is kept for the backward but the rows themselves. Returns (C, P, n_blocks) features and
+    (P, n_blocks) t_final.
+    """
+
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, feats, gauss, start, background, nbx: int, B: int, n_geom: int,
+                s: RasterSettings, lib):
+        n_blocks, C = len(start) - 1, feats.shape[1]
+        out = torch.empty(C, B * B, n_blocks, dtype=torch.float64)
+        t_final = torch.empty(B * B, n_blocks, dtype=torch.float64)
+        end = torch.empty(B * B, n_blocks, dtype=torch.int64)
+        lib.fs_composite_forward(nbx, n_blocks // nbx, B, C, _ptr(means2d), _ptr(conics), _ptr(opacities), _ptr(feats),
+                                 _ptr(gauss), _ptr(start), _ptr(background), s.alpha_min, s.alpha_max, s.t_min,
+                                 _ptr(out), _ptr(t_final), _ptr(end), torch.get_num_threads())
+        ctx.save_for_backward(means2d, conics, opacities, feats, gauss, start, background, t_final, end)
+        ctx.args = (nbx, B, n_geom, s, lib)
+        return out, t_final
+
+    @staticmethod
+    def backward(ctx, g_out, g_final):
+        means2d, conics, opacities, feats, gauss, start, background, t_final, end = ctx.saved_tensors
+        nbx, B, n_geom, s, lib = ctx.args
+        n_blocks, (V, C) = len(start) - 1, feats.shape
+        g_out = torch.zeros(C, B * B, n_blocks, dtype=torch.float64) if g_out is None else g_out.double().contiguous()
+        g_final = None if g_final is None else g_final.double().contiguous()
+        grads = [torch.empty_like(t) for t in (means2d, conics, opacities, feats)]
+        # each thread sums into a (V, 6 + C) copy of its own: at most KERNEL_SCRATCH doubles in all
+        threads = max(1, min(torch.get_num_threads(), KERNEL_SCRATCH // max(V * (6 + C), 1)))
+        if lib.fs_composite_backward(nbx, n_blocks // nbx, B, C, n_geom, V, _ptr(means2d), _ptr(conics),
+                                     _ptr(opacities), _ptr(feats), _ptr(gauss), _ptr(start), _ptr(background),
+                                     s.alpha_min, s.alpha_max, _ptr(t_final), _ptr(end), _ptr(g_out),
+                                     0 if g_final is None else _ptr(g_final), *(_ptr(g) for g in grads), threads):
+            raise MemoryError("the compositing kernel's backward could not allocate its scratch memory")
+        return (*grads, None, None, None, None, None, None, None, None)
+
+
+def _composite_kernel(settings: RasterSettings, features: torch.Tensor):
+    """The compiled kernel when `settings.kernel` asks for it and the features are on the CPU, else None."""
+    if settings.kernel == "torch" or features.device.type != "cpu":
+        return None
+    lib = kernel.load()
+    if lib is None and settings.kernel == "c":
+        raise RuntimeError("backend.raster.kernel=c: the compositing kernel could not be built (see the line above)")
+    return lib
+
+
 def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: RasterSettings, n_geom: int,
               background: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Composite the projected Gaussians' features front to back.
@@ -321,6 +386,17 @@ def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: Ra
     with record_function("fs/bin"):
         bins = bin_gaussians(proj, W, H, B)
     dev, dt = features.device, features.dtype
+    lib = _composite_kernel(settings, features)
+    if lib is not None:
+        with record_function("fs/composite"):
+            n_blocks = bins.nbx * bins.nby
+            start = torch.zeros(n_blocks + 1, dtype=torch.int64)
+            torch.cumsum(torch.bincount(bins.block, minlength=n_blocks), 0, out=start[1:])
+            out, t_final = _KernelComposite.apply(
+                *(t.double().contiguous() for t in (proj.means2d, proj.conics, proj.opacities, features)),
+                bins.gaussian.contiguous(), start, background.double().contiguous(), bins.nbx, B, n_geom, settings, lib)
+            out, t_final = out.to(dt), t_final.to(dt)
+        return _to_image(out, t_final, bins, B, W, H)
     basis = _pixel_basis(B, dt, dev)
     with record_function("fs/live_terms"):
         terms = _live_terms(proj, bins, basis, settings)
@@ -329,7 +405,13 @@ def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: Ra
         coefs = _exponent_coefs(proj.means2d, proj.conics, proj.opacities, g, blk, bins.nbx, B)
         out, t_final = _Composite.apply(coefs, features, g, blk, terms.live, terms.trans, terms.t_final, basis,
                                         n_geom, background, settings.alpha_max)
-    # (C, P, n_blocks) -> (H, W, C), cropping the blocks' overhang past the image edge
+    return _to_image(out, t_final, bins, B, W, H)
+
+
+def _to_image(out, t_final, bins: Binning, B: int, W: int, H: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(C, P, n_blocks) features, (P, n_blocks) t_final -> (H, W, C) image, (H, W) alpha, cropping the blocks'
+    overhang past the image edge."""
+    n_ch = out.shape[0]
     img = out.reshape(n_ch, B, B, bins.nby, bins.nbx).permute(3, 1, 4, 2, 0).reshape(bins.nby * B, bins.nbx * B, n_ch)
     alpha = 1 - t_final.reshape(B, B, bins.nby, bins.nbx).permute(2, 0, 3, 1).reshape(bins.nby * B, bins.nbx * B)
     return img[:H, :W], alpha[:H, :W]
