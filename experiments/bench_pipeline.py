@@ -2,9 +2,11 @@
 
     python experiments/bench_pipeline.py [--backends nerf ...] [--repeats 3] [--tag NAME] [overrides ...]
     python experiments/bench_pipeline.py --runs RUN_DIR ... [--tag NAME]   # summarise finished runs
+    python experiments/bench_ab.py OLD_REF -- experiments/bench_pipeline.py --backends splat --repeats 1 --json --out DIR
 
 Each repeat fits from scratch (reuse=false) in a fresh process, so peak memory is per run. Medians over
-the repeats go to experiments/results/pipeline[_NAME].md and .json (e.g. --tag color segment=color).
+the repeats go to experiments/results/pipeline[_NAME].md and .json (e.g. --tag color segment=color). --json adds a
+last stdout line of the medians as one flat JSON object (`<backend>_<figure>`), which bench_ab.py compares.
 """
 
 from __future__ import annotations
@@ -70,6 +72,7 @@ def main() -> None:
                     help="summarise these finished run directories (their metrics.json) instead of running")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     ap.add_argument("--tag", default="", help="suffix of the result files")
+    ap.add_argument("--json", action="store_true", help="end with one JSON line of the medians (for bench_ab.py)")
     args = ap.parse_args()
     command = "python " + " ".join(sys.argv)
     if args.runs:
@@ -83,6 +86,12 @@ def main() -> None:
             table = {b: summarise([one_run(b, args.overrides, Path(tmp)) for _ in range(args.repeats)])
                      for b in args.backends}
     write_tables(table, args.out, "pipeline" + (f"_{args.tag}" if args.tag else ""), command)
+    if args.json:
+        flat = {}
+        for b, r in table.items():
+            flat.update({f"{b}_{s}_s": v for s, v in r["stage_s"].items() if v is not None})
+            flat.update({f"{b}_{k}": r[k] for k in ("total_s", "peak_rss_mb", "f1", "count")})
+        print(json.dumps(flat))
 
 
 if __name__ == "__main__":
