@@ -37,9 +37,11 @@ def checkout(ref: str, where: Path) -> tuple[Path, str]:
 
 
 def run_side(tree: Path, script: list[str]) -> dict:
-    """One fresh process with `tree` first on the path; its last stdout line as JSON."""
+    """One fresh process with `tree` first on the path and as its working directory (a `python -m fruitsplat`
+    that SCRIPT starts would otherwise import the package of the folder it runs in); its last stdout line as JSON."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    out = subprocess.run([sys.executable, *script], cwd=REPO, env=env, check=True, capture_output=True, text=True)
+    out = subprocess.run([sys.executable, str((REPO / script[0]).resolve()), *script[1:]], cwd=tree, env=env,
+                         check=True, capture_output=True, text=True)
     lines = [line for line in out.stdout.splitlines() if line.strip()]
     if not lines:
         raise SystemExit(f"bench_ab: {script[0]} printed nothing; its stderr ends:\n{out.stderr[-2000:]}")
