@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from fruitsplat.backends.splat import kernel
-from fruitsplat.backends.splat.rasterize import Camera, RasterSettings, project, quat_to_rotmat, rasterize
+from fruitsplat.backends.splat.rasterize import (Camera, RasterSettings, bin_gaussians, project, quat_to_rotmat,
+                                                  rasterize)
 
 HAS_CC = kernel._compiler() is not None
 C_PATH = pytest.param("c", marks=pytest.mark.skipif(not HAS_CC, reason="no C compiler"))
@@ -199,6 +200,19 @@ def test_kernel_matches_torch_path_in_float32_on_a_crowded_view():
         scale = float(gt.abs().max())
         assert scale > 0, name
         assert float((gc - gt).abs().max()) < 1e-3 * scale, name
+
+
+@pytest.mark.skipif(not HAS_CC, reason="no C compiler")
+@pytest.mark.parametrize("block", [4, 5])
+def test_kernel_binning_gives_the_torch_binnings_rows_in_the_same_order(block):
+    leaves, cam = crowded_problem()
+    proj = project(*leaves[:4], cam, RasterSettings())
+    ref = bin_gaussians(proj, cam.width, cam.height, block)
+    fast = bin_gaussians(proj, cam.width, cam.height, block, kernel.load())
+    assert len(ref.gaussian) > 10 * len(proj.ids)  # many blocks per Gaussian
+    assert torch.equal(fast.gaussian, ref.gaussian) and torch.equal(fast.block, ref.block)
+    counts = torch.bincount(ref.block, minlength=ref.nbx * ref.nby)
+    assert torch.equal(fast.start, torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)]))
 
 
 def test_without_a_compiler_auto_renders_with_torch_and_c_says_why(monkeypatch, tmp_path, capfd):

@@ -168,3 +168,31 @@ int fs_composite_backward(int64_t nbx, int64_t nby, int64_t B, int64_t C, int64_
     free(scratch);
     return 0;
 }
+
+/* Binning: V Gaussians in depth order (order[v] is the v-th nearest), each with its block rectangle
+ * rect[v] = (bx0, bx1, by0, by1), inclusive -> every (Gaussian, block) row, sorted by block and front to back within
+ * a block: a counting sort, O(rows), stable in depth. start (nb + 1) must be zero on entry; gauss and block hold
+ * one entry per row. Returns 0, or -1 where the scratch memory could not be had. */
+int fs_bin(int64_t V, int64_t nbx, int64_t nb, const int64_t *order, const int64_t *rect, int64_t *start,
+           int64_t *gauss, int64_t *block) {
+    for (int64_t v = 0; v < V; v++) {
+        const int64_t *q = rect + 4 * v;
+        for (int64_t by = q[2]; by <= q[3]; by++)
+            for (int64_t bx = q[0]; bx <= q[1]; bx++) start[by * nbx + bx + 1]++;
+    }
+    for (int64_t b = 0; b < nb; b++) start[b + 1] += start[b];
+    int64_t *next = malloc((size_t)(nb > 0 ? nb : 1) * sizeof(int64_t));
+    if (!next) return -1;
+    for (int64_t b = 0; b < nb; b++) next[b] = start[b];
+    for (int64_t v = 0; v < V; v++) {
+        const int64_t *q = rect + 4 * v;
+        for (int64_t by = q[2]; by <= q[3]; by++)
+            for (int64_t bx = q[0]; bx <= q[1]; bx++) {
+                const int64_t b = by * nbx + bx, r = next[b]++;
+                gauss[r] = order[v];
+                block[r] = b;
+            }
+    }
+    free(next);
+    return 0;
+}

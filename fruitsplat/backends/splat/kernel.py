@@ -30,6 +30,7 @@ OPENMP = ["-fopenmp"]  # dropped where the compiler has no OpenMP (the kernel th
 _i64, _f64, _ptr = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
 _FORWARD = [_i64, _i64, _i64, _i64, *[_ptr] * 7, _f64, _f64, _f64, _ptr, _ptr, _ptr, ctypes.c_int]
 _BACKWARD = [_i64, _i64, _i64, _i64, _i64, _i64, *[_ptr] * 7, _f64, _f64, *[_ptr] * 8, ctypes.c_int]
+_BIN = [_i64, _i64, _i64, *[_ptr] * 5]
 
 
 def kernel_dir() -> Path:
@@ -84,4 +85,5 @@ def load() -> ctypes.CDLL | None:
         return None
     lib.fs_composite_forward.argtypes, lib.fs_composite_forward.restype = _FORWARD, None
     lib.fs_composite_backward.argtypes, lib.fs_composite_backward.restype = _BACKWARD, ctypes.c_int
+    lib.fs_bin.argtypes, lib.fs_bin.restype = _BIN, ctypes.c_int
     return lib

@@ -17,6 +17,13 @@ from torch.profiler import record_function  # named scopes for experiments/profi
 from fruitsplat.backends.splat import kernel
 
 
+KERNEL_SCRATCH = 1 << 26  # doubles (512 MB): the backward's per-thread gradient copies stay under this
+
+
+def _ptr(t: torch.Tensor) -> int:
+    return t.data_ptr()
+
+
 @dataclass
 class Camera:
     """One pinhole view: world -> camera rotation/translation (OpenCV axes) and intrinsics in pixels."""
@@ -134,11 +141,13 @@ class Binning:
     block: torch.Tensor  # (R,) block index, row-major over the (nby, nbx) block grid
     nbx: int
     nby: int
+    start: torch.Tensor | None = None  # (nbx * nby + 1,) first row of each block, where the kernel binned
 
 
 @torch.no_grad()
-def bin_gaussians(proj: Projected, width: int, height: int, block: int) -> Binning:
-    """Every (Gaussian, block) pair whose block meets the Gaussian's extent box, depth-sorted per block."""
+def bin_gaussians(proj: Projected, width: int, height: int, block: int, lib=None) -> Binning:
+    """Every (Gaussian, block) pair whose block meets the Gaussian's extent box, depth-sorted per block; by the
+    compiled counting sort where `lib` (kernel.load()) is given, the same rows in the same order."""
     nbx, nby = math.ceil(width / block), math.ceil(height / block)
     order = torch.argsort(proj.depths)
     m, e = proj.means2d.detach().index_select(0, order), proj.extents.index_select(0, order)
@@ -146,6 +155,14 @@ def bin_gaussians(proj: Projected, width: int, height: int, block: int) -> Binni
     bx1 = torch.floor((m[:, 0] + e[:, 0]) / block).clamp(0, nbx - 1).long()
     by0 = torch.floor((m[:, 1] - e[:, 1]) / block).clamp(0, nby - 1).long()
     by1 = torch.floor((m[:, 1] + e[:, 1]) / block).clamp(0, nby - 1).long()
+    if lib is not None:
+        rect = torch.stack([bx0, bx1, by0, by1], 1).contiguous()
+        n_rows = int(((bx1 - bx0 + 1) * (by1 - by0 + 1)).sum())
+        start = torch.zeros(nbx * nby + 1, dtype=torch.int64)
+        gauss, blk = torch.empty(n_rows, dtype=torch.int64), torch.empty(n_rows, dtype=torch.int64)
+        if lib.fs_bin(len(order), nbx, nbx * nby, _ptr(order), _ptr(rect), _ptr(start), _ptr(gauss), _ptr(blk)):
+            raise MemoryError("the binning kernel could not allocate its scratch memory")
+        return Binning(gauss, blk, nbx, nby, start)
     wx = bx1 - bx0 + 1
     counts = wx * (by1 - by0 + 1)
     g = torch.repeat_interleave(torch.arange(len(order), device=m.device), counts)
@@ -313,13 +330,6 @@ def _live_terms(proj: Projected, bins: Binning, basis: torch.Tensor, s: RasterSe
                      _cols(torch.cat(trans_out, 1), order), t_final)
 
 
-KERNEL_SCRATCH = 1 << 26  # doubles (512 MB): the backward's per-thread gradient copies stay under this
-
-
-def _ptr(t: torch.Tensor) -> int:
-    return t.data_ptr()
-
-
 class _KernelComposite(torch.autograd.Function):
     """What `_live_terms` + `_Composite` compute, in one compiled pass per block (composite.c), in float64.
 
@@ -383,18 +393,15 @@ def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: Ra
     B, W, H = settings.block, cam.width, cam.height
     n_ch = features.shape[1]
     background = torch.zeros(n_ch, dtype=features.dtype, device=features.device) if background is None else background
-    with record_function("fs/bin"):
-        bins = bin_gaussians(proj, W, H, B)
-    dev, dt = features.device, features.dtype
     lib = _composite_kernel(settings, features)
+    with record_function("fs/bin"):
+        bins = bin_gaussians(proj, W, H, B, lib)
+    dev, dt = features.device, features.dtype
     if lib is not None:
         with record_function("fs/composite"):
-            n_blocks = bins.nbx * bins.nby
-            start = torch.zeros(n_blocks + 1, dtype=torch.int64)
-            torch.cumsum(torch.bincount(bins.block, minlength=n_blocks), 0, out=start[1:])
             out, t_final = _KernelComposite.apply(
                 *(t.double().contiguous() for t in (proj.means2d, proj.conics, proj.opacities, features)),
-                bins.gaussian.contiguous(), start, background.double().contiguous(), bins.nbx, B, n_geom, settings, lib)
+                bins.gaussian, bins.start, background.double().contiguous(), bins.nbx, B, n_geom, settings, lib)
             out, t_final = out.to(dt), t_final.to(dt)
         return _to_image(out, t_final, bins, B, W, H)
     basis = _pixel_basis(B, dt, dev)
