@@ -6,8 +6,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from fruitsplat.backends import Field, fit
+from fruitsplat.backends import Field, fit, kernels
 from fruitsplat.backends.nerf import NerfBackend, NerfConfig, NerfField
+from fruitsplat.backends.nerf.grid import DenseGrid
 from recorders import ListRecorder, interrupted_and_resumed
 from scenes import small_capture
 
@@ -215,3 +216,26 @@ def test_support_test_keeps_points_whose_float32_alpha_rounds_to_one():
     full, _ = export_fruit_cloud(QueryOnly(), roi, export, fruit_radius=0.1)
     assert len(full) > 100
     np.testing.assert_array_equal(fast.points, full.points)
+
+
+@pytest.mark.skipif(kernels.compiler() is None, reason="no C compiler")
+@pytest.mark.parametrize("res,channels", [(7, 1), (16, 4)])
+def test_compiled_grid_lookup_matches_the_gather(res, channels):
+    """Values and table gradients of the compiled lookup equal the index_select path's, with points outside the
+    grid (clamped to its faces), on its corners and on the last cell's far face."""
+    gen = torch.Generator().manual_seed(res)
+    reference, compiled = DenseGrid(res, channels, kernel="torch"), DenseGrid(res, channels, kernel="c")
+    with torch.no_grad():
+        reference.table.normal_(generator=gen)
+        compiled.table.copy_(reference.table)
+    points = torch.rand(5000, 3, generator=gen) * 2.4 - 1.2
+    points[:3] = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [1.0, -1.0, 0.999]])
+    weights = torch.rand(5000, channels, generator=gen)
+    results = []
+    for grid in (reference, compiled):
+        out = grid(points)
+        (out * weights).sum().backward()
+        results.append((out.detach(), grid.table.grad))
+    assert float(results[0][1].abs().max()) > 0
+    torch.testing.assert_close(results[1][0], results[0][0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(results[1][1], results[0][1], atol=1e-4, rtol=1e-5)

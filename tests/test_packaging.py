@@ -20,7 +20,7 @@ def test_conf_dir_is_found():
 
 
 def test_every_c_source_ships_as_package_data():
-    """kernel.py compiles composite.c on first use: a wheel without it would fall back to the slow path everywhere."""
+    """fruitsplat/backends/kernels compiles its .c files on first use: a wheel without it would fall back to the slow path everywhere."""
     from fnmatch import fnmatch
 
     data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]

@@ -5,11 +5,11 @@ import math
 import pytest
 import torch
 
-from fruitsplat.backends.splat import kernel
-from fruitsplat.backends.splat.rasterize import (Camera, RasterSettings, bin_gaussians, project, quat_to_rotmat,
-                                                  rasterize)
+from fruitsplat.backends import kernels
+from fruitsplat.backends.splat.rasterize import (Camera, RasterSettings, bin_gaussians, composite_kernel, project,
+                                                  quat_to_rotmat, rasterize)
 
-HAS_CC = kernel._compiler() is not None
+HAS_CC = kernels.compiler() is not None
 C_PATH = pytest.param("c", marks=pytest.mark.skipif(not HAS_CC, reason="no C compiler"))
 
 
@@ -208,7 +208,7 @@ def test_kernel_binning_gives_the_torch_binnings_rows_in_the_same_order(block):
     leaves, cam = crowded_problem()
     proj = project(*leaves[:4], cam, RasterSettings())
     ref = bin_gaussians(proj, cam.width, cam.height, block)
-    fast = bin_gaussians(proj, cam.width, cam.height, block, kernel.load())
+    fast = bin_gaussians(proj, cam.width, cam.height, block, composite_kernel())
     assert len(ref.gaussian) > 10 * len(proj.ids)  # many blocks per Gaussian
     assert torch.equal(fast.gaussian, ref.gaussian) and torch.equal(fast.block, ref.block)
     counts = torch.bincount(ref.block, minlength=ref.nbx * ref.nby)
@@ -218,7 +218,7 @@ def test_kernel_binning_gives_the_torch_binnings_rows_in_the_same_order(block):
 def test_without_a_compiler_auto_renders_with_torch_and_c_says_why(monkeypatch, tmp_path, capfd):
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     monkeypatch.setenv("FRUITSPLAT_CACHE", str(tmp_path))
-    kernel.load.cache_clear()
+    kernels.load.cache_clear()
     try:
         means, quats, scales, opacities, feats, cam = random_problem(0)
         auto, _ = fast_render(means, quats, scales, opacities, feats, cam, RasterSettings(kernel="auto"), 3, None)
@@ -229,26 +229,27 @@ def test_without_a_compiler_auto_renders_with_torch_and_c_says_why(monkeypatch, 
             fast_render(means, quats, scales, opacities, feats, cam, RasterSettings(kernel="c"), 3, None)
         assert not list(tmp_path.rglob("*.so"))
     finally:
-        kernel.load.cache_clear()
+        kernels.load.cache_clear()
 
 
 @pytest.mark.skipif(not HAS_CC, reason="no C compiler")
 def test_an_edited_kernel_source_is_rebuilt_not_reused(monkeypatch, tmp_path):
-    """The library is cached by a digest of its source: a changed kernel must never load the old build."""
+    """A library is cached by a digest of its source: a changed kernel must never load the old build."""
     source = tmp_path / "composite.c"
-    source.write_text(kernel.SOURCE.read_text())
-    monkeypatch.setattr(kernel, "SOURCE", source)
+    source.write_text((kernels.SOURCES / "composite.c").read_text())
+    monkeypatch.setattr(kernels, "SOURCES", tmp_path)
     monkeypatch.setenv("FRUITSPLAT_CACHE", str(tmp_path / "cache"))
-    kernel.load.cache_clear()
+    built = tmp_path / "cache" / "kernels"
+    kernels.load.cache_clear()
     try:
-        assert kernel.load() is not None
-        first = set((tmp_path / "cache" / "kernels").glob("*.so"))
-        kernel.load.cache_clear()
-        assert kernel.load() is not None and set((tmp_path / "cache" / "kernels").glob("*.so")) == first  # reused
+        assert composite_kernel() is not None
+        first = set(built.glob("*.so"))
+        kernels.load.cache_clear()
+        assert composite_kernel() is not None and set(built.glob("*.so")) == first  # reused
         source.write_text(source.read_text() + "\n/* edited */\n")
-        kernel.load.cache_clear()
-        assert kernel.load() is not None
-        assert len(set((tmp_path / "cache" / "kernels").glob("*.so")) - first) == 1
-        assert not list((tmp_path / "cache" / "kernels").glob(".*"))  # no temporary left behind
+        kernels.load.cache_clear()
+        assert composite_kernel() is not None
+        assert len(set(built.glob("*.so")) - first) == 1
+        assert not list(built.glob(".*"))  # no temporary left behind
     finally:
-        kernel.load.cache_clear()
+        kernels.load.cache_clear()

@@ -50,3 +50,5 @@ class NerfConfig(FitConfig):
     # uniform rays: on the default apple tree, half of them near fruit cost F1 (0.910 -> 0.895; more merged pairs,
     # fruit probability bleeding onto the crown's inside), experiments/results/recall.md
     fruit_share: float = 0.0
+    # grid lookups on CPU: "auto" = compiled (kernels/grid.c) where a C compiler builds it, "torch", "c" (or an error)
+    grid_kernel: str = "auto"

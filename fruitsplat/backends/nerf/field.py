@@ -51,16 +51,16 @@ class NerfField(nn.Module, Field):
         self.cell = float((box_hi - box_lo).max()) / cfg.density_res
         sigma0 = -math.log(1 - cfg.init_alpha) / self.sample_step
         self.density_shift = math.log(math.expm1(sigma0 * self.cell))
-        self.density = DenseGrid(cfg.density_res, 1)
-        self.base_rgb = DenseGrid(cfg.color_res, 3)  # colour logits, view-independent
+        self.density = DenseGrid(cfg.density_res, 1, kernel=cfg.grid_kernel)
+        self.base_rgb = DenseGrid(cfg.color_res, 3, kernel=cfg.grid_kernel)  # colour logits, view-independent
         # optional view-dependent residual: a feature grid + MLP (off on CPU: the MLP dominates a step's cost
         # and diffuse scenes such as trees gain little from it)
         self.feat_channels = cfg.color_channels if cfg.view_dependent else 0
         if cfg.view_dependent:
-            self.color = DenseGrid(cfg.color_res, cfg.color_channels)
+            self.color = DenseGrid(cfg.color_res, cfg.color_channels, kernel=cfg.grid_kernel)
             self.color_mlp = nn.Sequential(nn.Linear(cfg.color_channels + 3, cfg.hidden), nn.ReLU(),
                                            nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 3))
-        self.fruit = DenseGrid(cfg.fruit_res, cfg.fruit_channels)
+        self.fruit = DenseGrid(cfg.fruit_res, cfg.fruit_channels, kernel=cfg.grid_kernel)
         self.fruit_mlp = nn.Sequential(nn.Linear(cfg.fruit_channels + 3 + self.feat_channels, cfg.fruit_hidden), nn.ReLU(),
                                        nn.Linear(cfg.fruit_hidden, 1))
         # The world outside the box (ground, neighbouring trees) lives on coarse grids over a contracted
@@ -69,8 +69,8 @@ class NerfField(nn.Module, Field):
         # contracted length, so every outer cell starts equally transparent.
         self.outer_cell = 4.0 / cfg.outer_res if cfg.outer_res else 0.0
         if cfg.outer_res:
-            self.outer_density = DenseGrid(cfg.outer_res, 1)
-            self.outer_rgb = DenseGrid(cfg.outer_res, 3)
+            self.outer_density = DenseGrid(cfg.outer_res, 1, kernel=cfg.grid_kernel)
+            self.outer_rgb = DenseGrid(cfg.outer_res, 3, kernel=cfg.grid_kernel)
             self.outer_shift = math.log(math.expm1(-math.log(1 - cfg.init_alpha)))
         # What is left (the sky) is a colour per view direction. A small MLP: with enough capacity it could
         # paint a blurred tree onto the sky from 100 viewpoints instead of growing density.

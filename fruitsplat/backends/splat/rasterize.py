@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch.profiler import record_function  # named scopes for experiments/profile_run.py; ~1 µs when off
 
-from fruitsplat.backends.splat import kernel
+from fruitsplat.backends import kernels
+from fruitsplat.backends.kernels import c_int, f64, i64, ptr
 
 
 KERNEL_SCRATCH = 1 << 26  # doubles (512 MB): the backward's per-thread gradient copies stay under this
@@ -54,9 +55,9 @@ class RasterSettings:
     t_min: float = 1e-4  # a pixel stops compositing once its transmittance is below this
     fov_clamp: float = 1.3  # x/z, y/z are clamped to this multiple of the half field of view in the Jacobian
     depth_stage: int = 32  # pass 1 walks each block's rows in stages of this many, then doubling
-    # compositing on CPU tensors: "auto" = the compiled kernel (kernel.py) where a C compiler builds it, else the
-    # pure-torch path; "torch" = always the pure-torch path (the reference the kernel is tested against); "c" = the
-    # kernel or an error
+    # binning and compositing on CPU tensors: "auto" = the compiled kernel (kernels/composite.c) where a C compiler
+    # builds it, else the pure-torch path; "torch" = always the pure-torch path (the reference the kernel is tested
+    # against); "c" = the kernel or an error
     kernel: str = "auto"
 
 
@@ -147,7 +148,7 @@ class Binning:
 @torch.no_grad()
 def bin_gaussians(proj: Projected, width: int, height: int, block: int, lib=None) -> Binning:
     """Every (Gaussian, block) pair whose block meets the Gaussian's extent box, depth-sorted per block; by the
-    compiled counting sort where `lib` (kernel.load()) is given, the same rows in the same order."""
+    compiled counting sort where `lib` (composite_kernel()) is given, the same rows in the same order."""
     nbx, nby = math.ceil(width / block), math.ceil(height / block)
     order = torch.argsort(proj.depths)
     m, e = proj.means2d.detach().index_select(0, order), proj.extents.index_select(0, order)
@@ -372,11 +373,23 @@ class _KernelComposite(torch.autograd.Function):
         return (*grads, None, None, None, None, None, None, None, None)
 
 
+COMPOSITE_SIGNATURES = (  # composite.c's functions, as ctypes declares them
+    ("fs_composite_forward", (i64, i64, i64, i64, *[ptr] * 7, f64, f64, f64, ptr, ptr, ptr, c_int), None),
+    ("fs_composite_backward", (i64, i64, i64, i64, i64, i64, *[ptr] * 7, f64, f64, *[ptr] * 8, c_int), c_int),
+    ("fs_bin", (i64, i64, i64, *[ptr] * 5), c_int),
+)
+
+
+def composite_kernel():
+    """composite.c, loaded (built on first use), or None where no compiler builds it."""
+    return kernels.load("composite", COMPOSITE_SIGNATURES)
+
+
 def _composite_kernel(settings: RasterSettings, features: torch.Tensor):
     """The compiled kernel when `settings.kernel` asks for it and the features are on the CPU, else None."""
     if settings.kernel == "torch" or features.device.type != "cpu":
         return None
-    lib = kernel.load()
+    lib = composite_kernel()
     if lib is None and settings.kernel == "c":
         raise RuntimeError("backend.raster.kernel=c: the compositing kernel could not be built (see the line above)")
     return lib

@@ -1,7 +1,7 @@
 /* Front-to-back alpha compositing of depth-sorted rows per pixel block, forward and backward, in double.
  *
- * The compiled fast path of rasterize.py's `_live_terms` + `_Composite` (same definitions), built by kernel.py
- * with the system C compiler and called through ctypes. A row is one (Gaussian, block) pair; blocks are
+ * The compiled fast path of splat/rasterize.py's `_live_terms` + `_Composite` (same definitions), built by
+ * kernels/__init__.py with the system C compiler and called through ctypes. A row is one (Gaussian, block) pair; blocks are
  * independent, so they run in parallel (OpenMP). Each pixel's alpha is evaluated from the Gaussian's mean and
  * conic directly, so rows that never reach a pixel cost no memory outside this file.
  *
