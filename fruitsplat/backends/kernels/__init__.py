@@ -89,3 +89,14 @@ def load(name: str, signatures: tuple[tuple[str, tuple, object], ...]) -> ctypes
     for function, argtypes, restype in signatures:
         getattr(lib, function).argtypes, getattr(lib, function).restype = list(argtypes), restype
     return lib
+
+
+def pick(mode: str, usable: bool, name: str, signatures: tuple, key: str) -> ctypes.CDLL | None:
+    """The kernel a config key asks for: None for mode "torch" or where the tensors do not suit it (`usable`
+    False), the loaded library for "auto" and "c" where it builds; "c" raises where it does not."""
+    if mode == "torch" or not usable:
+        return None
+    lib = load(name, signatures)
+    if lib is None and mode == "c":
+        raise RuntimeError(f"{key}=c: the {name} kernel could not be built (see the line above)")
+    return lib

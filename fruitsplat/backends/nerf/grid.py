@@ -20,11 +20,6 @@ GRID_SIGNATURES = (  # grid.c's functions, as ctypes declares them
 )
 
 
-def grid_kernel():
-    """grid.c, loaded (built on first use), or None where no compiler builds it."""
-    return kernels.load("grid", GRID_SIGNATURES)
-
-
 class _KernelLookup(torch.autograd.Function):
     """table (res³, C), points (M, 3) float32 -> (M, C); gradients to the table only."""
 
@@ -58,12 +53,7 @@ class DenseGrid(nn.Module):
     def _lib(self, points: torch.Tensor):
         usable = (self.table.device.type == "cpu" and self.table.dtype == torch.float32
                   and points.dtype == torch.float32 and not points.requires_grad)
-        if self.kernel == "torch" or not usable:
-            return None
-        lib = grid_kernel()
-        if lib is None and self.kernel == "c":
-            raise RuntimeError("backend.grid_kernel=c: the grid kernel could not be built (see the line above)")
-        return lib
+        return kernels.pick(self.kernel, usable, "grid", GRID_SIGNATURES, "backend.grid_kernel")
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """points (M, 3) in [-1, 1] (grid corners at ±1) -> (M, C)."""

@@ -387,12 +387,8 @@ def composite_kernel():
 
 def _composite_kernel(settings: RasterSettings, features: torch.Tensor):
     """The compiled kernel when `settings.kernel` asks for it and the features are on the CPU, else None."""
-    if settings.kernel == "torch" or features.device.type != "cpu":
-        return None
-    lib = composite_kernel()
-    if lib is None and settings.kernel == "c":
-        raise RuntimeError("backend.raster.kernel=c: the compositing kernel could not be built (see the line above)")
-    return lib
+    return kernels.pick(settings.kernel, features.device.type == "cpu", "composite", COMPOSITE_SIGNATURES,
+                        "backend.raster.kernel")
 
 
 def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: RasterSettings, n_geom: int,
