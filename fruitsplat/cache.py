@@ -42,8 +42,8 @@ def digest(*parts) -> str:
 
 @functools.lru_cache(maxsize=None)
 def code_version(package: str = "fruitsplat") -> str:
-    """The package version and a digest of its Python sources (`package` may be a subpackage): an edit to the
-    code that made a cached result makes another key."""
+    """The package version and a digest of its sources, Python and the C kernels it compiles (`package` may be a
+    subpackage): an edit to the code that made a cached result makes another key."""
     import importlib
 
     import fruitsplat
@@ -52,7 +52,7 @@ def code_version(package: str = "fruitsplat") -> str:
     root = Path(module.__file__).resolve().parent
     h = _hasher()
     h.update(fruitsplat.__version__.encode())
-    for path in sorted(root.rglob("*.py")):
+    for path in sorted([*root.rglob("*.py"), *root.rglob("*.c")]):
         h.update(str(path.relative_to(root)).encode())
         h.update(path.read_bytes())
     return h.hexdigest()

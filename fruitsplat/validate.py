@@ -183,6 +183,7 @@ RULES = (
     Rule("backend.raster.alpha_max", open_fraction, "an opacity in (0, 1)"),
     Rule("backend.raster.kernel", lambda v: v in ("auto", "torch", "c"), "one of auto, torch, c"),
     Rule("backend.grid_kernel", lambda v: v in ("auto", "torch", "c"), "one of auto, torch, c"),
+    Rule("backend.query_kernel", lambda v: v in ("auto", "torch", "c"), "one of auto, torch, c"),
     Rule("backend.rays_per_step", at_least(1), "an integer >= 1"),
     Rule("backend.samples_per_ray", at_least(2), "an integer >= 2"),
     Rule("backend.lr_grid", positive, "a learning rate > 0"),

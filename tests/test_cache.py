@@ -137,3 +137,19 @@ def test_entry_lock_is_released_when_its_holder_is_killed(tmp_path):
     holder.wait(timeout=30)
     with entry_lock(tmp_path / "entry"):  # would block forever if the lock outlived its holder
         pass
+
+
+def test_an_edited_kernel_source_changes_the_code_version(tmp_path, monkeypatch):
+    """The fits run compiled kernels (fruitsplat/backends/kernels/*.c): a cached fit must not outlive an edit to one."""
+    import shutil
+
+    import fruitsplat.cache
+    from fruitsplat.cache import code_version
+
+    package = tmp_path / "pkg"
+    shutil.copytree(Path(fruitsplat.cache.__file__).parent / "backends" / "kernels", package)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    before = code_version("pkg")
+    (package / "grid.c").write_text((package / "grid.c").read_text() + "\n/* edited */\n")
+    code_version.cache_clear()  # one digest per process, since the code cannot change under a running job
+    assert code_version("pkg") != before

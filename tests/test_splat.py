@@ -132,13 +132,14 @@ def brute_force(field_args, points):
     return dens, (w * fruit).sum(1) / dens.clamp_min(1e-30)
 
 
-def test_query_matches_brute_force_and_is_chunking_invariant():
+@pytest.mark.parametrize("kernel", ["torch", "c"])
+def test_query_matches_brute_force_and_is_chunking_invariant(kernel):
     g = random_gaussians(300, seed=1)
     args = (g.means.detach().double(), g.params["quats"].detach().double(), g.scales.detach().double(),
             g.opacities.detach().double(), g.fruit_prob.detach().double(), torch.rand(300, 3, dtype=torch.float64))
     args[2][:3] *= 30  # a few large Gaussians land on coarser grid levels
     bounds = ROI((-1, -1, -1), (1, 1, 1))
-    field = SplatField(*args, bounds, FieldSettings(chunk_pairs=10_000_000))
+    field = SplatField(*args, bounds, FieldSettings(chunk_pairs=10_000_000, kernel=kernel))
     pts = torch.rand(4000, 3, dtype=torch.float64) * 2.2 - 1.1
     dens, fruit, rgb = field.query(pts)
     ref_d, ref_f = brute_force(args, pts)
@@ -146,10 +147,31 @@ def test_query_matches_brute_force_and_is_chunking_invariant():
     assert float(ref_d[inside].max()) > 1.0
     torch.testing.assert_close(dens[inside], ref_d[inside], rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(fruit[inside & (ref_d > 0)], ref_f[inside & (ref_d > 0)], rtol=1e-7, atol=1e-9)
-    small = SplatField(*args, bounds, FieldSettings(chunk_pairs=97))
+    small = SplatField(*args, bounds, FieldSettings(chunk_pairs=97, kernel=kernel))
     parts = [small.query(c) for c in pts.split(333)]
     for a, b in zip((dens, fruit, rgb), (torch.cat([p[i] for p in parts]) for i in range(3))):
         assert torch.equal(a, b)
+
+
+def test_compiled_query_and_support_match_the_torch_path_in_float32():
+    """What the exporter runs on a trained model (float32 Gaussians, prefiltered, a support test) is the same with
+    the kernel as with the pure-torch path: the kernel sums in float64, so only float32 rounding separates them."""
+    g = random_gaussians(2000, seed=3)
+    args = (g.means.detach(), g.params["quats"].detach(), g.scales.detach() / 2, g.opacities.detach(),
+            g.fruit_prob.detach(), torch.rand(2000, 3))
+    args[2][:20] *= 40
+    bounds = ROI((-1, -1, -1), (1, 1, 1))
+    fields = [SplatField(*args, bounds, FieldSettings(kernel=k)).prefiltered(0.01) for k in ("torch", "c")]
+    pts = torch.rand(20000, 3) * 2.2 - 1.1
+    (d_t, f_t, c_t), (d_c, f_c, c_c) = (f.query(pts) for f in fields)
+    assert d_c.dtype == torch.float32 and float((d_t > 0).float().mean()) > 0.5
+    torch.testing.assert_close(d_c, d_t, rtol=1e-5, atol=1e-6)
+    dense = d_t > 1e-3 * float(d_t.max())
+    torch.testing.assert_close(f_c[dense], f_t[dense], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(c_c[dense], c_t[dense], rtol=1e-4, atol=1e-5)
+    near_t, near_c = (f.fruit_support(pts, 0.8) for f in fields)
+    assert near_c.dtype == torch.bool and 0 < int(near_t.sum()) < len(pts)
+    assert torch.equal(near_c, near_t)
 
 
 def test_empty_space_has_no_density_and_no_fruit():

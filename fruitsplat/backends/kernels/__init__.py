@@ -9,6 +9,7 @@ half-written for the next one.
 
     composite.c  the splat rasterizer's binning and compositing, forward and backward (splat/rasterize.py)
     grid.c       the NeRF's trilinear dense-grid lookup, forward and backward (nerf/grid.py)
+    field.c      the splat field's point query and support test, which the exporter calls (splat/field.py)
 """
 
 from __future__ import annotations

@@ -89,3 +89,6 @@ class SplatConfig(FitConfig):
     query_cell_scale: float = 0.25  # finest lookup cell / the median Gaussian's box width: smaller tests fewer pairs
     query_max_cells: int = 512  # a Gaussian is listed on the finest lookup level where its box meets at most this many cells
     query_level_factor: int = 3  # cell size ratio between lookup levels
+    # the query on CPU tensors: "auto" = the compiled kernel (kernels/field.c) where a C compiler builds it, else the
+    # pure-torch path; "torch" = always the pure-torch path (the reference); "c" = the kernel or an error
+    query_kernel: str = "auto"

@@ -8,7 +8,9 @@ applied to each Gaussian's sigmoid(fruit logit) and colour, divided by the densi
 Gaussians are found through a hierarchy of uniform grids (cells `level_factor`× larger per level): each Gaussian
 is listed in the cells its cutoff box meets on the finest level where that is at most `max_cells`
 cells, and a point meets only the Gaussians of its own cell on each level. Each point's value depends
-on that point alone, so any chunking gives the same result.
+on that point alone, so any chunking gives the same result. On CPU tensors the query and the support test run in a
+compiled kernel (kernels/field.c) where a C compiler builds it: each point walks its cells' Gaussians in one pass,
+with no (point, Gaussian) pair list; the pure-torch path below is the reference it is tested against.
 """
 
 from __future__ import annotations
@@ -18,7 +20,9 @@ from dataclasses import dataclass
 
 import torch
 
+from fruitsplat.backends import kernels
 from fruitsplat.backends.base import Field
+from fruitsplat.backends.kernels import c_int, i64, ptr
 from fruitsplat.backends.splat.rasterize import covariances
 from fruitsplat.capture import ROI
 
@@ -32,6 +36,13 @@ class FieldSettings:
     max_cells: int = 512  # a Gaussian is listed on the finest grid level where its box meets at most this many cells
     level_factor: int = 3  # cell size ratio between grid levels
     cell_scale: float = 0.25  # finest cell edge / the median Gaussian box width
+    kernel: str = "auto"  # "auto": kernels/field.c on CPU where it builds, "torch": the pure-torch path, "c": the kernel
+
+
+FIELD_SIGNATURES = (  # field.c's functions, as ctypes declares them
+    ("fs_field_query", (i64, ptr, i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr, c_int), None),
+    ("fs_field_support", (i64, ptr, i64, ptr, ptr, ptr, ptr, ptr, ptr, c_int), None),
+)
 
 
 class SplatField(Field):
@@ -69,6 +80,7 @@ class SplatField(Field):
         self.lo, self.hi = lo_b, hi_b
         self.levels = self._build_levels(torch.ones(len(keep), dtype=torch.bool, device=means.device))
         self._support: dict[float, list[_Level]] = {}
+        self._packs: dict = {}  # the level lists packed for the kernel, by use
 
     def _build_levels(self, chosen: torch.Tensor) -> list["_Level"]:
         """The grid hierarchy over the bounds, listing the Gaussians where `chosen` (N,) is True."""
@@ -98,6 +110,15 @@ class SplatField(Field):
         if threshold not in self._support:
             self._support[threshold] = self._build_levels(self.fruit >= threshold)
         pts = points.to(self.means)
+        lib = self._lib()
+        if lib is not None:
+            packed = self._packed(("support", threshold), self._support[threshold])
+            pts64 = pts.double().contiguous()  # bound to a name: ctypes reads its memory after this line
+            near = torch.empty(len(pts), dtype=torch.uint8)
+            lib.fs_field_support(len(pts), pts64.data_ptr(), len(packed.cell), packed.cell.data_ptr(),
+                                 packed.dims.data_ptr(), packed.offset.data_ptr(), packed.keys.data_ptr(),
+                                 self._lo64.data_ptr(), near.data_ptr(), torch.get_num_threads())
+            return near.bool()
         near = torch.zeros(len(pts), dtype=torch.bool, device=pts.device)
         for level in self._support[threshold]:
             near |= level.ranges(pts, self.lo)[1] > 0
@@ -109,6 +130,19 @@ class SplatField(Field):
         fruit = self.fruit >= threshold
         return self.means[fruit] - self.half[fruit], self.means[fruit] + self.half[fruit]
 
+    def _lib(self):
+        return kernels.pick(self.settings.kernel, self.means.device.type == "cpu", "field", FIELD_SIGNATURES,
+                            "backend.query_kernel")
+
+    def _packed(self, name, levels: list["_Level"]) -> "_PackedLevels":
+        """`levels` as the kernel reads them, built once per level list; with the float64 copies of the Gaussians."""
+        if name not in self._packs:
+            self._packs[name] = _PackedLevels.of(levels)
+            if not hasattr(self, "_geom64"):
+                self._geom64, self._values64 = self._geom.double().contiguous(), self._values.double().contiguous()
+                self._lo64 = self.lo.double().contiguous()
+        return self._packs[name]
+
     def prefiltered(self, spacing: float) -> "SplatField":
         """The field to sample on a grid of `spacing` (model units): every Gaussian widened by spacing / 2."""
         return SplatField(*self.raw, self._bounds, self.settings, dilation=math.hypot(self.dilation, spacing / 2))
@@ -119,7 +153,17 @@ class SplatField(Field):
         pts = points.to(self.means)
         m = len(pts)
         acc = torch.zeros(m, 5, dtype=pts.dtype, device=pts.device)  # Σw, Σw·fruit, Σw·rgb
-        if self.levels:
+        lib = self._lib()
+        if lib is not None and self.levels:
+            packed = self._packed("query", self.levels)
+            pts64 = pts.double().contiguous()
+            acc64 = torch.empty(m, 5, dtype=torch.float64)
+            lib.fs_field_query(m, pts64.data_ptr(), len(packed.cell), packed.cell.data_ptr(), packed.dims.data_ptr(),
+                               packed.offset.data_ptr(), packed.keys.data_ptr(), packed.members.data_ptr(),
+                               self._lo64.data_ptr(), self._geom64.data_ptr(), self._values64.data_ptr(),
+                               acc64.data_ptr(), torch.get_num_threads())
+            acc = acc64.to(pts.dtype)
+        elif self.levels:
             ranges = [level.ranges(pts, self.lo) for level in self.levels]  # (start, count) per level, (M,) each
             load = torch.cumsum(sum(c for _, c in ranges), 0)
             # consecutive runs of points whose pairs fit in chunk_pairs (a run has at least one point)
@@ -188,3 +232,25 @@ class _Level:
         p = torch.repeat_interleave(torch.arange(len(start), device=start.device), counts)
         k = torch.arange(len(p), device=start.device) - (torch.cumsum(counts, 0) - counts).index_select(0, p)
         return p, self.members.index_select(0, start.index_select(0, p) + k)
+
+
+@dataclass
+class _PackedLevels:
+    """A list of levels concatenated for kernels/field.c: level l's keys and members are [offset[l], offset[l+1])."""
+
+    cell: torch.Tensor  # (L,) float64
+    dims: torch.Tensor  # (L, 3) int64
+    offset: torch.Tensor  # (L + 1,) int64
+    keys: torch.Tensor  # (K,) int64, sorted within each level
+    members: torch.Tensor  # (K,) int64
+
+    @staticmethod
+    def of(levels: list[_Level]) -> "_PackedLevels":
+        sizes = torch.tensor([0] + [len(level.keys) for level in levels], dtype=torch.int64)
+        def cat(parts):
+            return torch.cat(parts).cpu().long().contiguous() if parts else torch.zeros(0, dtype=torch.int64)
+
+        return _PackedLevels(torch.tensor([level.cell for level in levels], dtype=torch.float64),
+                             torch.tensor([level.dims for level in levels], dtype=torch.int64).reshape(-1, 3),
+                             torch.cumsum(sizes, 0), cat([level.keys for level in levels]),
+                             cat([level.members for level in levels]))

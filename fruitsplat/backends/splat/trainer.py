@@ -213,7 +213,8 @@ class SplatBackend(Backend):
         c = self.cfg
         settings = FieldSettings(cutoff=c.query_cutoff, alpha_min=c.raster.alpha_min, alpha_max=c.raster.alpha_max,
                                  chunk_pairs=c.query_chunk, max_cells=c.query_max_cells,
-                                 level_factor=c.query_level_factor, cell_scale=c.query_cell_scale)
+                                 level_factor=c.query_level_factor, cell_scale=c.query_cell_scale,
+                                 kernel=c.query_kernel)
         return SplatField(g.means.detach(), g.params["quats"].detach(), g.scales.detach(), g.opacities.detach(),
                           g.fruit_prob.detach(), rgb, bounds, settings)
 
