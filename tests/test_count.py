@@ -317,10 +317,26 @@ def test_blur_of_a_solid_export_is_not_split_into_more_fruit():
 
 
 def test_splits_in_worker_processes_count_the_same_as_in_one():
-    """The splits are farmed out to processes when there are many; the count must not depend on it."""
+    """The splits are farmed out to processes (count.workers=2 asks for them whatever the amount of work); the
+    count must not depend on it."""
     cloud, _ = nerf_export_clusters()
     fruit = FruitConfig(radius=1.0)
     one, two = (count_fruit(cloud, fruit, CountConfig(workers=w)) for w in (1, 2))
-    assert sum(c.kind == "multi" for c in one.clusters) >= 16  # enough splits for the pool to be used
+    assert sum(c.kind == "multi" for c in one.clusters) >= 16  # many splits, in an order the pool could change
     assert [(c.kind, c.k) for c in one.clusters] == [(c.kind, c.k) for c in two.clusters]
     np.testing.assert_array_equal(one.centres, two.centres)
+
+
+def test_a_small_count_starts_no_worker_processes(monkeypatch):
+    """With count.workers=0 the pool is started only for splits worth more than its start-up (~1 s): a tree of a
+    few dozen touching fruit is split in the calling process."""
+    import fruitsplat.count.cascade as cascade
+
+    def no_pool(*args, **kwargs):
+        raise AssertionError("a worker pool was started for a small count")
+
+    monkeypatch.setattr(cascade, "ProcessPoolExecutor", no_pool)
+    centres, semi = layout([2, 3, 2, 3], R, 0.0, np.random.default_rng(4))
+    result = count_fruit(cloud_from_fruit(centres, semi, V), FruitConfig(radius=R), CountConfig(workers=0))
+    assert sum(c.kind == "multi" for c in result.clusters) >= 2  # there were splits to farm out
+    check(result, centres)

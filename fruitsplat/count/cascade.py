@@ -36,10 +36,18 @@ WARD_SAMPLE = 1500  # points of a cluster the ward tree is built on
 REFINE_STEPS = 3  # sphere k-means iterations after the ward split
 HAUSDORFF_SAMPLE = 4000  # query points per direction of the robust Hausdorff distance
 SPHERE_FIT_MAX_EXTENTS = 2.0  # a fitted radius beyond twice the cluster's half-extent is a fragment's blow-up
+# the fixed-radius sphere refit (a cap too flat or noisy for the algebraic fit) runs on at most this many of the
+# points, since its centre's error from the subsample (~noise / sqrt(2000)) is far below a voxel, and stops once a
+# step is below this share of the radius (~1/100 voxel at 8 voxels per radius): on a shallow cap its Gauss-Newton
+# converges linearly and used to take all 15 iterations for digits no count can see
+SPHERE_REFIT_SAMPLE = 2000
+SPHERE_REFIT_TOLERANCE = 1e-3
 NORMAL_EQUATIONS_MIN_EIG = 1e-8  # smallest / largest eigenvalue of aᵀa the normal equations are trusted with
 K_CAP_MARGIN = 1.5  # fruit counts tried in a split: up to 1.5x what volume and extent suggest, plus one
 SINGLE_SCORE_SAMPLE = 64  # one-fruit clusters scored for the residual a split must beat; their median is stable
-POOL_MIN_SPLITS = 16  # fewer splits than this take less time than starting worker processes (~1 s each)
+# with count.workers=0 the splits go to worker processes only past this many (points x fruit counts tried): they
+# cost ~4 us each, so less work takes less time than starting the workers (~1 s on 2 cores)
+POOL_MIN_WORK = 500_000
 SINGLE_SCORE_MIN = 5  # with fewer one-fruit clusters the residual is unknown and only the tie margin applies
 
 
@@ -152,6 +160,8 @@ def fit_sphere_centre(points: np.ndarray, r_lo: float, r_hi: float) -> np.ndarra
     if r_lo <= r <= r_hi and np.linalg.norm(centre - centroid) <= r_hi:
         return centre
     r_fix = float(np.clip(r, r_lo, r_hi))
+    if len(points) > SPHERE_REFIT_SAMPLE:
+        points = points[np.random.default_rng(0).choice(len(points), SPHERE_REFIT_SAMPLE, replace=False)]
     # start inside the fruit: from the centroid, away from the points' best plane, toward the algebraic centre
     _, _, vt = np.linalg.svd(points - centroid, full_matrices=False)
     normal = vt[2]
@@ -165,7 +175,7 @@ def fit_sphere_centre(points: np.ndarray, r_lo: float, r_hi: float) -> np.ndarra
         res = dist - r_fix
         step = _least_squares(jac, -res)
         c = c + step
-        if np.linalg.norm(step) < 1e-6 * r_fix:
+        if np.linalg.norm(step) < SPHERE_REFIT_TOLERANCE * r_fix:
             break
     return c
 
@@ -286,14 +296,24 @@ def _split_job(job: tuple[np.ndarray, int], template: Template, cfg: CountConfig
 def split_clusters(jobs: list[tuple[np.ndarray, int]], template: Template, cfg: CountConfig, fruit: FruitConfig,
                    margin: float) -> list[tuple[int, np.ndarray, float, list[float]]]:
     """split_cluster of each (points (M, 3), max_k), in order. The splits are independent and pure Python and
-    numpy, one core each, so with many of them they run in `cfg.workers` processes; the results are the same."""
-    workers = cfg.workers or len(os.sched_getaffinity(0))
+    numpy, one core each, so they run in `cfg.workers` processes (with 0: one per CPU, where there is enough work
+    to pay for starting them); the results are the same."""
+    workers = count_workers(cfg)
     work = partial(_split_job, template=template, cfg=cfg, fruit=fruit, margin=margin)
-    if workers <= 1 or len(jobs) < POOL_MIN_SPLITS:
+    small = cfg.workers == 0 and sum(len(points) * max_k for points, max_k in jobs) < POOL_MIN_WORK
+    if workers <= 1 or len(jobs) < 2 or small:
         return [work(job) for job in jobs]
+    # largest first, so no worker is left with a big cluster while the others idle; results go back in job order
+    order = sorted(range(len(jobs)), key=lambda i: -len(jobs[i][0]) * jobs[i][1])
     # spawn, not fork: the parent may hold torch's thread pools, which a forked child can deadlock on
     with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
-        return list(pool.map(work, jobs))
+        done = dict(zip(order, pool.map(work, [jobs[i] for i in order])))
+    return [done[i] for i in range(len(jobs))]
+
+
+def count_workers(cfg: CountConfig) -> int:
+    """The processes (or threads) the counter's parallel parts use: cfg.workers, 0 meaning one per usable CPU."""
+    return cfg.workers or len(os.sched_getaffinity(0))
 
 
 def members_of(labels: np.ndarray) -> dict[int, np.ndarray]:
@@ -426,7 +446,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
         return result
 
     # 1. radius outlier removal (count includes the point itself)
-    n_nb = cKDTree(pts).query_ball_point(pts, outlier_radius, return_length=True) - 1
+    n_nb = cKDTree(pts).query_ball_point(pts, outlier_radius, return_length=True, workers=count_workers(cfg)) - 1
     keep = np.flatnonzero(n_nb >= min_nb)
     result.n_after_outliers = len(keep)
     if len(keep) == 0:

@@ -75,6 +75,8 @@ class CountConfig:
     # and a gain there only stops real splits (experiments/results/recall.md)
     split_gain_solid: float = 0.5
     split_gain_surface: float = 0.0
-    workers: int = 0  # processes that split clusters (0: one per CPU this process may use; 1: none)
+    # processes that split clusters and threads of the outlier search; 0: one per CPU this process may use, the
+    # processes only where the splits are enough work to pay for starting them; 1: none
+    workers: int = 0
     # size estimation when the fruit radius is unknown
     estimate_min_points: int = 30  # clusters used for the estimate need this many points
