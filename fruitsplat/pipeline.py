@@ -73,11 +73,14 @@ def peak_rss_mb() -> float:
 
 def fit_key(conf, capture: Capture, eval_masks: np.ndarray | None = None) -> str:
     """The fit cache key: a digest of what the fit reads (the capture's content, and the masks that judge its
-    held-out views), how it fits (backend config, seed, held-out split) and the code that does it. Paths and
-    dataset configs are not in it: the same data gives the same key from anywhere, changed data another one."""
+    held-out views), how it fits (backend config but its export-only keys, seed, held-out split) and the code that
+    does it. Paths and dataset configs are not in it: the same data gives the same key from anywhere, changed data
+    another one."""
     from fruitsplat.cache import capture_fingerprint, code_version, digest
 
     how = {k: plain(getattr(conf, k)) for k in ("backend", "seed", "holdout_every")}
+    for key in conf.backend.export_only:  # what only the export reads cannot change the fit
+        how["backend"].pop(key, None)
     return digest(how, capture_fingerprint(capture, eval_masks), code_version())[:16]
 
 
@@ -184,6 +187,8 @@ def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, pro
         done, partial = key_dir / "model.pt", key_dir / "model.partial.pt"
         if conf.reuse and done.is_file():
             backend.load(done)
+            # the fit is the cached one; how the exporter reads it is this run's
+            backend.cfg = replace(backend.cfg, **{k: getattr(conf.backend, k) for k in conf.backend.export_only})
             heldout = json.loads((key_dir / "heldout.json").read_text()) if (key_dir / "heldout.json").is_file() else {}
             return backend, heldout, True
         return _fit(backend, train, test, recorder, progress, done, partial, resume=conf.reuse and partial.is_file())

@@ -72,6 +72,18 @@ def test_fit_key_changes_with_the_code(dataset, monkeypatch):
     assert key_of(dataset) != key
 
 
+def test_a_setting_only_the_export_reads_reuses_the_fit_and_takes_effect(dataset, tmp_path):
+    """backend.query_* decide how the exporter reads the Gaussians, not how they are fitted: changing one must
+    not refit, and the reused fit must be read with the new value, not the cached one."""
+    cache = tmp_path / "fits"
+    first = conf_for(dataset, "backend.query_kernel=torch", "backend.query_cutoff=2.5")
+    assert fit_stage(load_stage(first), first, cache, progress=False)[2] is False
+    again = conf_for(dataset, "backend.query_kernel=c", "backend.query_cutoff=3.0")
+    backend, _, reused = fit_stage(load_stage(again), again, cache, progress=False)
+    assert reused and (backend.cfg.query_kernel, backend.cfg.query_cutoff) == ("c", 3.0)
+    assert key_of(dataset, "backend.steps=4") != key_of(dataset)  # a fit setting still makes another key
+
+
 def test_dataset_edited_in_place_is_refitted_and_an_unchanged_one_reused(dataset, tmp_path):
     conf = conf_for(dataset)
     cache = tmp_path / "fits"

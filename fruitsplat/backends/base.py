@@ -98,6 +98,10 @@ class ScheduleStage:
 class FitConfig:
     """The fields of every backend config that the fit loop reads (each backend's config extends it)."""
 
+    # keys that only the field the exporter samples reads, never the fit: they are left out of the fit cache key,
+    # and a fit loaded from the cache takes them from the running config (pipeline.fit_stage)
+    export_only: ClassVar[tuple[str, ...]] = ()
+
     name: str = ""  # the registered backend that reads this config
     preset: str = ""  # which conf/backend file it came from (a label for results: splat, splat_tiny, ...)
     steps: int = 1000

@@ -6,6 +6,7 @@ Lengths are in the model frame (the ROI's largest half-extent is 1), pixels wher
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from fruitsplat.backends.base import FitConfig, ScheduleStage
 from fruitsplat.backends.splat.rasterize import RasterSettings
@@ -65,6 +66,9 @@ class DensifyConfig:
 
 @dataclass
 class SplatConfig(FitConfig):
+    export_only: ClassVar[tuple[str, ...]] = ("query_cutoff", "query_chunk", "query_cell_scale", "query_max_cells",
+                                              "query_level_factor", "query_kernel")
+
     name: str = "splat"
     steps: int = 1500
     sh_degree: int = 0  # spherical harmonics degree of the colour (0: view-independent)
