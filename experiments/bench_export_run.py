@@ -29,10 +29,8 @@ from fruitsplat.pipeline import count_stage, evaluate_stage, export_stage, load_
 RESULTS = Path(__file__).parent / "results"
 
 
-def one_run(run: Path, conf, capture, size, kernel: str):
-    backend = make_backend(conf.backend, conf.device).load(run / "model.pt")
-    if kernel != "auto":  # a loaded model takes the config it was saved with; the kernel is not part of the fit
-        backend.cfg.query_kernel = kernel
+def one_run(run: Path, conf, capture, size):
+    backend = make_backend(conf.backend, conf.device).load(run / "model.pt")  # with conf's query settings
     t0 = time.perf_counter()
     cloud, _ = export_stage(backend, capture, conf, size)
     t1 = time.perf_counter()
@@ -58,10 +56,11 @@ def main() -> None:
         torch.set_num_threads(conf.threads)
     capture = segment_stage(load_stage(conf), conf, progress=False)
     size = size_stage(make_backend(conf.backend, conf.device).load(args.run / "model.pt"), capture, conf)
+    confs = {k: conf if k == "auto" else compose("config", [*base, f"backend.query_kernel={k}"]) for k in args.kernels}
     runs: dict[str, list[dict]] = {k: [] for k in args.kernels}
     for rep in range(args.repeats):
         for k in args.kernels:
-            r = one_run(args.run, conf, capture, size, k)
+            r = one_run(args.run, confs[k], capture, size)
             runs[k].append(r)
             print(f"repeat {rep} kernel {k}: export {r['export_s']:.1f} s, count {r['count_s']:.1f} s, total "
                   f"{r['total_s']:.1f} s, {r['points']} points, count {r['count']}, F1 {r['f1']:.4f}", flush=True)

@@ -186,9 +186,7 @@ def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, pro
     with entry_lock(cache_dir / fit_key(conf, capture, eval_masks), "fit") as key_dir:
         done, partial = key_dir / "model.pt", key_dir / "model.partial.pt"
         if conf.reuse and done.is_file():
-            backend.load(done)
-            # the fit is the cached one; how the exporter reads it is this run's
-            backend.cfg = replace(backend.cfg, **{k: getattr(conf.backend, k) for k in conf.backend.export_only})
+            backend.load(done)  # keeps this run's export-only settings
             heldout = json.loads((key_dir / "heldout.json").read_text()) if (key_dir / "heldout.json").is_file() else {}
             return backend, heldout, True
         return _fit(backend, train, test, recorder, progress, done, partial, resume=conf.reuse and partial.is_file())

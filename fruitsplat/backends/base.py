@@ -6,7 +6,7 @@ from __future__ import annotations
 import io
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import ClassVar, Protocol
 
@@ -99,7 +99,7 @@ class FitConfig:
     """The fields of every backend config that the fit loop reads (each backend's config extends it)."""
 
     # keys that only the field the exporter samples reads, never the fit: they are left out of the fit cache key,
-    # and a fit loaded from the cache takes them from the running config (pipeline.fit_stage)
+    # and a loaded model keeps the loading backend's values of them, not the saved ones (Backend.load)
     export_only: ClassVar[tuple[str, ...]] = ()
 
     name: str = ""  # the registered backend that reads this config
@@ -236,7 +236,9 @@ class Backend(ABC):
         state = load_tensors(Path(path), self.device, "a fruitsplat model (model.pt or a fit checkpoint)")
         if state.get("backend") != self.name:
             raise ConfigError(f"{path}: a {state.get('backend') or 'older'} checkpoint, not one of backend={self.name}")
-        self.cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(self.config_type), state["config"]))
+        saved = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(self.config_type), state["config"]))
+        # the fit is the saved one; how the exporter reads it is this backend's own config
+        self.cfg = replace(saved, **{k: getattr(self.cfg, k) for k in self.cfg.export_only})
         self.to_model = Similarity.from_matrix(np.asarray(state["to_model"]))
         self.step = state["step"]
         self.load_state_dict(state["model"], training)
