@@ -15,6 +15,7 @@ with no (point, Gaussian) pair list; the pure-torch path below is the reference 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -135,13 +136,19 @@ class SplatField(Field):
                             "backend.query_kernel")
 
     def _packed(self, name, levels: list["_Level"]) -> "_PackedLevels":
-        """`levels` as the kernel reads them, built once per level list; with the float64 copies of the Gaussians."""
+        """`levels` as the kernel reads them, built once per level list."""
         if name not in self._packs:
             self._packs[name] = _PackedLevels.of(levels)
-            if not hasattr(self, "_geom64"):
-                self._geom64, self._values64 = self._geom.double().contiguous(), self._values.double().contiguous()
-                self._lo64 = self.lo.double().contiguous()
         return self._packs[name]
+
+    @functools.cached_property
+    def _lo64(self) -> torch.Tensor:
+        return self.lo.double().contiguous()
+
+    @functools.cached_property
+    def _gaussians64(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The packed geometry (G, 10) and values (G, 5) in float64, as the kernel reads them."""
+        return self._geom.double().contiguous(), self._values.double().contiguous()
 
     def prefiltered(self, spacing: float) -> "SplatField":
         """The field to sample on a grid of `spacing` (model units): every Gaussian widened by spacing / 2."""
@@ -152,35 +159,44 @@ class SplatField(Field):
         """points (M, 3) -> density (M,) in 1 / model units, fruit_prob (M,), rgb (M, 3)."""
         pts = points.to(self.means)
         m = len(pts)
-        acc = torch.zeros(m, 5, dtype=pts.dtype, device=pts.device)  # Σw, Σw·fruit, Σw·rgb
         lib = self._lib()
         if lib is not None and self.levels:
             packed = self._packed("query", self.levels)
-            pts64 = pts.double().contiguous()
-            acc64 = torch.empty(m, 5, dtype=torch.float64)
+            geom64, values64 = self._gaussians64
+            pts64 = pts.double().contiguous()  # bound to a name: ctypes reads its memory after this line
+            acc64 = torch.empty(m, 5, dtype=torch.float64)  # Σw, Σw·fruit, Σw·rgb
             lib.fs_field_query(m, pts64.data_ptr(), len(packed.cell), packed.cell.data_ptr(), packed.dims.data_ptr(),
                                packed.offset.data_ptr(), packed.keys.data_ptr(), packed.members.data_ptr(),
-                               self._lo64.data_ptr(), self._geom64.data_ptr(), self._values64.data_ptr(),
-                               acc64.data_ptr(), torch.get_num_threads())
+                               self._lo64.data_ptr(), geom64.data_ptr(), values64.data_ptr(), acc64.data_ptr(),
+                               torch.get_num_threads())
             acc = acc64.to(pts.dtype)
-        elif self.levels:
-            ranges = [level.ranges(pts, self.lo) for level in self.levels]  # (start, count) per level, (M,) each
-            load = torch.cumsum(sum(c for _, c in ranges), 0)
-            # consecutive runs of points whose pairs fit in chunk_pairs (a run has at least one point)
-            s = 0
-            while s < m:
-                base = int(load[s - 1]) if s > 0 else 0
-                e = min(m, max(s + 1, int(torch.searchsorted(load, base + self.settings.chunk_pairs, right=True))))
-                pairs = [level.pairs(start[s:e], count[s:e]) for level, (start, count) in zip(self.levels, ranges)]
-                p, g = torch.cat([p for p, _ in pairs]), torch.cat([g for _, g in pairs])
-                self._accumulate(pts[s:e], p, g, acc[s:e])
-                s = e
+        else:
+            acc = self._sums_by_pairs(pts)
         density, fruit, rgb = acc[:, 0], acc[:, 1], acc[:, 2:]
         safe = density.clamp_min(1e-30)
         has = density > 0
         fruit = torch.where(has, fruit / safe, torch.zeros_like(fruit))
         rgb = torch.where(has[:, None], rgb / safe[:, None], torch.zeros_like(rgb))
         return density, fruit.clamp(0, 1), rgb.clamp(0, 1)
+
+    def _sums_by_pairs(self, pts: torch.Tensor) -> torch.Tensor:
+        """The pure-torch path: points (M, 3) -> (M, 5) Σw, Σw·fruit, Σw·rgb, from (point, Gaussian) pair lists."""
+        m = len(pts)
+        acc = torch.zeros(m, 5, dtype=pts.dtype, device=pts.device)
+        if not self.levels:
+            return acc
+        ranges = [level.ranges(pts, self.lo) for level in self.levels]  # (start, count) per level, (M,) each
+        load = torch.cumsum(sum(c for _, c in ranges), 0)
+        # consecutive runs of points whose pairs fit in chunk_pairs (a run has at least one point)
+        s = 0
+        while s < m:
+            base = int(load[s - 1]) if s > 0 else 0
+            e = min(m, max(s + 1, int(torch.searchsorted(load, base + self.settings.chunk_pairs, right=True))))
+            pairs = [level.pairs(start[s:e], count[s:e]) for level, (start, count) in zip(self.levels, ranges)]
+            p, g = torch.cat([p for p, _ in pairs]), torch.cat([g for _, g in pairs])
+            self._accumulate(pts[s:e], p, g, acc[s:e])
+            s = e
+        return acc
 
     def _accumulate(self, pts, p, g, acc) -> None:
         """Add the contributions of the (point, Gaussian) pairs p, g (Q,) to acc (M, 5) of pts."""
