@@ -24,6 +24,8 @@ from fruitsplat.capture import Capture
 from fruitsplat.count import CountResult, count_fruit
 from fruitsplat.errors import ConfigError
 from fruitsplat.count.colours import cluster_colours
+from fruitsplat.count.config import InstanceSource
+from fruitsplat.count.instances import InstanceViews
 from fruitsplat.evaluate import evaluate, match_map
 from fruitsplat.cloud import FruitCloud, save_points
 from fruitsplat.export import ExportStats, export_fruit_cloud
@@ -269,7 +271,24 @@ def export_stage(backend, capture: Capture, conf, size: FruitSize) -> tuple[Frui
 
 def count_stage(cloud: FruitCloud, capture: Capture, conf, size: FruitSize) -> CountResult:
     count = working_lengths(conf.count, ("outlier_radius", "dbscan_eps", "merge_distance"), capture.to_input)
-    return count_fruit(cloud, conf.fruit, count, radius=size.radius)
+    return count_fruit(cloud, conf.fruit, count, radius=size.radius, views=instance_views(capture, conf.count))
+
+
+def instance_views(capture: Capture, count) -> InstanceViews | None:
+    """The views' fruit instances the count reads (count.instances), in the capture's working frame like the cloud."""
+    from fruitsplat.io.nerfstudio import read_instance_maps
+
+    source = InstanceSource(count.instances)
+    if source == InstanceSource.none:
+        return None
+    labels = read_instance_maps(capture)
+    if labels is None:
+        if source == InstanceSource.files:
+            raise ConfigError(f"count.instances=files: {capture.source.get('path') or 'the dataset'} names no "
+                              "instance map (transforms.json frames' instance_path) for some view; expected one "
+                              "16-bit PNG of fruit instance ids per image (0: no fruit), or count.instances=auto")
+        return None
+    return InstanceViews(capture.cameras, labels)
 
 
 def cross_check_size(cloud: FruitCloud, conf, size: FruitSize, tolerance: float = 0.35) -> None:

@@ -3,8 +3,9 @@
 1. radius outlier removal; 2. DBSCAN; 3. merge fragments of one fruit; 4. volume and extent test
 against the template; 5. split multi-fruit clusters by agglomerative (ward) clustering for k = 1..N,
 k chosen by the smallest robust symmetric Hausdorff distance between the cluster and k templates, where
-each extra fruit must lower it by a margin: half a voxel, and for solids half of one fruit's own score;
-6. prune tiny clusters.
+each extra fruit must lower it by a margin: half a voxel, and for solids half of one fruit's own score; or,
+where the count is given the views' fruit instances and they show enough of the cluster, k whose groups
+agree best with the fruit the views show (count/instances.py); 6. prune tiny clusters.
 
 Real exports are partial fruit (one side, cut by leaves), as shells or as solids (the cloud's `fill`:
 a NeRF's density stays high inside fruit, Gaussians sit on the surface). So the split compares like
@@ -28,6 +29,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from fruitsplat.cloud import Fill, FruitCloud
 from fruitsplat.count.config import CountConfig, FruitConfig, VolumeMeasure
+from fruitsplat.count.instances import InstanceViews, agreement, point_labels
 from fruitsplat.count.templates import Template, make_template
 from fruitsplat.deps import open3d as _open3d
 
@@ -49,6 +51,11 @@ SINGLE_SCORE_SAMPLE = 64  # one-fruit clusters scored for the residual a split m
 # cost ~4 us each, so less work takes less time than starting the workers (~1 s on 2 cores)
 POOL_MIN_WORK = 500_000
 SINGLE_SCORE_MIN = 5  # with fewer one-fruit clusters the residual is unknown and only the tie margin applies
+# points of a cluster whose instance ids are read in every view: pair counts of a few hundred points already
+# separate one fruit from two, and reading them costs a projection per view
+INSTANCE_SAMPLE = 300
+DEPTH_TOLERANCE_VOXELS = 2.0  # the front layer: a surface sampled on the grid is about two voxels thick
+INSTANCE_TIE = 0.02  # an extra fruit must raise the pair agreement by this much: ids at fruit edges are noisy
 
 
 @dataclass
@@ -78,6 +85,8 @@ class CountParams:
     volume_voxel: float
     fill: str = Fill.surface.value  # shells or solids, as the cascade read the cloud
     single_score: float = 0.0  # median Hausdorff score of one-fruit clusters (world units; 0: too few to tell)
+    instance_views: int = 0  # views whose fruit instances the split read (0: the shape alone)
+    split_by_views: int = 0  # clusters whose fruit count the views chose
 
 
 @dataclass
@@ -226,10 +235,16 @@ def single_score(points: np.ndarray, template: Template, cfg: CountConfig, fruit
 
 
 def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, fruit: FruitConfig, margin: float,
-                  max_k: int) -> tuple[int, np.ndarray, float, list[float]]:
-    """Best k in 1..max_k: (k, centres (k, 3), score, scores per k with nan for invalid k). A larger k must
+                  max_k: int, evidence: tuple[np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[int, np.ndarray, float, list[float], bool]:
+    """Best k in 1..max_k: (k, centres (k, 3), score, scores per k with nan for invalid k, whether the views
+    chose k). A larger k must
     lower the score by `margin` (world units). The template's fill says whether the points are shells or
-    solids."""
+    solids.
+
+    With `evidence` (indices (S,) into points, their instance ids (S, N) from count.instances.point_labels) that
+    holds at least cfg.instance_min_pairs pairs showing one fruit, the views choose instead: the valid k whose
+    groups agree best with the instances, where a larger k must raise that agreement by INSTANCE_TIE."""
     from scipy.cluster.hierarchy import fcluster, ward
 
     r_lo, r_hi = radius_bounds(template, fruit)
@@ -240,67 +255,78 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
     rng = np.random.default_rng(0)
     sample = points if len(points) <= WARD_SAMPLE else points[rng.choice(len(points), WARD_SAMPLE, replace=False)]
     tree = ward(sample) if max_k > 1 and len(sample) >= 2 else None
+    use_views = (evidence is not None
+                 and agreement(np.zeros(len(evidence[0]), int), evidence[1])[1] >= cfg.instance_min_pairs)
+
     def centre_of(group):
         return fruit_centre(group, template.fill, r_lo, r_hi)
 
-    scores, best = [], (1, centre_of(points)[None], math.inf)
-    for k in range(1, max_k + 1):
-        if k > 1 and len(sample) < k * min_group:
-            scores.append(math.nan)
-            continue
-        if k == 1:
-            labels = np.zeros(len(points), int)
-        else:
-            sub = fcluster(tree, k, criterion="maxclust") - 1
-            if sub.max() + 1 < k:  # ties in the tree: fewer than k clusters exist
-                scores.append(math.nan)
-                continue
-            means = np.stack([sample[sub == j].mean(0) for j in range(k)])
-            labels = cKDTree(means).query(points)[1]
+    def settle(labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, list] | None:
+        """(labels, centres, groups) of a k-partition of the points after k-means for spheres, or None where a
+        group is too small or two centres are closer than fruit can be."""
         groups = [points[labels == j] for j in range(k)]
         if any(len(g) < min_group for g in groups):
-            scores.append(math.nan)
-            continue
+            return None
         centres = np.stack([centre_of(g) for g in groups])
         for _ in range(REFINE_STEPS if k > 1 else 0):
-            # k-means for spheres: each point goes to the surface (shells) or centre (solids) nearest to it
+            # each point goes to the surface (shells) or centre (solids) nearest to it
             dist = np.linalg.norm(points[:, None] - centres[None], axis=-1)
             near = (np.abs(dist - template.mean_radius) if template.fill == Fill.surface else dist).argmin(1)
             groups = [points[near == j] for j in range(k)]
             if any(len(g) < min_group for g in groups):
-                break
+                return None
+            labels = near
             centres = np.stack([centre_of(g) for g in groups])
-        if any(len(g) < min_group for g in groups):
-            scores.append(math.nan)
-            continue
         if k > 1:
             sep = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
             np.fill_diagonal(sep, np.inf)
             if sep.min() < min_sep:
-                scores.append(math.nan)
-                continue
+                return None
+        return labels, centres, groups
+
+    scores, best = [], (1, centre_of(points)[None], math.inf)
+    best_agreement = -math.inf
+    for k in range(1, max_k + 1):
+        labels = np.zeros(len(points), int) if k == 1 else None
+        if k > 1 and len(sample) >= k * min_group:
+            sub = fcluster(tree, k, criterion="maxclust") - 1
+            if sub.max() + 1 == k:  # else ties in the tree: fewer than k clusters exist
+                means = np.stack([sample[sub == j].mean(0) for j in range(k)])
+                labels = cKDTree(means).query(points)[1]
+        settled = None if labels is None else settle(labels, k)
+        if settled is None:
+            scores.append(math.nan)
+            continue
+        labels, centres, groups = settled
         union = np.concatenate([_cap_template(template.points, c, g) for c, g in zip(centres, groups)])
         score = _hausdorff(points, union, cfg.hausdorff_percentile)
         scores.append(score)
-        if score < best[2] - margin:
+        if use_views:
+            agree = agreement(labels[evidence[0]], evidence[1])[0]
+            if agree > best_agreement + (INSTANCE_TIE if k > 1 else 0.0):
+                best, best_agreement = (k, centres, score), agree
+        elif score < best[2] - margin:
             best = (k, centres, score)
-    return best[0], best[1], best[2], scores
+    return best[0], best[1], best[2], scores, use_views
 
 
-def _split_job(job: tuple[np.ndarray, int], template: Template, cfg: CountConfig, fruit: FruitConfig,
-               margin: float) -> tuple[int, np.ndarray, float, list[float]]:
-    points, max_k = job
-    return split_cluster(points, template, cfg, fruit, margin, max_k)
+SplitJob = tuple[np.ndarray, int, "tuple[np.ndarray, np.ndarray] | None"]  # points (M, 3), max_k, evidence
 
 
-def split_clusters(jobs: list[tuple[np.ndarray, int]], template: Template, cfg: CountConfig, fruit: FruitConfig,
-                   margin: float) -> list[tuple[int, np.ndarray, float, list[float]]]:
-    """split_cluster of each (points (M, 3), max_k), in order. The splits are independent and pure Python and
+def _split_job(job: SplitJob, template: Template, cfg: CountConfig, fruit: FruitConfig,
+               margin: float) -> tuple[int, np.ndarray, float, list[float], bool]:
+    points, max_k, evidence = job
+    return split_cluster(points, template, cfg, fruit, margin, max_k, evidence)
+
+
+def split_clusters(jobs: list[SplitJob], template: Template, cfg: CountConfig, fruit: FruitConfig,
+                   margin: float) -> list[tuple[int, np.ndarray, float, list[float], bool]]:
+    """split_cluster of each (points (M, 3), max_k, evidence), in order. The splits are independent and pure Python and
     numpy, one core each, so they run in `cfg.workers` processes (with 0: one per CPU, where there is enough work
     to pay for starting them); the results are the same."""
     workers = count_workers(cfg)
     work = partial(_split_job, template=template, cfg=cfg, fruit=fruit, margin=margin)
-    small = cfg.workers == 0 and sum(len(points) * max_k for points, max_k in jobs) < POOL_MIN_WORK
+    small = cfg.workers == 0 and sum(len(points) * max_k for points, max_k, _ in jobs) < POOL_MIN_WORK
     if workers <= 1 or len(jobs) < 2 or small:
         return [work(job) for job in jobs]
     # largest first, so no worker is left with a big cluster while the others idle; results go back in job order
@@ -359,6 +385,22 @@ def _merge_fragments(points: np.ndarray, labels: np.ndarray, n: int, merge_dista
     return np.where(labels >= 0, owner[np.maximum(labels, 0)], -1), merged
 
 
+def instance_evidence(clusters: list[np.ndarray], cloud: np.ndarray, views: InstanceViews,
+                      voxel: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per cluster (M_i, 3): (indices (S_i,) of a fixed random sample of its points, their instance ids (S_i, N) in
+    the views), read in one pass over the views with the whole cloud (P, 3), of grid spacing `voxel`, as occluder.
+    Only the cloud's front layer at a pixel shows the fruit seen there: a touching fruit behind it starts within
+    a radius."""
+    rng = np.random.default_rng(0)
+    picks = [np.sort(rng.choice(len(c), min(len(c), INSTANCE_SAMPLE), replace=False)) for c in clusters]
+    if not picks:
+        return []
+    labels = point_labels(views, cloud, np.concatenate([c[i] for c, i in zip(clusters, picks)]),
+                          DEPTH_TOLERANCE_VOXELS * voxel)
+    bounds = np.cumsum([0] + [len(i) for i in picks])
+    return [(i, labels[a:b]) for i, a, b in zip(picks, bounds[:-1], bounds[1:])]
+
+
 def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """One point (the mean) per occupied voxel: points (P, 3) and, per input point, its output index (M,)."""
     keys = np.floor(points / voxel).astype(np.int64)
@@ -412,8 +454,10 @@ def sphere_fit_radius_ratio(fruit: FruitConfig, fill: Fill) -> float:
     return float(np.median(np.linalg.norm(unit.points - c, axis=1)))
 
 
-def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius: float | None = None) -> CountResult:
-    """Run the cascade on a fruit cloud. `radius` (world units) overrides fruit.radius; with neither it is estimated."""
+def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius: float | None = None,
+                views: InstanceViews | None = None) -> CountResult:
+    """Run the cascade on a fruit cloud. `radius` (world units) overrides fruit.radius; with neither it is estimated.
+    With `views` (in the cloud's frame), a cluster's split follows the fruit instances the views show."""
     v = cloud.voxel_size
     fill = cloud_fill(cloud, fruit)
     estimated = False
@@ -440,7 +484,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     eps = cfg.dbscan_eps or cfg.dbscan_eps_voxels * v
     merge_distance = cfg.merge_distance or cfg.merge_radii * r
     params = CountParams(r, estimated, v, outlier_radius, min_nb, eps, cfg.dbscan_min_samples, merge_distance,
-                         template_volume, vol_voxel, fill.value)
+                         template_volume, vol_voxel, fill.value, instance_views=len(views.cameras) if views else 0)
     result = CountResult(0, np.empty((0, 3)), [], params, len(pts_in), 0, np.full(len(pts_in), -1))
     if len(pts) == 0:
         return result
@@ -487,7 +531,9 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     k_caps = {j: int(min(cfg.max_k, max(2, math.ceil(max(vol / template_volume if template_volume > 0 else 0.0,
                                                           ext / single_extent) * K_CAP_MARGIN) + 1)))
               for j, _, vol, ext, test in groups if test == MULTI}
-    jobs = [(kept[idx], k_caps[j]) for j, idx, _, _, test in groups if test == MULTI]
+    multi = [(j, idx) for j, idx, _, _, test in groups if test == MULTI]
+    evidence = instance_evidence([kept[idx] for _, idx in multi], kept, views, v) if views else None
+    jobs = [(kept[idx], k_caps[j], evidence[n] if evidence else None) for n, (j, idx) in enumerate(multi)]
     splits = iter(split_clusters(jobs, template, cfg, fruit, margin))
     # 6. prune, and the clusters in label order
     centres, clusters = [], []
@@ -499,7 +545,8 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
             out_labels[keep[idx]] = len(clusters) - 1
             continue
         if test == MULTI:
-            k, c, score, _ = next(splits)
+            k, c, score, _, by_views = next(splits)
+            params.split_by_views += by_views
             kind = MULTI if k > 1 else (MERGED if j in merged else SINGLE)
         else:
             k, c, score = 1, fruit_centre(p, fill, r_lo, r_hi)[None], math.nan

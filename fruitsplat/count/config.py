@@ -15,6 +15,14 @@ from fruitsplat.segment.config import HsvRange
 from fruitsplat.size import SizeOptions
 
 
+class InstanceSource(str, Enum):
+    """Where the count reads which fruit each view shows, to decide how many fruit a cluster holds."""
+
+    auto = "auto"  # the dataset's per-view instance maps where it has them (fruitsplat-synth writes them), else none
+    files = "files"  # the dataset's instance maps, an error where a view has none
+    none = "none"  # the shape alone
+
+
 class VolumeMeasure(str, Enum):
     voxels = "voxels"  # occupied voxels of edge volume_voxel_radii * r
     hull = "hull"  # convex hull volume
@@ -75,6 +83,10 @@ class CountConfig:
     # and a gain there only stops real splits (experiments/results/recall.md)
     split_gain_solid: float = 0.5
     split_gain_surface: float = 0.0
+    # the views' fruit instances (count.instances) choose a cluster's fruit count where a cluster's sampled points
+    # make at least instance_min_pairs pairs that show one fruit in some view; elsewhere the shape alone decides
+    instances: InstanceSource = InstanceSource.auto
+    instance_min_pairs: int = 200
     # processes that split clusters and threads of the outlier search; 0: one per CPU this process may use, the
     # processes only where the splits are enough work to pay for starting them; 1: none
     workers: int = 0

@@ -27,6 +27,7 @@ from fruitsplat.orient import FrameMode, FrameOptions, place
 from fruitsplat.io.resolution import AUTO, ResolutionOptions, fitted_size, parse_resolution, working_long_side
 from fruitsplat.io.images import (
     MASK_SUFFIXES,
+    _imread,
     match_mask_size,
     read_image_u8,
     read_mask,
@@ -133,6 +134,27 @@ def _downscaled_folder(root: Path, rel: str, factor: int) -> Path:
     if factor == 1 or len(parts) < 2:
         return root / rel
     return root / Path(f"{parts[0]}_{factor}", *parts[1:])
+
+
+def read_instance_maps(capture: Capture) -> np.ndarray | None:
+    """(N, H, W) int32 fruit instance ids of the capture's views at its image size (0: no fruit; ids need not
+    agree across views), from the 16-bit PNGs its dataset's transforms.json names as each frame's
+    `instance_path`; None where the dataset has none for some view."""
+    root = Path(capture.source.get("path") or "")
+    meta_path = root / TRANSFORMS
+    if not meta_path.is_file():
+        return None
+    frames = {frame_name(f["file_path"]): f for f in load_json(meta_path).get("frames", []) if "file_path" in f}
+    if any("instance_path" not in frames.get(name, {}) for name in capture.names):
+        return None
+    out = np.empty((len(capture), capture.height, capture.width), np.int32)
+    for k, name in enumerate(capture.names):
+        ids = _imread(root / frames[name]["instance_path"], cv2.IMREAD_UNCHANGED)
+        if ids.ndim != 2:
+            raise DatasetError(f"{root / frames[name]['instance_path']}: expected a one-channel instance map, "
+                               f"got shape {ids.shape}")
+        out[k] = cv2.resize(ids, (capture.width, capture.height), interpolation=cv2.INTER_NEAREST)
+    return out
 
 
 def frame_name(file_path: str) -> str:

@@ -1,0 +1,96 @@
+"""Per-view fruit instance maps + cameras -> the instance each sampled cloud point shows in each view, and how well
+a partition of a cluster into fruit agrees with those instances.
+
+A view's instance ids only have to tell its own fruit apart: nothing here compares ids of two views. Two points
+show one fruit in a view when both are visible there and carry the same id; a partition agrees with the views
+when the points it puts together show one fruit and the points it puts apart show different ones. Pair counting
+makes that one number (the pair F-measure), so it needs no matching of groups to ids.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fruitsplat.capture import Cameras
+
+
+@dataclass
+class InstanceViews:
+    """Views whose pixels name the fruit instance they see (in the frame of the cloud being counted)."""
+
+    cameras: Cameras
+    labels: np.ndarray  # (N, H, W) int32: instance id per pixel, 0 where no fruit; ids need not agree across views
+
+
+def point_labels(views: InstanceViews, occluders: np.ndarray, points: np.ndarray, depth_tolerance: float,
+                 chunk: int = 1_000_000) -> np.ndarray:
+    """(S, N) int32: the instance id each of `points` (S, 3) shows in each view, 0 where it shows none.
+
+    A point shows its pixel's id where nothing of `occluders` (M, 3), the fruit cloud, lies more than
+    `depth_tolerance` (world units along the optical axis) in front of it there: a fruit seen through the gap
+    between two others must not take the front one's id. Leaves are not in the cloud; where one hides a fruit the
+    pixel's id is 0, which counts as no evidence."""
+    cams = views.cameras
+    n, h, w = views.labels.shape
+    # float32 relative to the cloud's centre: a pixel's projection needs far less than float32's precision there,
+    # and the projections of every view are most of the cost
+    origin = occluders.mean(0) if len(occluders) else np.zeros(3)
+    occluders = (occluders - origin).astype(np.float32)
+    points = (points - origin).astype(np.float32)
+    out = np.zeros((len(points), n), np.int32)
+    for i in range(n):
+        w2c = np.linalg.inv(cams.c2w[i])
+        cam = (w2c[:3, :3].astype(np.float32), (w2c[:3, :3] @ origin + w2c[:3, 3]).astype(np.float32),
+               np.float32([cams.fx[i], cams.fy[i], cams.cx[i], cams.cy[i]]))
+        depth = np.full(h * w, np.inf, np.float32)
+        for start in range(0, len(occluders), chunk):
+            pix, z = _pixels(cam, occluders[start : start + chunk], w, h)
+            inside = pix >= 0
+            np.minimum.at(depth, pix[inside], z[inside])
+        pix, z = _pixels(cam, points, w, h)
+        seen = (pix >= 0) & (z <= depth[np.maximum(pix, 0)] + depth_tolerance)
+        out[seen, i] = views.labels[i].reshape(-1)[pix[seen]]
+    return out
+
+
+def _pixels(cam: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray, w: int,
+            h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat pixel index (-1 outside the image or behind the camera) and depth of points (M, 3) in the view
+    cam = (rotation (3, 3), translation (3,), (fx, fy, cx, cy)), OpenCV convention."""
+    rot, t, (fx, fy, cx, cy) = cam
+    p = points @ rot.T + t
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = np.floor(fx * p[:, 0] / z + cx), np.floor(fy * p[:, 1] / z + cy)
+    inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return np.where(inside, v * w + u, -1).astype(np.int64), z
+
+
+def pair_counts(groups: np.ndarray, labels: np.ndarray) -> tuple[int, int, int]:
+    """Over all views, pairs of points that (show one fruit and share a group, show one fruit, share a group),
+    counting only points that show a fruit in that view. groups (S,) int, labels (S, N) from point_labels."""
+    rows, views = np.nonzero(labels > 0)
+    if len(rows) == 0:
+        return 0, 0, 0
+    ids, grp = labels[rows, views].astype(np.int64), groups[rows].astype(np.int64)
+    # one int64 key per (view, id[, group]): ids and groups are small, views few
+    id_key = views * (int(ids.max()) + 1) + ids
+    g_max = int(grp.max()) + 1
+
+    def pairs(key: np.ndarray) -> int:
+        _, n = np.unique(key, return_counts=True)
+        return int((n * (n - 1) // 2).sum())
+
+    return pairs(id_key * g_max + grp), pairs(id_key), pairs(views * g_max + grp)
+
+
+def agreement(groups: np.ndarray, labels: np.ndarray) -> tuple[float, int]:
+    """(pair F-measure in [0, 1], pairs of points that show one fruit): 1 when the groups are exactly the fruit
+    the views show. A split of one fruit loses pairs that show it (recall); a group over two fruit gains pairs
+    that show different ones (precision)."""
+    both, same_fruit, same_group = pair_counts(groups, labels)
+    total = same_fruit + same_group
+    return (2 * both / total if total else 0.0), same_fruit
+

@@ -1,0 +1,86 @@
+"""The views' fruit instances in the count: which id a cloud point shows, how a partition agrees with the views,
+and that the views, where they say enough, decide how many fruit a cluster holds."""
+
+import numpy as np
+
+from fruitsplat.capture import Cameras
+from fruitsplat.count import CountConfig, FruitConfig, count_fruit
+from fruitsplat.count.instances import InstanceViews, agreement, point_labels
+from fruitsplat.frames import look_at_c2w
+from fruitsplat.synth.clouds import cloud_from_fruit
+
+R = 0.04
+V = R / 8
+
+
+def orbit(n: int, target: np.ndarray, distance: float, size: int = 96, focal: float = 160.0) -> Cameras:
+    """n cameras on a ring around `target`, a little above it, looking at it."""
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    eyes = target + distance * np.stack([np.cos(angles), np.sin(angles), np.full(n, 0.4)], 1)
+    c2w = np.stack([look_at_c2w(e, target) for e in eyes])
+    return Cameras(c2w, focal, focal, size / 2, size / 2, size, size)
+
+
+def sphere_instances(cams: Cameras, centres: np.ndarray, radii: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """(N, H, W) int32: per pixel the id of the first sphere its ray meets (0: none), by ray casting."""
+    out = np.zeros((len(cams), cams.height, cams.width), np.int32)
+    for i in range(len(cams)):
+        origins, dirs = cams.rays(i)
+        best = np.full(len(dirs), np.inf)
+        hit = np.zeros(len(dirs), np.int32)
+        for c, r, fid in zip(centres, radii, ids):
+            oc = origins - c
+            b = (oc * dirs).sum(1)
+            disc = b**2 - ((oc**2).sum(1) - r**2)
+            t = np.where(disc >= 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
+            closer = (t > 0) & (t < best)
+            best[closer], hit[closer] = t[closer], fid
+        out[i] = hit.reshape(cams.height, cams.width)
+    return out
+
+
+def test_pair_agreement_is_one_for_the_fruit_and_lower_for_a_merge_or_a_split():
+    # six points of fruit A (ids 1 and 7 in the two views: ids need not agree across views) and four of fruit B
+    labels = np.array([[1, 7]] * 6 + [[2, 3]] * 4)
+    fruit = np.array([0] * 6 + [1] * 4)
+    assert agreement(fruit, labels) == (1.0, 15 + 6 + 15 + 6)
+    merged = agreement(np.zeros(10, int), labels)[0]
+    split = agreement(np.array([0, 0, 0, 2, 2, 2, 1, 1, 1, 1]), labels)[0]
+    assert merged < 0.7 and split < 0.8
+    # a point no view shows as fruit is no evidence either way
+    unseen = np.vstack([labels, [[0, 0]]])
+    assert agreement(np.append(fruit, 5), unseen)[0] == 1.0
+
+
+def test_a_point_behind_another_fruit_shows_no_id_of_the_front_one():
+    cams = orbit(1, np.zeros(3), 1.0)
+    eye = cams.centres[0]
+    front = np.zeros((1, 3))
+    behind = eye + (front - eye) * 1.2  # on the same ray, 0.2 world units further
+    beside = np.array([[0.0, 0.0, 0.05]])
+    uv = np.floor(np.concatenate([cams.project(0, p)[0] for p in (front, beside)])).astype(int)
+    labels = np.zeros((1, cams.height, cams.width), np.int32)
+    labels[0, uv[0, 1], uv[0, 0]] = 4
+    labels[0, uv[1, 1], uv[1, 0]] = 9
+    shown = point_labels(InstanceViews(cams, labels), np.concatenate([front, beside]),
+                         np.concatenate([front, behind, beside]), depth_tolerance=2 * V)
+    assert shown[:, 0].tolist() == [4, 0, 9]
+
+
+def test_the_views_instances_decide_how_many_fruit_a_cluster_holds():
+    """Two touching fruit: views that show two instances keep them two; the same cloud with views showing one
+    instance over both (one fruit, as far as they can tell) counts one; views that show no fruit leave it to
+    the shape."""
+    centres = np.array([[0.0, 0.0, 0.0], [2 * R, 0.0, 0.0]])
+    semi = np.full((2, 3), R)
+    cloud = cloud_from_fruit(centres, semi, V)
+    cams = orbit(12, centres.mean(0), 0.6)
+    two = sphere_instances(cams, centres, semi[:, 0], np.array([1, 2]))
+    fruit, cfg = FruitConfig(radius=R), CountConfig()
+    shape = count_fruit(cloud, fruit, cfg)
+    as_two = count_fruit(cloud, fruit, cfg, views=InstanceViews(cams, two))
+    as_one = count_fruit(cloud, fruit, cfg, views=InstanceViews(cams, np.minimum(two, 1)))
+    blind = count_fruit(cloud, fruit, cfg, views=InstanceViews(cams, np.zeros_like(two)))
+    assert [c.kind for c in shape.clusters] == ["multi"]  # one cluster the shape splits
+    assert (shape.count, as_two.count, as_one.count, blind.count) == (2, 2, 1, 2)
+    np.testing.assert_array_equal(blind.centres, shape.centres)
