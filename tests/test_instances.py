@@ -2,12 +2,17 @@
 and that the views, where they say enough, decide how many fruit a cluster holds."""
 
 import numpy as np
+import pytest
 
 from fruitsplat.capture import Cameras
 from fruitsplat.count import CountConfig, FruitConfig, count_fruit
+from fruitsplat.count.config import InstanceSource
 from fruitsplat.count.instances import InstanceViews, agreement, point_labels
 from fruitsplat.frames import look_at_c2w
+from fruitsplat.errors import ConfigError
+from fruitsplat.pipeline import instance_views
 from fruitsplat.synth.clouds import cloud_from_fruit
+from scenes import small_capture
 
 R = 0.04
 V = R / 8
@@ -52,7 +57,7 @@ def test_pair_agreement_is_one_for_the_fruit_and_lower_for_a_merge_or_a_split():
     assert agreement(np.append(fruit, 5), unseen)[0] == 1.0
 
 
-def test_a_point_behind_another_fruit_shows_no_id_of_the_front_one():
+def test_a_point_shows_its_pixels_id_unless_another_fruit_is_in_front_or_the_fruit_spans_a_pixel():
     cams = orbit(1, np.zeros(3), 1.0)
     eye = cams.centres[0]
     front = np.zeros((1, 3))
@@ -62,9 +67,12 @@ def test_a_point_behind_another_fruit_shows_no_id_of_the_front_one():
     labels = np.zeros((1, cams.height, cams.width), np.int32)
     labels[0, uv[0, 1], uv[0, 0]] = 4
     labels[0, uv[1, 1], uv[1, 0]] = 9
-    shown = point_labels(InstanceViews(cams, labels), np.concatenate([front, beside]),
-                         np.concatenate([front, behind, beside]), depth_tolerance=2 * V)
+    views = InstanceViews(cams, labels)
+    occluders, points = np.concatenate([front, beside]), np.concatenate([front, behind, beside])
+    shown = point_labels(views, occluders, points, depth_tolerance=2 * V, fruit_size=R)  # R spans 6 px here
     assert shown[:, 0].tolist() == [4, 0, 9]
+    # a fruit a pixel wide: every id read is an edge's, so none is read
+    assert not point_labels(views, occluders, points, depth_tolerance=2 * V, fruit_size=R / 8).any()
 
 
 def test_the_views_instances_decide_how_many_fruit_a_cluster_holds():
@@ -84,3 +92,11 @@ def test_the_views_instances_decide_how_many_fruit_a_cluster_holds():
     assert [c.kind for c in shape.clusters] == ["multi"]  # one cluster the shape splits
     assert (shape.count, as_two.count, as_one.count, blind.count) == (2, 2, 1, 2)
     np.testing.assert_array_equal(blind.centres, shape.centres)
+
+
+def test_a_dataset_without_instance_maps_counts_by_shape_unless_they_are_required():
+    capture = small_capture()
+    assert instance_views(capture, CountConfig()) is None  # auto: none to read, the shape decides
+    assert instance_views(capture, CountConfig(instances=InstanceSource.none)) is None
+    with pytest.raises(ConfigError, match="count.instances=files"):
+        instance_views(capture, CountConfig(instances=InstanceSource.files))

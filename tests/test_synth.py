@@ -4,6 +4,7 @@ import cv2
 import numpy as np
 import pytest
 from fruitsplat.config import compose
+from fruitsplat.errors import DatasetError
 from fruitsplat.io import LoadOptions, SfMOptions, read_nerfstudio, run_sfm
 from fruitsplat.io.images import write_image
 from fruitsplat.synth.dataset import cached, generate
@@ -212,3 +213,17 @@ def test_photo_capture_holds_only_photos_and_masks_for_the_loader(tmp_path):
     # lemons are yellow: yellower under the masks where image and mask line up than under a turned mask
     assert np.mean(under) > 1.5 * np.mean(turned)
     assert truth["k1"] == render_p.photo.k1 and json.loads((root / "fruits.json").read_text())["fruits"]
+
+
+def test_the_instance_maps_the_count_reads_are_the_written_ones_at_the_capture_size(small):
+    from fruitsplat.io.nerfstudio import read_instance_maps
+
+    root, _, _ = small
+    cap = read_nerfstudio(root)
+    written = np.stack([cv2.imread(str(root / "instances" / n), cv2.IMREAD_UNCHANGED) for n in cap.names])
+    np.testing.assert_array_equal(read_instance_maps(cap), written)
+    half = cap.downscaled(2)
+    assert read_instance_maps(half).shape == (len(cap), cap.height // 2, cap.width // 2)
+    (root / "instances" / cap.names[0]).write_bytes(b"")  # a broken map is one clear error, naming the file
+    with pytest.raises(DatasetError, match=str(root / "instances" / cap.names[0])):
+        read_instance_maps(cap)

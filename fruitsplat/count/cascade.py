@@ -238,9 +238,8 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
                   max_k: int, evidence: tuple[np.ndarray, np.ndarray] | None = None
                   ) -> tuple[int, np.ndarray, float, list[float], bool]:
     """Best k in 1..max_k: (k, centres (k, 3), score, scores per k with nan for invalid k, whether the views
-    chose k). A larger k must
-    lower the score by `margin` (world units). The template's fill says whether the points are shells or
-    solids.
+    chose k). A larger k must lower the score by `margin` (world units). The template's fill says whether the
+    points are shells or solids.
 
     With `evidence` (indices (S,) into points, their instance ids (S, N) from count.instances.point_labels) that
     holds at least cfg.instance_min_pairs pairs showing one fruit, the views choose instead: the valid k whose
@@ -385,18 +384,18 @@ def _merge_fragments(points: np.ndarray, labels: np.ndarray, n: int, merge_dista
     return np.where(labels >= 0, owner[np.maximum(labels, 0)], -1), merged
 
 
-def instance_evidence(clusters: list[np.ndarray], cloud: np.ndarray, views: InstanceViews,
-                      voxel: float) -> list[tuple[np.ndarray, np.ndarray]]:
+def instance_evidence(clusters: list[np.ndarray], cloud: np.ndarray, views: InstanceViews, voxel: float,
+                      template: Template) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per cluster (M_i, 3): (indices (S_i,) of a fixed random sample of its points, their instance ids (S_i, N) in
     the views), read in one pass over the views with the whole cloud (P, 3), of grid spacing `voxel`, as occluder.
-    Only the cloud's front layer at a pixel shows the fruit seen there: a touching fruit behind it starts within
-    a radius."""
+    Only the cloud's front layer at a pixel shows the fruit seen there (a touching fruit behind it starts within
+    a radius), and only views where the template's smallest semi-axis spans a few pixels."""
     rng = np.random.default_rng(0)
     picks = [np.sort(rng.choice(len(c), min(len(c), INSTANCE_SAMPLE), replace=False)) for c in clusters]
     if not picks:
         return []
     labels = point_labels(views, cloud, np.concatenate([c[i] for c, i in zip(clusters, picks)]),
-                          DEPTH_TOLERANCE_VOXELS * voxel)
+                          DEPTH_TOLERANCE_VOXELS * voxel, float(template.semi_axes.min()))
     bounds = np.cumsum([0] + [len(i) for i in picks])
     return [(i, labels[a:b]) for i, a, b in zip(picks, bounds[:-1], bounds[1:])]
 
@@ -532,7 +531,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
                                                           ext / single_extent) * K_CAP_MARGIN) + 1)))
               for j, _, vol, ext, test in groups if test == MULTI}
     multi = [(j, idx) for j, idx, _, _, test in groups if test == MULTI]
-    evidence = instance_evidence([kept[idx] for _, idx in multi], kept, views, v) if views else None
+    evidence = instance_evidence([kept[idx] for _, idx in multi], kept, views, v, template) if views else None
     jobs = [(kept[idx], k_caps[j], evidence[n] if evidence else None) for n, (j, idx) in enumerate(multi)]
     splits = iter(split_clusters(jobs, template, cfg, fruit, margin))
     # 6. prune, and the clusters in label order

@@ -16,6 +16,9 @@ import numpy as np
 from fruitsplat.capture import Cameras
 
 
+MIN_FRUIT_PIXELS = 2.0  # a view reads a fruit's ids only where its smallest semi-axis spans this many pixels
+
+
 @dataclass
 class InstanceViews:
     """Views whose pixels name the fruit instance they see (in the frame of the cloud being counted)."""
@@ -25,13 +28,16 @@ class InstanceViews:
 
 
 def point_labels(views: InstanceViews, occluders: np.ndarray, points: np.ndarray, depth_tolerance: float,
-                 chunk: int = 1_000_000) -> np.ndarray:
+                 fruit_size: float, chunk: int = 1_000_000) -> np.ndarray:
     """(S, N) int32: the instance id each of `points` (S, 3) shows in each view, 0 where it shows none.
 
     A point shows its pixel's id where nothing of `occluders` (M, 3), the fruit cloud, lies more than
     `depth_tolerance` (world units along the optical axis) in front of it there: a fruit seen through the gap
     between two others must not take the front one's id. Leaves are not in the cloud; where one hides a fruit the
-    pixel's id is 0, which counts as no evidence."""
+    pixel's id is 0, which counts as no evidence. Nor does a view where a length of `fruit_size` (world units, the
+    fruit's smallest semi-axis) at the point's depth spans fewer than MIN_FRUIT_PIXELS: there every pixel of the
+    fruit is within a pixel of its edge, and an exported point a voxel off the true surface reads its neighbour's
+    id or none."""
     cams = views.cameras
     n, h, w = views.labels.shape
     # float32 relative to the cloud's centre: a pixel's projection needs far less than float32's precision there,
@@ -51,6 +57,7 @@ def point_labels(views: InstanceViews, occluders: np.ndarray, points: np.ndarray
             np.minimum.at(depth, pix[inside], z[inside])
         pix, z = _pixels(cam, points, w, h)
         seen = (pix >= 0) & (z <= depth[np.maximum(pix, 0)] + depth_tolerance)
+        seen &= min(cams.fx[i], cams.fy[i]) * fruit_size >= MIN_FRUIT_PIXELS * z
         out[seen, i] = views.labels[i].reshape(-1)[pix[seen]]
     return out
 
