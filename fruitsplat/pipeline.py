@@ -533,6 +533,11 @@ def summary(result: RunResult) -> str:
     if result.diagnosis:
         lines.append("missed       " + causes_line(result.diagnosis["missed"], result.diagnosis["no_point"]))
         lines.append("false        " + causes_line(result.diagnosis["false"]))
+    params = result.count.params
+    if params is not None and params.instance_views:
+        tried = sum(c.score == c.score for c in result.count.clusters)  # a split was tried: its score is a number
+        lines.append(f"splits       {params.split_by_views} of {tried} chosen by the fruit instances of "
+                     f"{params.instance_views} views (count.instances)")
     if result.masks:
         lines.append("masks        " + ", ".join(f"{k} {v:.3f}" for k, v in result.masks.items())
                      + " (segmenter vs the dataset's masks)")

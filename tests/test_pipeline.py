@@ -64,6 +64,8 @@ def test_default_command_runs_every_stage_and_writes_all_outputs(first_run):
     assert sum(d["no_point"].values()) == d["missed"]["no_point"]
     assert all("field" in f for f in d["fruit"] if f["cause"] == "no_point")
     assert "missed       " in out.stdout and "false        " in out.stdout
+    # a synthetic dataset has per-view instance maps, which the count reads by default (count.instances=auto)
+    assert m["count_params"]["instance_views"] > 0 and "chosen by the fruit instances" in out.stdout
 
 
 def test_recording_holds_the_expected_entities(first_run):
