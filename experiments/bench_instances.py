@@ -42,12 +42,12 @@ def main() -> None:
     for run in args.runs:
         saved = [o for o in OmegaConf.load(run / ".hydra" / "overrides.yaml") if not o.startswith("hydra.")]
         metrics = json.loads((run / "metrics.json").read_text())
+        capture = load_stage(compose("config", saved))  # count.instances does not change what is loaded
+        cloud = load_cloud(run / "fruit_points.ply", metrics["count_params"]["voxel"])
+        cloud.fill = Fill(metrics["count_params"]["fill"])  # the PLY does not hold it
+        cloud = cloud.transformed(capture.to_input.inverse())  # the PLY is in the input frame
         for source in args.sources:
             conf = compose("config", [*saved, f"count.instances={source}"])
-            capture = load_stage(conf)
-            cloud = load_cloud(run / "fruit_points.ply", metrics["count_params"]["voxel"])
-            cloud.fill = Fill(metrics["count_params"]["fill"])  # the PLY does not hold it
-            cloud = cloud.transformed(capture.to_input.inverse())  # the PLY is in the input frame
             start = time.perf_counter()
             result = count_stage(cloud, capture, conf, known_size(conf, capture))
             seconds = time.perf_counter() - start
@@ -57,7 +57,7 @@ def main() -> None:
             p = result.params
             row = (f"| {run.name} | {conf.fruit.name} | {conf.backend.name} | {source} | {m['count']} / {m['truth']} "
                    f"| {m['precision']:.3f} | {m['recall']:.3f} | **{m['f1']:.3f}** | {causes(found.missed)} "
-                   f"| {causes(found.false)} | {p.split_by_views} of {sum(c.score == c.score for c in result.clusters)} "
+                   f"| {causes(found.false)} | {p.split_by_views} of {result.splits_tried()} "
                    f"| {seconds:.1f} |")
             print(row, flush=True)
             rows.append(row)

@@ -535,9 +535,8 @@ def summary(result: RunResult) -> str:
         lines.append("false        " + causes_line(result.diagnosis["false"]))
     params = result.count.params
     if params is not None and params.instance_views:
-        tried = sum(c.score == c.score for c in result.count.clusters)  # a split was tried: its score is a number
-        lines.append(f"splits       {params.split_by_views} of {tried} chosen by the fruit instances of "
-                     f"{params.instance_views} views (count.instances)")
+        lines.append(f"splits       {params.split_by_views} of {result.count.splits_tried()} chosen by the fruit "
+                     f"instances of {params.instance_views} views (count.instances)")
     if result.masks:
         lines.append("masks        " + ", ".join(f"{k} {v:.3f}" for k, v in result.masks.items())
                      + " (segmenter vs the dataset's masks)")

@@ -105,6 +105,10 @@ class CountResult:
             out[c.kind] = out.get(c.kind, 0) + 1
         return out
 
+    def splits_tried(self) -> int:
+        """Clusters the split searched for their fruit count: only those have a score."""
+        return sum(not math.isnan(c.score) for c in self.clusters)
+
 
 def volume_of(points: np.ndarray, measure: VolumeMeasure, voxel: float) -> float:
     """Volume of a point set: occupied voxels of edge `voxel`, or the convex hull."""

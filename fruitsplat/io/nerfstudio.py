@@ -136,15 +136,19 @@ def _downscaled_folder(root: Path, rel: str, factor: int) -> Path:
     return root / Path(f"{parts[0]}_{factor}", *parts[1:])
 
 
+def dataset_frames(capture: Capture) -> tuple[Path, dict[str, Any], dict[str, dict]]:
+    """The capture's dataset folder, its transforms.json ({} where it has none) and that file's frames by image
+    name (`Capture.names`): where per-view extras such as depth and instance maps are named."""
+    root = Path(capture.source.get("path") or "")
+    meta = load_json(root / TRANSFORMS) if (root / TRANSFORMS).is_file() else {}
+    return root, meta, {frame_name(f["file_path"]): f for f in meta.get("frames", []) if "file_path" in f}
+
+
 def read_instance_maps(capture: Capture) -> np.ndarray | None:
     """(N, H, W) int32 fruit instance ids of the capture's views at its image size (0: no fruit; ids need not
     agree across views), from the 16-bit PNGs its dataset's transforms.json names as each frame's
     `instance_path`; None where the dataset has none for some view."""
-    root = Path(capture.source.get("path") or "")
-    meta_path = root / TRANSFORMS
-    if not meta_path.is_file():
-        return None
-    frames = {frame_name(f["file_path"]): f for f in load_json(meta_path).get("frames", []) if "file_path" in f}
+    root, _, frames = dataset_frames(capture)
     if any("instance_path" not in frames.get(name, {}) for name in capture.names):
         return None
     out = np.empty((len(capture), capture.height, capture.width), np.int32)

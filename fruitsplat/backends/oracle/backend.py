@@ -11,7 +11,6 @@ ceiling for a preset, seed and capture: fruit no view sees twice stay missing, a
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -25,7 +24,7 @@ from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
 from fruitsplat.io.images import _imread
-from fruitsplat.io.nerfstudio import frame_name, load_json
+from fruitsplat.io.nerfstudio import dataset_frames
 from fruitsplat.synth.sparse import views_seeing
 
 DENSE = 1e6  # the shell's density (1 / model units): opaque over any export step, whatever the threshold
@@ -149,10 +148,8 @@ class OracleBackend(Backend):
 def exact_maps(capture: Capture) -> tuple[np.ndarray, np.ndarray]:
     """The dataset's depth (N, H, W, working-frame units along the optical axis, 0: sky) and fruit pixels
     (N, H, W) bool of the capture's views, at the capture's image size."""
-    root = Path(capture.source.get("path") or "")
+    root, meta, frames = dataset_frames(capture)
     meta_path = root / "transforms.json"
-    meta = load_json(meta_path) if meta_path.is_file() else {}
-    frames = {frame_name(f["file_path"]): f for f in meta.get("frames", [])}
     unit = float(meta.get("depth_unit_scale_factor", 0.0))
     missing = [n for n in capture.names if not {"depth_file_path", "instance_path"} <= set(frames.get(n, {}))]
     if not unit or missing:
