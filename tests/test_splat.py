@@ -12,7 +12,7 @@ from fruitsplat.backends.base import ScheduleStage
 from fruitsplat.backends.splat import SplatBackend, SplatConfig, SplatField
 from fruitsplat.backends.splat.config import DensifyConfig, InitConfig, LearningRates
 from fruitsplat.backends.splat.field import FieldSettings
-from fruitsplat.backends.splat.gaussians import PARAMS, Densifier, Gaussians
+from fruitsplat.backends.splat.gaussians import PARAMS, SPLIT_SHRINK, Densifier, Gaussians
 from fruitsplat.backends.splat.rasterize import covariances
 from fruitsplat.capture import ROI
 from recorders import ListRecorder, interrupted_and_resumed
@@ -114,6 +114,47 @@ def test_densify_grows_gaussians_the_fruit_masks_pull_both_ways():
                                   fruit_room=0.0), 1.0, 10)
     off.accumulate(g, torch.arange(len(g)), torch.zeros(len(g), 2), 2, 2, torch.ones(len(g)))
     assert not off.contested().any()
+
+
+def test_contested_gaussians_grow_past_the_cap_and_the_screen_space_growth_does_not():
+    """On a dense tree the cap binds early; the fruit edges the masks disagree on may still grow, up to
+    fruit_overflow of the cap more, while a Gaussian with a high screen-space gradient waits for room."""
+    def at_the_cap(overflow: float) -> int:
+        g = random_gaussians(8)
+        g.make_optimizers(LearningRates(), 1.0)
+        d = Densifier(DensifyConfig(start=0, every=1, prune_opacity=0.0, max_gaussians=8, reset_every=0,
+                                    fruit_overflow=overflow), 1.0, 10)
+        screen_grad = torch.zeros(8, 2)
+        screen_grad[1] = 1.0  # far above grad_threshold
+        for sign in (1.0, -1.0, 1.0, -1.0):
+            d.accumulate(g, torch.arange(8), screen_grad, 2, 2,
+                         torch.tensor([sign, 1.0, 1.0, 1.0, 0.1, 0.1, 0.1, 0.1]))
+        assert d.contested().tolist() == [True] + [False] * 7
+        d.refine(g, 1, torch.Generator().manual_seed(0))
+        return len(g)
+
+    assert at_the_cap(0.5) == 9  # the contested one grew; the screen-space one did not
+    assert at_the_cap(0.0) == 8
+
+
+def test_a_contested_gaussian_is_split_even_where_it_is_small_enough_to_clone():
+    """A clone sits where its original does and gets the same fruit gradient, so the pair could never tell
+    the fruit side of an edge from the other; the two halves of a split can."""
+    g = random_gaussians(8)
+    g.make_optimizers(LearningRates(), 1.0)
+    before = {k: v.detach().clone() for k, v in g.params.items()}
+    d = Densifier(DensifyConfig(start=0, every=1, prune_opacity=0.0, small_scale=10.0, max_gaussians=100,
+                                reset_every=0), 1.0, 10)  # every Gaussian is small: screen-space growth would clone
+    for sign in (1.0, -1.0, 1.0, -1.0):
+        d.accumulate(g, torch.arange(8), torch.zeros(8, 2), 2, 2,
+                     torch.tensor([sign, 1.0, 1.0, 1.0, 0.1, 0.1, 0.1, 0.1]))
+    d.refine(g, 1, torch.Generator().manual_seed(0))
+    assert len(g) == 9
+    children = torch.isclose(g.params["fruit_logits"].detach(), before["fruit_logits"][0])
+    assert int(children.sum()) == 2
+    assert not torch.isclose(g.means[children], before["means"][0]).all(1).any()  # drawn around it, not on it
+    torch.testing.assert_close(g.params["log_scales"].detach()[children],
+                               (before["log_scales"][0] - math.log(SPLIT_SHRINK)).expand(2, 3))
 
 
 # --- the field view ------------------------------------------------------------------------------

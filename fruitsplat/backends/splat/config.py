@@ -55,13 +55,18 @@ class DensifyConfig:
     prune_scale: float = 0.1  # after the first opacity reset, Gaussians larger than this × scene scale are pruned
     reset_every: int = 1500  # steps between opacity resets (0: never)
     reset_opacity: float = 0.01
-    max_gaussians: int = 30000  # hard cap: keeps the CPU step time predictable
+    max_gaussians: int = 30000  # cap on the screen-space growth: keeps the CPU step time predictable
     # The fruit channel trains on detached geometry, so its error never reaches the screen-space gradient above.
     # A Gaussian across a fruit's edge is pulled both ways by the masks of the views that see it: the sum of its
     # fruit-logit gradients is under `fruit_agreement` times the sum of their sizes, while those sizes (per view)
     # are above the median. Such Gaussians get up to `fruit_room` of the growth each refinement (0: none).
     fruit_agreement: float = 0.5
     fruit_room: float = 0.5
+    # On the dense trees the cap binds early (mango, seed 0: from step 300 of 1,500, with ~8,000 contested Gaussians
+    # waiting at every later refinement, 1.1 fruit Gaussians per mango against 7.8 per apple), so contested Gaussians
+    # may grow past max_gaussians by up to this fraction of it; the screen-space growth stays under the cap (0: none).
+    # The hard cap on the number of Gaussians is max_gaussians * (1 + fruit_overflow).
+    fruit_overflow: float = 0.5
 
 
 @dataclass

@@ -188,21 +188,24 @@ class Densifier:
         strong = size > size[seen].median()
         return seen & strong & (self.fruit_sum.abs() < self.cfg.fruit_agreement * self.fruit_abs)
 
-    def _choose(self, avg: torch.Tensor, room: int) -> torch.Tensor:
-        """(N,) bool: the Gaussians to grow, at most `room`: the contested ones first, up to fruit_room of it
-        (largest fruit gradients first), then those above the screen-space threshold (largest first)."""
+    def _choose(self, avg: torch.Tensor, room: int, overflow: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N,) bool each: the Gaussians to grow for the screen-space gradient and for the fruit. The contested
+        ones come first, up to fruit_room of `room` plus `overflow` (the room past the cap only they may use;
+        largest fruit gradients first), then those above the screen-space threshold (largest first) in what
+        is left of `room`."""
         high = (avg > self.cfg.grad_threshold) & (self.count > 0)
-        fruit = self.contested() & ~high
-        n_fruit = min(int(fruit.sum()), int(self.cfg.fruit_room * room))
-        grow = high.clone()
-        if int(high.sum()) > room - n_fruit:
-            top = torch.topk(torch.where(high, avg, torch.full_like(avg, -1.0)), room - n_fruit).indices
-            grow = torch.zeros_like(high)
-            grow[top] = True
+        contested = self.contested() & ~high
+        in_cap = min(int(contested.sum()), int(self.cfg.fruit_room * room))
+        n_fruit = min(int(contested.sum()), in_cap + overflow)
+        screen = high.clone()
+        if int(high.sum()) > room - in_cap:
+            screen = torch.zeros_like(high)
+            screen[torch.topk(torch.where(high, avg, torch.full_like(avg, -1.0)), room - in_cap).indices] = True
+        fruit = torch.zeros_like(high)
         if n_fruit:
             size = self._fruit_size()
-            grow[torch.topk(torch.where(fruit, size, torch.full_like(size, -1.0)), n_fruit).indices] = True
-        return grow
+            fruit[torch.topk(torch.where(contested, size, torch.full_like(size, -1.0)), n_fruit).indices] = True
+        return screen, fruit
 
     def _fruit_size(self) -> torch.Tensor:
         """(N,) mean size of each Gaussian's fruit-logit gradient over the views that saw it."""
@@ -219,8 +222,11 @@ class Densifier:
         max_scale = g.scales.max(1).values
         small = max_scale <= cfg.small_scale * self.scene_scale
         room = max(cfg.max_gaussians - len(g), 0)  # a clone or a split adds one net Gaussian
-        grow = self._choose(avg, room)
-        clone, split = grow & small, grow & ~small
+        overflow = max(int(cfg.max_gaussians * (1 + cfg.fruit_overflow)) - max(len(g), cfg.max_gaussians), 0)
+        screen, fruit = self._choose(avg, room, overflow)
+        # a clone of a contested Gaussian sits where it does and gets the same fruit gradient, so the pair never
+        # tells the fruit side of the edge from the other: contested Gaussians are always split
+        clone, split = screen & small, (screen & ~small) | fruit
         out["cloned"], out["split"] = int(clone.sum()), int(split.sum())
         if out["cloned"]:
             g.append({k: v.detach()[clone] for k, v in g.params.items()})
