@@ -8,8 +8,8 @@ from fruitsplat.capture import Cameras
 from fruitsplat.count import CountConfig, FruitConfig, count_fruit
 from fruitsplat.count.config import InstanceSource
 from fruitsplat.count.instances import InstanceViews, agreement, point_labels
-from fruitsplat.frames import look_at_c2w
 from fruitsplat.errors import ConfigError
+from fruitsplat.frames import look_at_c2w
 from fruitsplat.pipeline import instance_views
 from fruitsplat.synth.clouds import cloud_from_fruit
 from scenes import small_capture

@@ -24,7 +24,7 @@ from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
 from fruitsplat.io.images import _imread
-from fruitsplat.io.nerfstudio import dataset_frames
+from fruitsplat.io.nerfstudio import TRANSFORMS, dataset_frames
 from fruitsplat.synth.sparse import views_seeing
 
 DENSE = 1e6  # the shell's density (1 / model units): opaque over any export step, whatever the threshold
@@ -149,12 +149,12 @@ def exact_maps(capture: Capture) -> tuple[np.ndarray, np.ndarray]:
     """The dataset's depth (N, H, W, working-frame units along the optical axis, 0: sky) and fruit pixels
     (N, H, W) bool of the capture's views, at the capture's image size."""
     root, meta, frames = dataset_frames(capture)
-    meta_path = root / "transforms.json"
     unit = float(meta.get("depth_unit_scale_factor", 0.0))
     missing = [n for n in capture.names if not {"depth_file_path", "instance_path"} <= set(frames.get(n, {}))]
     if not unit or missing:
         raise ConfigError(f"backend=oracle reads a synthetic dataset's depth and instance maps (data=synthetic or a "
-                          f"fruitsplat-synth folder); {meta_path} has none for {len(missing) or 'any'} of the views")
+                          f"fruitsplat-synth folder); {root / TRANSFORMS} has none for {len(missing) or 'any'} "
+                          "of the views")
     size = (capture.width, capture.height)
     depths = np.empty((len(capture), capture.height, capture.width), np.float32)
     fruit = np.empty(depths.shape, bool)

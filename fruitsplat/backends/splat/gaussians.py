@@ -195,8 +195,9 @@ class Densifier:
         is left of `room`."""
         high = (avg > self.cfg.grad_threshold) & (self.count > 0)
         contested = self.contested() & ~high
-        in_cap = min(int(contested.sum()), int(self.cfg.fruit_room * room))
-        n_fruit = min(int(contested.sum()), in_cap + overflow)
+        n_contested = int(contested.sum())
+        in_cap = min(n_contested, int(self.cfg.fruit_room * room))
+        n_fruit = min(n_contested, in_cap + overflow)
         screen = high.clone()
         if int(high.sum()) > room - in_cap:
             screen = torch.zeros_like(high)
