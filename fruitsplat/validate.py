@@ -179,6 +179,7 @@ RULES = (
     Rule("backend.densify.fruit_agreement", fraction, "a fraction in [0, 1]"),
     Rule("backend.densify.fruit_room", fraction, "a fraction in [0, 1]"),
     Rule("backend.densify.fruit_overflow", non_negative, "a fraction of max_gaussians >= 0"),
+    Rule("backend.densify.overflow_per_edge", non_negative, "a number of Gaussians >= 0"),
     Rule("backend.densify.prune_opacity", fraction, "an opacity in [0, 1]"),
     Rule("backend.raster.alpha_min", open_fraction, "an opacity in (0, 1)"),
     Rule("backend.raster.alpha_max", open_fraction, "an opacity in (0, 1)"),

@@ -123,6 +123,7 @@ CONFIG_CASES = [
     (["backend.densify.every=0"], "backend.densify.every"),
     (["backend.densify.fruit_room=2"], "backend.densify.fruit_room"),
     (["backend.densify.fruit_overflow=-1"], "backend.densify.fruit_overflow"),
+    (["backend.densify.overflow_per_edge=-1"], "backend.densify.overflow_per_edge"),
     (["backend.raster.alpha_min=0.995"], "backend.raster.alpha_min"),
     (["backend.fruit_share=1.5"], "backend.fruit_share"),
     (["backend.init.n_box=0"], "backend.init.n_box"),

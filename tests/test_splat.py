@@ -137,6 +137,35 @@ def test_contested_gaussians_grow_past_the_cap_and_the_screen_space_growth_does_
     assert at_the_cap(0.0) == 8
 
 
+def test_the_growth_past_the_cap_is_the_fruit_edges_backlog_when_it_first_bound():
+    """A tree with few fruit has few edges waiting when the cap binds, so it must not go on growing to the
+    hard cap as new contested Gaussians appear; the backlog survives a checkpoint."""
+    g = random_gaussians(8)
+    g.make_optimizers(LearningRates(), 1.0)
+    cfg = DensifyConfig(start=0, every=1, prune_opacity=0.0, max_gaussians=8, reset_every=0, fruit_overflow=0.5,
+                        overflow_per_edge=3.0)
+    d = Densifier(cfg, 1.0, 10)
+
+    def pull_both_ways(densifier: Densifier, n_contested: int) -> None:
+        size = torch.full((len(g),), 0.1)
+        size[:n_contested] = 1.0
+        for sign in (1.0, -1.0, 1.0, -1.0):
+            fruit_grad = size.clone()
+            fruit_grad[0] = sign  # Gaussian 0 is pulled both ways ...
+            fruit_grad[1:n_contested] *= sign  # ... and so are the next ones
+            densifier.accumulate(g, torch.arange(len(g)), torch.zeros(len(g), 2), 2, 2, fruit_grad)
+
+    pull_both_ways(d, 1)
+    d.refine(g, 1, torch.Generator().manual_seed(0))
+    assert (d.backlog, len(g)) == (1, 9)  # one edge waited when the cap bound: it grew, past the cap
+    resumed = Densifier(cfg, 1.0, 10)
+    resumed.load_state_dict(d.state_dict())
+    pull_both_ways(resumed, 4)
+    assert int(resumed.contested().sum()) == 4
+    resumed.refine(g, 2, torch.Generator().manual_seed(0))
+    assert len(g) == 11  # four edges wait, but the growth past the cap ends at 3 per edge of the backlog (1)
+
+
 def test_a_contested_gaussian_is_split_even_where_it_is_small_enough_to_clone():
     """A clone sits where its original does and gets the same fruit gradient, so the pair could never tell
     the fruit side of an edge from the other; the two halves of a split can."""

@@ -64,9 +64,12 @@ class DensifyConfig:
     fruit_room: float = 0.5
     # On the dense trees the cap binds early (mango, seed 0: from step 300 of 1,500, with ~8,000 contested Gaussians
     # waiting at every later refinement, 1.1 fruit Gaussians per mango against 7.8 per apple), so contested Gaussians
-    # may grow past max_gaussians by up to this fraction of it; the screen-space growth stays under the cap (0: none).
-    # The hard cap on the number of Gaussians is max_gaussians * (1 + fruit_overflow).
+    # may grow past max_gaussians, by at most this fraction of it; the screen-space growth stays under the cap
+    # (0: none). The hard cap on the number of Gaussians is max_gaussians * (1 + fruit_overflow).
     fruit_overflow: float = 0.5
+    # ... and by at most this many per contested Gaussian waiting when the cap first binds (~4 per fruit on apple and
+    # mango alike), so a tree with few fruit costs little more than the cap. 3: each may be split twice more.
+    overflow_per_edge: float = 3.0
 
 
 @dataclass

@@ -153,6 +153,7 @@ class Densifier:
         self.fruit_sum: torch.Tensor | None = None  # signed sum of fruit-logit gradients
         self.fruit_abs: torch.Tensor | None = None  # sum of their sizes
         self.resets = 0
+        self.backlog: int | None = None  # contested Gaussians waiting when the cap first bound; None before
 
     def accumulate(self, g: Gaussians, ids: torch.Tensor, grad2d: torch.Tensor, width: int, height: int,
                    fruit_grad: torch.Tensor | None = None) -> None:
@@ -172,12 +173,13 @@ class Densifier:
     def state_dict(self) -> dict:
         """The gradient sums since the last refinement and the opacity resets so far: what a resume needs."""
         return {"grad_sum": self.grad_sum, "count": self.count, "fruit_sum": self.fruit_sum,
-                "fruit_abs": self.fruit_abs, "resets": self.resets}
+                "fruit_abs": self.fruit_abs, "resets": self.resets, "backlog": self.backlog}
 
     def load_state_dict(self, state: dict) -> None:
         self.grad_sum, self.count, self.resets = state["grad_sum"], state["count"], state["resets"]
         blank = None if self.grad_sum is None else torch.zeros_like(self.grad_sum)  # a checkpoint without them
         self.fruit_sum, self.fruit_abs = state.get("fruit_sum", blank), state.get("fruit_abs", blank)
+        self.backlog = state.get("backlog")
 
     def contested(self) -> torch.Tensor:
         """(N,) bool: Gaussians the fruit masks pull both ways, with fruit gradients above the median size."""
@@ -188,15 +190,24 @@ class Densifier:
         strong = size > size[seen].median()
         return seen & strong & (self.fruit_sum.abs() < self.cfg.fruit_agreement * self.fruit_abs)
 
-    def _choose(self, avg: torch.Tensor, room: int, overflow: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N,) bool each: the Gaussians to grow for the screen-space gradient and for the fruit. The contested
-        ones come first, up to fruit_room of `room` plus `overflow` (the room past the cap only they may use;
-        largest fruit gradients first), then those above the screen-space threshold (largest first) in what
-        is left of `room`."""
-        high = (avg > self.cfg.grad_threshold) & (self.count > 0)
+    def _choose(self, avg: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N,) bool each: the Gaussians to grow for the screen-space gradient and for the fruit, with n Gaussians
+        now. The contested ones come first (largest fruit gradients first), up to fruit_room of the room under the
+        cap plus the room past it that only they may use; then those above the screen-space threshold (largest
+        first) in what is left under the cap."""
+        cfg = self.cfg
+        high = (avg > cfg.grad_threshold) & (self.count > 0)
         contested = self.contested() & ~high
         n_contested = int(contested.sum())
-        in_cap = min(n_contested, int(self.cfg.fruit_room * room))
+        room = max(cfg.max_gaussians - n, 0)  # a clone or a split adds one net Gaussian
+        if self.backlog is None and int(high.sum()) + n_contested > room:
+            # The cap binds. The fruit edges waiting now (~4 per fruit on apple and mango alike) size the growth
+            # past it, so a tree with few fruit costs little more than the cap and a dense one gets more.
+            self.backlog = n_contested
+        past_cap = cfg.max_gaussians + min(int(cfg.max_gaussians * cfg.fruit_overflow),
+                                           int(cfg.overflow_per_edge * (self.backlog or 0)))
+        overflow = max(past_cap - max(n, cfg.max_gaussians), 0)
+        in_cap = min(n_contested, int(cfg.fruit_room * room))
         n_fruit = min(n_contested, in_cap + overflow)
         screen = high.clone()
         if int(high.sum()) > room - in_cap:
@@ -222,9 +233,7 @@ class Densifier:
         avg = self.grad_sum / self.count.clamp_min(1)
         max_scale = g.scales.max(1).values
         small = max_scale <= cfg.small_scale * self.scene_scale
-        room = max(cfg.max_gaussians - len(g), 0)  # a clone or a split adds one net Gaussian
-        overflow = max(int(cfg.max_gaussians * (1 + cfg.fruit_overflow)) - max(len(g), cfg.max_gaussians), 0)
-        screen, fruit = self._choose(avg, room, overflow)
+        screen, fruit = self._choose(avg, len(g))
         # a clone of a contested Gaussian sits where it does and gets the same fruit gradient, so the pair never
         # tells the fruit side of the edge from the other: contested Gaussians are always split
         clone, split = screen & small, (screen & ~small) | fruit
