@@ -171,7 +171,8 @@ class Densifier:
             self.fruit_abs.index_add_(0, ids, fruit_grad.abs())
 
     def state_dict(self) -> dict:
-        """The gradient sums since the last refinement and the opacity resets so far: what a resume needs."""
+        """The gradient sums since the last refinement, the opacity resets so far and the fruit edges that waited
+        when the cap first bound: what a resume needs."""
         return {"grad_sum": self.grad_sum, "count": self.count, "fruit_sum": self.fruit_sum,
                 "fruit_abs": self.fruit_abs, "resets": self.resets, "backlog": self.backlog}
 
@@ -194,7 +195,7 @@ class Densifier:
         """(N,) bool each: the Gaussians to grow for the screen-space gradient and for the fruit, with n Gaussians
         now. The contested ones come first (largest fruit gradients first), up to fruit_room of the room under the
         cap plus the room past it that only they may use; then those above the screen-space threshold (largest
-        first) in what is left under the cap."""
+        first) in what is left under the cap. The first call at which the cap binds records the backlog."""
         cfg = self.cfg
         high = (avg > cfg.grad_threshold) & (self.count > 0)
         contested = self.contested() & ~high
