@@ -147,12 +147,9 @@ def test_the_growth_past_the_cap_is_the_fruit_edges_backlog_when_it_first_bound(
     d = Densifier(cfg, 1.0, 10)
 
     def pull_both_ways(densifier: Densifier, n_contested: int) -> None:
-        size = torch.full((len(g),), 0.1)
-        size[:n_contested] = 1.0
-        for sign in (1.0, -1.0, 1.0, -1.0):
-            fruit_grad = size.clone()
-            fruit_grad[0] = sign  # Gaussian 0 is pulled both ways ...
-            fruit_grad[1:n_contested] *= sign  # ... and so are the next ones
+        for sign in (1.0, -1.0, 1.0, -1.0):  # the first n_contested are pulled both ways, with large gradients
+            fruit_grad = torch.full((len(g),), 0.1)
+            fruit_grad[:n_contested] = sign
             densifier.accumulate(g, torch.arange(len(g)), torch.zeros(len(g), 2), 2, 2, fruit_grad)
 
     pull_both_ways(d, 1)
