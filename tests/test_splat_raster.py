@@ -120,6 +120,31 @@ def test_culls_gaussians_behind_and_far_off_screen():
     assert 1 not in proj.ids.tolist()  # its whole extent lies right of the image
 
 
+def test_the_cheap_screen_test_before_the_covariances_drops_only_gaussians_the_exact_test_drops(monkeypatch):
+    """project() computes covariances only for Gaussians whose bounded box meets the screen: the kept Gaussians
+    and their screen values must be those of the exact test alone, for long, thin and wide Gaussians whose
+    centres lie off screen but whose boxes reach in, on a crop (where most are culled)."""
+    from fruitsplat.backends.splat import rasterize as raster
+    g = torch.Generator().manual_seed(5)
+    n = 4000
+    means = torch.randn(n, 3, generator=g) * torch.tensor([1.5, 1.5, 1.0]) + torch.tensor([0.0, 0.0, 3.0])
+    quats = torch.randn(n, 4, generator=g)
+    scales = torch.exp(torch.randn(n, 3, generator=g) * 1.2 - 2.5)
+    opacities = torch.rand(n, generator=g)
+    cam = random_problem(0)[5].crop(6, 4, 12, 9)
+    s = RasterSettings()
+    fast = project(means, quats, scales, opacities, cam, s)
+    monkeypatch.setattr(raster, "may_meet_screen", lambda p_cam, *rest: p_cam[:, 2] > s.near)
+    exact = project(means, quats, scales, opacities, cam, s)
+    assert len(fast.ids) < 0.5 * n, "the crop should cull most Gaussians"
+    m = exact.means2d
+    off = (m[:, 0] < 0) | (m[:, 0] > cam.width) | (m[:, 1] < 0) | (m[:, 1] > cam.height)
+    assert int(off.sum()) > 20, "some kept Gaussians should reach in from off screen: the bound must keep them"
+    assert torch.equal(fast.ids, exact.ids)
+    for name in ("means2d", "conics", "depths", "opacities", "extents"):
+        assert torch.equal(getattr(fast, name), getattr(exact, name)), name
+
+
 def test_fruit_channel_leaves_geometry_gradients_zero():
     """Channels past n_geom are composited with detached weights: a fruit loss moves fruit features only."""
     means, quats, scales, opacities, feats, cam = random_problem(3)

@@ -95,18 +95,46 @@ def covariances(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
     return _matmul3(rs, rs.transpose(-1, -2))
 
 
+def _clamped_xy(p_cam: torch.Tensor, cam: Camera, settings: RasterSettings) -> tuple[torch.Tensor, torch.Tensor]:
+    """(V, 3) camera points -> x, y (V,) with x/z, y/z clamped to fov_clamp half fields of view (the Jacobian's)."""
+    z = p_cam[:, 2]
+    lim_x = settings.fov_clamp * 0.5 * cam.width / cam.fx
+    lim_y = settings.fov_clamp * 0.5 * cam.height / cam.fy
+    return (p_cam[:, 0] / z).clamp(-lim_x, lim_x) * z, (p_cam[:, 1] / z).clamp(-lim_y, lim_y) * z
+
+
+@torch.no_grad()
+def may_meet_screen(p_cam: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor, cam: Camera,
+                    settings: RasterSettings) -> torch.Tensor:
+    """(N, 3) camera points, (N, 3) scales, (N,) opacities -> (N,) bool, False only where `project`'s exact
+    extent test drops the Gaussian for sure: in front of the near plane, with an extent box bounded through the
+    largest scale. The 2D variance along x is j Σ jᵀ for the Jacobian's first row j (the rotation keeps its
+    norm), at most |j|² · max scale²; so the exact box lies inside this one, and the covariances and conics
+    (most of a step's projection cost, forward and backward) are computed only for the Gaussians of a crop."""
+    z = p_cam[:, 2]
+    in_front = z > settings.near
+    z = z.clamp_min(settings.near)
+    tx, ty = _clamped_xy(p_cam, cam, settings)
+    var = scales.max(-1).values.square()
+    a = (cam.fx / z).square() * (1 + (tx / z).square()) * var + settings.low_pass
+    c = (cam.fy / z).square() * (1 + (ty / z).square()) * var + settings.low_pass
+    d2 = (2 * torch.log(opacities.clamp_max(settings.alpha_max) / settings.alpha_min)).clamp_min(0)
+    # 1 % and one pixel beyond the bound: float32 rounding here must never cut a box the float64 test keeps
+    ext_x, ext_y = 1.01 * torch.sqrt(d2 * a) + 1, 1.01 * torch.sqrt(d2 * c) + 1
+    u = cam.fx * p_cam[:, 0] / z + cam.cx
+    v = cam.fy * p_cam[:, 1] / z + cam.cy
+    return (in_front & (d2 > 0) & (u + ext_x > 0) & (u - ext_x < cam.width)
+            & (v + ext_y > 0) & (v - ext_y < cam.height))
+
+
 def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
             cam: Camera, settings: RasterSettings) -> Projected:
     """(N, 3) means, (N, 4) quats, (N, 3) scales, (N,) opacities -> the visible screen-space Gaussians."""
     p_cam = means @ cam.R.T + cam.t
+    ids = torch.nonzero(may_meet_screen(p_cam, scales, opacities, cam, settings)).squeeze(1)
+    p_cam = p_cam.index_select(0, ids)
     z = p_cam[:, 2]
-    in_front = z > settings.near
-    ids = torch.nonzero(in_front).squeeze(1)
-    p_cam, z = p_cam.index_select(0, ids), z.index_select(0, ids)
-    lim_x = settings.fov_clamp * 0.5 * cam.width / cam.fx
-    lim_y = settings.fov_clamp * 0.5 * cam.height / cam.fy
-    tx = (p_cam[:, 0] / z).clamp(-lim_x, lim_x) * z
-    ty = (p_cam[:, 1] / z).clamp(-lim_y, lim_y) * z
+    tx, ty = _clamped_xy(p_cam, cam, settings)
     zero = torch.zeros_like(z)
     # Jacobian of the perspective projection at the (clamped) centre, times the world -> camera rotation
     jac = torch.stack([cam.fx / z, zero, -cam.fx * tx / z**2, zero, cam.fy / z, -cam.fy * ty / z**2], -1).reshape(-1, 2, 3)
