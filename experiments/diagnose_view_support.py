@@ -24,27 +24,15 @@ from omegaconf import OmegaConf
 from fruitsplat.cloud import Fill, load_cloud
 from fruitsplat.config import compose
 from fruitsplat.count.cascade import DEPTH_TOLERANCE_VOXELS
-from fruitsplat.count.instances import _pixels
+from fruitsplat.count.instances import visible_points
 from fruitsplat.evaluate import match_map
 from fruitsplat.pipeline import count_stage, evaluate_stage, instance_views, known_size, load_stage
 
 
 def seen_shares(points: np.ndarray, owner: np.ndarray, cloud: np.ndarray, views, tolerance: float) -> np.ndarray:
     """Per owner (cluster) index: the share of its points' seen (point, view) pairs whose pixel shows a fruit."""
-    origin = cloud.mean(0)
-    occluders, pts = (cloud - origin).astype(np.float32), (points - origin).astype(np.float32)
-    cams = views.cameras
-    n, h, w = views.labels.shape
-    seen_n, fruit_n = np.zeros(len(pts)), np.zeros(len(pts))
-    for i in range(n):
-        w2c = np.linalg.inv(cams.c2w[i])
-        cam = (w2c[:3, :3].astype(np.float32), (w2c[:3, :3] @ origin + w2c[:3, 3]).astype(np.float32),
-               np.float32([cams.fx[i], cams.fy[i], cams.cx[i], cams.cy[i]]))
-        depth = np.full(h * w, np.inf, np.float32)
-        pix, z = _pixels(cam, occluders, w, h)
-        np.minimum.at(depth, pix[pix >= 0], z[pix >= 0])
-        pix, z = _pixels(cam, pts, w, h)
-        seen = (pix >= 0) & (z <= depth[np.maximum(pix, 0)] + tolerance)
+    seen_n, fruit_n = np.zeros(len(points)), np.zeros(len(points))
+    for i, seen, pix, _ in visible_points(views, cloud, points, tolerance):
         seen_n += seen
         fruit_n += seen & (views.labels[i].reshape(-1)[np.maximum(pix, 0)] > 0)
     return np.bincount(owner, fruit_n) / np.maximum(np.bincount(owner, seen_n), 1)
@@ -64,8 +52,8 @@ def diagnose(run: Path, fractions: list[float], sample: int) -> None:
     matched = Counter(owner[list(match_map(res.centres, capture.truth, gate))])
     counted = [j for j, c in enumerate(res.clusters) if c.k >= 1]
     rng = np.random.default_rng(0)
-    picks = [rng.choice(np.flatnonzero(res.labels == j), min(int((res.labels == j).sum()), sample), replace=False)
-             for j in counted]
+    members = [np.flatnonzero(res.labels == j) for j in counted]
+    picks = [rng.choice(idx, min(len(idx), sample), replace=False) for idx in members]
     share = seen_shares(cloud.points[np.concatenate(picks)], np.repeat(np.arange(len(counted)), [len(p) for p in picks]),
                         cloud.points, instance_views(capture, conf.count),
                         DEPTH_TOLERANCE_VOXELS * res.params.voxel)

@@ -27,17 +27,12 @@ class InstanceViews:
     labels: np.ndarray  # (N, H, W) int32: instance id per pixel, 0 where no fruit; ids need not agree across views
 
 
-def point_labels(views: InstanceViews, occluders: np.ndarray, points: np.ndarray, depth_tolerance: float,
-                 fruit_size: float, chunk: int = 1_000_000) -> np.ndarray:
-    """(S, N) int32: the instance id each of `points` (S, 3) shows in each view, 0 where it shows none.
-
-    A point shows its pixel's id where nothing of `occluders` (M, 3), the fruit cloud, lies more than
-    `depth_tolerance` (world units along the optical axis) in front of it there: a fruit seen through the gap
-    between two others must not take the front one's id. Leaves are not in the cloud; where one hides a fruit the
-    pixel's id is 0, which counts as no evidence. Nor does a view where a length of `fruit_size` (world units, the
-    fruit's smallest semi-axis) at the point's depth spans fewer than MIN_FRUIT_PIXELS: there every pixel of the
-    fruit is within a pixel of its edge, and an exported point a voxel off the true surface reads its neighbour's
-    id or none."""
+def visible_points(views: InstanceViews, occluders: np.ndarray, points: np.ndarray, depth_tolerance: float,
+                   chunk: int = 1_000_000):
+    """Per view i: (i, seen (S,) bool, flat pixel index (S,), depth (S,)) of `points` (S, 3), seen where the point
+    is in view and nothing of `occluders` (M, 3), the fruit cloud, lies more than `depth_tolerance` (world units
+    along the optical axis) in front of it there. Leaves are not in the cloud, so a seen point may still be
+    hidden by one."""
     cams = views.cameras
     n, h, w = views.labels.shape
     # float32 relative to the cloud's centre: a pixel's projection needs far less than float32's precision there,
@@ -45,7 +40,6 @@ def point_labels(views: InstanceViews, occluders: np.ndarray, points: np.ndarray
     origin = occluders.mean(0) if len(occluders) else np.zeros(3)
     occluders = (occluders - origin).astype(np.float32)
     points = (points - origin).astype(np.float32)
-    out = np.zeros((len(points), n), np.int32)
     for i in range(n):
         w2c = np.linalg.inv(cams.c2w[i])
         cam = (w2c[:3, :3].astype(np.float32), (w2c[:3, :3] @ origin + w2c[:3, 3]).astype(np.float32),
@@ -56,7 +50,21 @@ def point_labels(views: InstanceViews, occluders: np.ndarray, points: np.ndarray
             inside = pix >= 0
             np.minimum.at(depth, pix[inside], z[inside])
         pix, z = _pixels(cam, points, w, h)
-        seen = (pix >= 0) & (z <= depth[np.maximum(pix, 0)] + depth_tolerance)
+        yield i, (pix >= 0) & (z <= depth[np.maximum(pix, 0)] + depth_tolerance), pix, z
+
+
+def point_labels(views: InstanceViews, occluders: np.ndarray, points: np.ndarray, depth_tolerance: float,
+                 fruit_size: float, chunk: int = 1_000_000) -> np.ndarray:
+    """(S, N) int32: the instance id each of `points` (S, 3) shows in each view, 0 where it shows none.
+
+    A point shows its pixel's id where it is seen (`visible_points`): a fruit seen through the gap between two
+    others must not take the front one's id. Where a leaf hides a fruit the pixel's id is 0, which counts as no
+    evidence. Nor does a view where a length of `fruit_size` (world units, the fruit's smallest semi-axis) at the
+    point's depth spans fewer than MIN_FRUIT_PIXELS: there every pixel of the fruit is within a pixel of its edge,
+    and an exported point a voxel off the true surface reads its neighbour's id or none."""
+    cams = views.cameras
+    out = np.zeros((len(points), len(views.labels)), np.int32)
+    for i, seen, pix, z in visible_points(views, occluders, points, depth_tolerance, chunk):
         seen &= min(cams.fx[i], cams.fy[i]) * fruit_size >= MIN_FRUIT_PIXELS * z
         out[seen, i] = views.labels[i].reshape(-1)[pix[seen]]
     return out
