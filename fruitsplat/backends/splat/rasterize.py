@@ -103,6 +103,12 @@ def _clamped_xy(p_cam: torch.Tensor, cam: Camera, settings: RasterSettings) -> t
     return (p_cam[:, 0] / z).clamp(-lim_x, lim_x) * z, (p_cam[:, 1] / z).clamp(-lim_y, lim_y) * z
 
 
+def _extent_d2(opacities: torch.Tensor, settings: RasterSettings) -> torch.Tensor:
+    """(V,) squared Mahalanobis radius where a Gaussian's alpha falls to alpha_min: o·exp(-d²/2) >= alpha_min <=>
+    d² <= 2 ln(o / alpha_min); 0 for Gaussians fainter than alpha_min everywhere."""
+    return (2 * torch.log(opacities.clamp_max(settings.alpha_max) / settings.alpha_min)).clamp_min(0)
+
+
 @torch.no_grad()
 def may_meet_screen(p_cam: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor, cam: Camera,
                     settings: RasterSettings) -> torch.Tensor:
@@ -118,7 +124,7 @@ def may_meet_screen(p_cam: torch.Tensor, scales: torch.Tensor, opacities: torch.
     var = scales.max(-1).values.square()
     a = (cam.fx / z).square() * (1 + (tx / z).square()) * var + settings.low_pass
     c = (cam.fy / z).square() * (1 + (ty / z).square()) * var + settings.low_pass
-    d2 = (2 * torch.log(opacities.clamp_max(settings.alpha_max) / settings.alpha_min)).clamp_min(0)
+    d2 = _extent_d2(opacities, settings)
     # 1 % and one pixel beyond the bound: float32 rounding here must never cut a box the float64 test keeps
     ext_x, ext_y = 1.01 * torch.sqrt(d2 * a) + 1, 1.01 * torch.sqrt(d2 * c) + 1
     u = cam.fx * p_cam[:, 0] / z + cam.cx
@@ -151,8 +157,8 @@ def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opac
     conics = torch.stack([c / det, -b / det, a / det], -1)
     means2d = torch.stack([cam.fx * p_cam[:, 0] / z + cam.cx, cam.fy * p_cam[:, 1] / z + cam.cy], -1)
     opa = opacities.index_select(0, ids)
-    with torch.no_grad():  # opacity-aware extent: o·exp(-d²/2) >= alpha_min  <=>  d² <= 2 ln(o / alpha_min)
-        d2 = (2 * torch.log(opa.clamp_max(settings.alpha_max) / settings.alpha_min)).clamp_min(0)
+    with torch.no_grad():  # opacity-aware extent
+        d2 = _extent_d2(opa, settings)
         extents = torch.stack([torch.sqrt(d2 * a), torch.sqrt(d2 * c)], -1).to(means.dtype)
         m = means2d.detach()
         on_screen = ((m[:, 0] + extents[:, 0] > 0) & (m[:, 0] - extents[:, 0] < cam.width)
