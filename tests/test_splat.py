@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from fruitsplat.backends import fit
-from fruitsplat.backends.base import ScheduleStage
+from fruitsplat.backends.base import ScheduleStage, planned_steps
 from fruitsplat.backends.splat import SplatBackend, SplatConfig, SplatField
 from fruitsplat.backends.splat.config import DensifyConfig, InitConfig, LearningRates
 from fruitsplat.backends.splat.field import FieldSettings
@@ -297,6 +297,28 @@ def test_an_interrupted_and_resumed_fit_equals_an_uninterrupted_one(capture, tmp
         torch.testing.assert_close(a["params"][k], b["params"][k], rtol=0, atol=0, msg=k)
         torch.testing.assert_close(a["optimizers"][k]["state"][0]["exp_avg"], b["optimizers"][k]["state"][0]["exp_avg"],
                                    rtol=0, atol=0, msg=k)
+
+
+def test_the_planned_steps_draw_each_full_resolution_pixel_as_often_as_full_res_passes_asks():
+    """The default's 1,500 steps suffice at 256² (its last stage's 600 crops of 128² draw each of 90 views' pixels
+    1.7 times); at 512² 90 views hold 1,440 such crops, which the last 40 % of the steps draw once in 3,600 steps.
+    A schedule of whole views, or full_res_passes=0, runs the configured steps."""
+    cfg = SplatConfig()
+    assert (cfg.schedule[-1].crop, cfg.schedule[-1].from_fraction, cfg.full_res_passes) == (128, 0.6, 1.0)
+    assert planned_steps(cfg, 90, 256, 256) == cfg.steps == 1500
+    assert planned_steps(cfg, 90, 512, 512) == 3600
+    assert planned_steps(dataclasses.replace(cfg, full_res_passes=2.0), 90, 512, 512) == 7200
+    assert planned_steps(dataclasses.replace(cfg, full_res_passes=0.0), 90, 512, 512) == cfg.steps
+    assert planned_steps(dataclasses.replace(cfg, schedule=[ScheduleStage(0.0, 1, 0)]), 90, 512, 512) == cfg.steps
+
+
+def test_a_fit_on_crops_runs_the_steps_its_views_need(capture):
+    """8 views of 48 x 36 hold 24 crops of 24², which the last half of the steps draws once in 48 steps: a fit
+    configured for 10 runs 48, and its config, step and report say so."""
+    cfg = dataclasses.replace(TINY, steps=10, schedule=[ScheduleStage(0.0, 2, 0), ScheduleStage(0.5, 1, 24)])
+    backend = SplatBackend(cfg)
+    report = fit(backend, capture, progress=False)
+    assert report.steps == backend.step == backend.cfg.steps == 48
 
 
 def test_3dgs_ply_has_the_standard_properties_in_the_input_frame(trained, tmp_path):

@@ -114,6 +114,9 @@ class FitConfig:
     # the samplers of the trainable backends (backends/relevance.py):
     fruit_share: float = 0.5  # share of the rays (NeRF) or crops (splat) drawn near fruit; 0: all uniform
     fruit_dilate_radii: float = 1.0  # "near fruit": within this many fruit radii (pixels, measured on the masks)
+    # where the schedule ends on crops, the fit runs more than `steps` when its last stage would otherwise draw each
+    # training pixel fewer than this many times (planned_steps; 0: `steps` as given)
+    full_res_passes: float = 0.0
 
 
 def stage_at(schedule: list[ScheduleStage], step: int, steps: int) -> ScheduleStage:
@@ -123,6 +126,22 @@ def stage_at(schedule: list[ScheduleStage], step: int, steps: int) -> ScheduleSt
         if step >= stage.from_fraction * steps:
             current = stage
     return current
+
+
+def planned_steps(cfg: FitConfig, n_views: int, height: int, width: int) -> int:
+    """The steps a fit of n_views training views of height x width pixels runs: cfg.steps, or more where the
+    schedule's last stage trains on crops that would draw each of its pixels fewer than cfg.full_res_passes times.
+
+    The crops keep a step's cost the same at any image size, so at a larger image size the last stage (full
+    resolution) sees less of each view: at 512² a 128-px crop is 1/16 of a view, and a fruit seen in a few views
+    is barely trained on there. The other stages keep their share of the steps."""
+    last = cfg.schedule[-1]
+    if cfg.full_res_passes <= 0 or not last.crop or last.from_fraction >= 1:
+        return cfg.steps
+    h, w = height // last.downscale, width // last.downscale
+    per_step = min(last.crop, h) * min(last.crop, w)
+    need = cfg.full_res_passes * n_views * h * w / per_step / (1 - last.from_fraction)
+    return max(cfg.steps, math.ceil(need))
 
 
 BACKENDS: dict[str, type["Backend"]] = {}

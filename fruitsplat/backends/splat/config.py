@@ -78,7 +78,7 @@ class SplatConfig(FitConfig):
                                               "query_level_factor", "query_kernel")
 
     name: str = "splat"
-    steps: int = 1500
+    steps: int = 1500  # at least: views larger than the default 256² get more (full_res_passes)
     sh_degree: int = 0  # spherical harmonics degree of the colour (0: view-independent)
     sh_every: int = 1000  # one more SH degree every this many steps, up to sh_degree
     init: InitConfig = field(default_factory=InitConfig)
@@ -88,6 +88,10 @@ class SplatConfig(FitConfig):
     # every stage crops to 128 px, so a step costs the same at any image size (at 256², 1/4 and 1/2 are whole views)
     schedule: list[ScheduleStage] = field(default_factory=lambda: [ScheduleStage(0.0, 4, 128), ScheduleStage(0.3, 2, 128),
                                                                    ScheduleStage(0.6, 1, 128)])
+    # at 256² the last stage draws each pixel 1.7 times in its 600 steps; at 512² it would draw a quarter as often,
+    # and a mango seen in 15-25 views was then found 1 time in 3 (splat, seed 0, paper capture: 0.73 -> 0.80 F1
+    # with 3,000 steps)
+    full_res_passes: float = 1.0
     ssim_weight: float = 0.2  # loss = (1 - w)·L1 + w·(1 - SSIM) + fruit_weight·BCE
     ssim_window: int = 11
     fruit_weight: float = 0.5
