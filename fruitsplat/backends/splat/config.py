@@ -89,8 +89,8 @@ class SplatConfig(FitConfig):
     schedule: list[ScheduleStage] = field(default_factory=lambda: [ScheduleStage(0.0, 4, 128), ScheduleStage(0.3, 2, 128),
                                                                    ScheduleStage(0.6, 1, 128)])
     # at 256² the last stage draws each pixel 1.7 times in its 600 steps; at 512² it would draw a quarter as often,
-    # and a mango seen in 15-25 views was then found 1 time in 3 (splat, seed 0, paper capture: 0.73 -> 0.80 F1
-    # with 3,000 steps)
+    # and a mango seen in 15-25 of 100 views was then found 1 time in 3 (seed 0, paper capture: plum F1 0.89 ->
+    # 0.94 with the 3,600 steps this plans, mango 0.73 -> 0.80 with 3,000)
     full_res_passes: float = 1.0
     ssim_weight: float = 0.2  # loss = (1 - w)·L1 + w·(1 - SSIM) + fruit_weight·BCE
     ssim_window: int = 11
