@@ -47,6 +47,7 @@ def test_default_command_runs_every_stage_and_writes_all_outputs(first_run):
         assert (run / name).is_file(), name
     m = json.loads((run / "metrics.json").read_text())
     assert m["truth"] == 20 and m["backend"] == "splat" and m["preset"] == "splat_tiny"
+    assert m["fit_steps"] == 150  # splat_tiny's, on whole views: nothing to plan
     assert set(m["stages"]) == {"data", "segment", "fit", "size", "export", "count", "evaluate"}
     assert m["segment"] == {"name": "files"}  # the dataset's own masks: no agreement score to give
     assert all(s["seconds"] >= 0 and s["peak_rss_mb"] > 0 for s in m["stages"].values())
