@@ -14,7 +14,7 @@ from fruitsplat.backends.splat.config import DensifyConfig, InitConfig, Learning
 from fruitsplat.backends.splat.field import FieldSettings
 from fruitsplat.backends.splat.gaussians import PARAMS, SPLIT_SHRINK, Densifier, Gaussians
 from fruitsplat.backends.splat.rasterize import covariances
-from fruitsplat.capture import ROI
+from fruitsplat.capture import ROI, Cameras
 from recorders import ListRecorder, interrupted_and_resumed
 from scenes import small_capture
 
@@ -304,12 +304,14 @@ def test_the_planned_steps_draw_each_full_resolution_pixel_as_often_as_full_res_
     1.7 times); at 512² 90 views hold 1,440 such crops, which the last 40 % of the steps draw once in 3,600 steps.
     A schedule of whole views, or full_res_passes=0, runs the configured steps."""
     cfg = SplatConfig()
+    views = {size: Cameras(np.tile(np.eye(4), (90, 1, 1)), size, size, size / 2, size / 2, size, size)
+             for size in (256, 512)}
     assert (cfg.schedule[-1].crop, cfg.schedule[-1].from_fraction, cfg.full_res_passes) == (128, 0.6, 1.0)
-    assert planned_steps(cfg, 90, 256, 256) == cfg.steps == 1500
-    assert planned_steps(cfg, 90, 512, 512) == 3600
-    assert planned_steps(dataclasses.replace(cfg, full_res_passes=2.0), 90, 512, 512) == 7200
-    assert planned_steps(dataclasses.replace(cfg, full_res_passes=0.0), 90, 512, 512) == cfg.steps
-    assert planned_steps(dataclasses.replace(cfg, schedule=[ScheduleStage(0.0, 1, 0)]), 90, 512, 512) == cfg.steps
+    assert planned_steps(cfg, views[256]) == cfg.steps == 1500
+    assert planned_steps(cfg, views[512]) == 3600
+    assert planned_steps(dataclasses.replace(cfg, full_res_passes=2.0), views[512]) == 7200
+    assert planned_steps(dataclasses.replace(cfg, full_res_passes=0.0), views[512]) == cfg.steps
+    assert planned_steps(dataclasses.replace(cfg, schedule=[ScheduleStage(0.0, 1, 0)]), views[512]) == cfg.steps
 
 
 def test_a_fit_on_crops_runs_the_steps_its_views_need(capture):

@@ -128,9 +128,9 @@ def stage_at(schedule: list[ScheduleStage], step: int, steps: int) -> ScheduleSt
     return current
 
 
-def planned_steps(cfg: FitConfig, n_views: int, height: int, width: int) -> int:
-    """The steps a fit of n_views training views of height x width pixels runs: cfg.steps, or more where the
-    schedule's last stage trains on crops that would draw each of its pixels fewer than cfg.full_res_passes times.
+def planned_steps(cfg: FitConfig, cameras: Cameras) -> int:
+    """The steps a fit on the training views of `cameras` runs: cfg.steps, or more where the schedule's last stage
+    trains on crops that would draw each of its pixels fewer than cfg.full_res_passes times.
 
     The crops keep a step's cost the same at any image size, so at a larger image size the last stage (full
     resolution) sees less of each view: at 512² a 128-px crop is 1/16 of a view, and a fruit seen in a few views
@@ -138,9 +138,10 @@ def planned_steps(cfg: FitConfig, n_views: int, height: int, width: int) -> int:
     last = cfg.schedule[-1]
     if cfg.full_res_passes <= 0 or not last.crop or last.from_fraction >= 1:
         return cfg.steps
-    h, w = height // last.downscale, width // last.downscale
+    stage = cameras.scaled(last.downscale)  # the image size that stage trains at (Capture.downscaled)
+    h, w = stage.height, stage.width
     per_step = min(last.crop, h) * min(last.crop, w)
-    need = cfg.full_res_passes * n_views * h * w / per_step / (1 - last.from_fraction)
+    need = cfg.full_res_passes * len(cameras) * h * w / per_step / (1 - last.from_fraction)
     return max(cfg.steps, math.ceil(need))
 
 

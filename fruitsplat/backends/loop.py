@@ -43,9 +43,8 @@ def fit(backend: Backend, capture: Capture, recorder: Recorder | None = None, ev
         generator.set_state(rng["generator"])
         torch.set_rng_state(rng["torch"])
     else:
-        # a resumed fit keeps the steps its checkpoint planned
-        steps = planned_steps(backend.cfg, len(capture), capture.cameras.height, capture.cameras.width)
-        backend.cfg = replace(backend.cfg, steps=steps)
+        # planned for a fresh fit only: a resumed one keeps the steps its checkpoint's config planned
+        backend.cfg = replace(backend.cfg, steps=planned_steps(backend.cfg, capture.cameras))
         backend.build(capture, generator)
     cfg = backend.cfg
     backend.prepare(capture)
