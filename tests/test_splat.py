@@ -116,6 +116,30 @@ def test_densify_grows_gaussians_the_fruit_masks_pull_both_ways():
     assert not off.contested().any()
 
 
+def test_an_opacity_reset_lowers_every_opacity_and_from_then_on_the_huge_gaussians_are_pruned():
+    """splat_big keeps 3DGS's periodic reset: at a multiple of reset_every every opacity drops to at most
+    reset_opacity, and only after the first reset are Gaussians wider than prune_scale × the scene scale pruned."""
+    g = random_gaussians(8)
+    g.params["log_scales"].data[:] = math.log(0.02)
+    g.params["log_scales"].data[0] = math.log(0.5)  # half the scene scale
+    g.params["opacity_logits"].data[:] = 2.0
+    g.make_optimizers(LearningRates(), 1.0)
+    d = Densifier(DensifyConfig(start=0, every=1, prune_opacity=0.0, max_gaussians=8, reset_every=2,
+                                reset_opacity=0.01, prune_scale=0.1), 1.0, 10)
+    generator = torch.Generator().manual_seed(0)
+
+    def refine(step):
+        d.accumulate(g, torch.arange(len(g)), torch.zeros(len(g), 2), 2, 2)
+        return d.refine(g, step, generator)
+
+    assert refine(1)["pruned"] == 0 and len(g) == 8 and d.resets == 0
+    assert bool((g.opacities > 0.5).all())
+    assert refine(2)["pruned"] == 0 and len(g) == 8 and d.resets == 1
+    assert float(g.opacities.detach().max()) <= 0.01 + 1e-6
+    assert refine(3)["pruned"] == 1 and len(g) == 7
+    assert float(g.scales.detach().max()) < 0.1
+
+
 def test_contested_gaussians_grow_past_the_cap_and_the_screen_space_growth_does_not():
     """On a dense tree the cap binds early; the fruit edges the masks disagree on may still grow, up to
     fruit_overflow of the cap more, while a Gaussian with a high screen-space gradient waits for room."""

@@ -11,7 +11,6 @@ init:
 densify:
   start: 50
   every: 50
-  reset_every: 0
   max_gaussians: 4000
 schedule:
   - {from_fraction: 0.0, downscale: 1, crop: 0}

@@ -68,7 +68,10 @@ class CountConfig:
     volume_voxel_radii: float = 0.34  # edge of the volume voxels, in radii
     multi_volume_ratio: float = 1.11  # volume above 1/0.9 of the template's: may be several fruit (paper)
     multi_extent_radii: float = 2.7  # principal extent above this: may be several fruit
-    prune_volume_ratio: float = 0.12  # below this share of the template's volume: noise, pruned
+    # below this share of the template's volume: noise or a barely seen fruit, pruned (the paper's ~0.3). The false
+    # singles of a dense tree are fruit-labelled density between fruit, 0.2-0.35 of the template's volume, the
+    # matched ones ~1.3 (experiments/results/recall.md)
+    prune_volume_ratio: float = 0.3
     min_points: int = 8  # clusters with fewer points are pruned
     # 5. split by agglomerative clustering, k chosen by symmetric Hausdorff to k templates
     max_k: int = 6

@@ -53,7 +53,10 @@ class DensifyConfig:
     small_scale: float = 0.01  # Gaussians below this fraction of the scene scale are cloned, larger ones split
     prune_opacity: float = 0.005
     prune_scale: float = 0.1  # after the first opacity reset, Gaussians larger than this × scene scale are pruned
-    reset_every: int = 1500  # steps between opacity resets (0: never)
+    # steps between opacity resets (0: never). A 1,500-step fit stops refining at step 1,050, before any reset; a
+    # longer one (planned_steps) would reset once mid-fit and keep the lower held-out PSNR and fruit IoU of a field
+    # that had to relearn every opacity (experiments/results/recall.md), so the CPU fits never reset
+    reset_every: int = 0
     reset_opacity: float = 0.01
     max_gaussians: int = 30000  # cap on the screen-space growth: keeps the CPU step time predictable
     # The fruit channel trains on detached geometry, so its error never reaches the screen-space gradient above.
