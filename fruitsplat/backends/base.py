@@ -134,7 +134,9 @@ def planned_steps(cfg: FitConfig, cameras: Cameras) -> int:
 
     The crops keep a step's cost the same at any image size, so at a larger image size the last stage (full
     resolution) sees less of each view: at 512² a 128-px crop is 1/16 of a view, and a fruit seen in a few views
-    is barely trained on there. The other stages keep their share of the steps."""
+    is barely trained on there. The other stages keep their share of the steps. A NeRF draws its rays from every
+    pixel of every view, so the rays that land on a fruit in a step are its share of the image area at any size,
+    and its full_res_passes is 0."""
     last = cfg.schedule[-1]
     if cfg.full_res_passes <= 0 or not last.crop or last.from_fraction >= 1:
         return cfg.steps
