@@ -55,7 +55,8 @@ class DensifyConfig:
     prune_scale: float = 0.1  # after the first opacity reset, Gaussians larger than this × scene scale are pruned
     # steps between opacity resets (0: never). A 1,500-step fit stops refining at step 1,050, before any reset; a
     # longer one (planned_steps) would reset once mid-fit and keep the lower held-out PSNR and fruit IoU of a field
-    # that had to relearn every opacity (experiments/results/recall.md), so the CPU fits never reset
+    # that had to relearn every opacity, at about the same F1 (mango -0.01 without it, the rest -0.002 to +0.008:
+    # experiments/results/recall.md), so the CPU fits never reset
     reset_every: int = 0
     reset_opacity: float = 0.01
     max_gaussians: int = 30000  # cap on the screen-space growth: keeps the CPU step time predictable
