@@ -4,7 +4,7 @@ import numpy as np
 import torch
 
 from fruitsplat.backends.nerf import NerfBackend
-from fruitsplat.backends.relevance import fruit_pixel_radius, fruit_relevance
+from fruitsplat.backends.relevance import fruit_pixel_radius, fruit_relevance, fruit_view_share
 from fruitsplat.backends.splat import SplatBackend
 from scenes import small_capture
 from test_nerf import TINY as NERF_TINY
@@ -61,3 +61,37 @@ def test_the_splat_centres_its_share_of_crops_on_fruit():
     holds = [bool(near[y:y + 16, x:x + 16].any()) for x, y in corners]
     assert all(0 <= x <= 48 and 0 <= y <= 32 for x, y in corners)
     assert np.mean(holds) >= 0.5  # at least the fruit share, where a uniform crop would hold it ~1 time in 12
+
+
+def test_the_view_share_counts_the_views_whose_mask_shows_fruit_at_a_point():
+    """A fruit centre of the small scene is fruit in most of the views, and erasing its mask in one view takes
+    exactly that view's vote; a point of empty space off every fruit's line of sight is fruit in none, and one
+    outside every image counts no view at all."""
+    cap = small_capture(n_views=8, width=64, height=48)
+    fruit = np.array([[0.0, 0.0, 0.8]])  # small_capture's first fruit
+    points = np.array([fruit[0], [0.9, -0.9, 0.05], [0.0, 0.0, 50.0]])
+    share = fruit_view_share(cap.cameras, cap.masks, points)
+    assert share[0] >= 6 / 8 and share[1] == 0 and share[2] == 0
+    masks = cap.masks.copy()
+    uv, _ = cap.cameras.project(0, fruit)
+    u, v = int(uv[0, 0]), int(uv[0, 1])
+    masks[0, v - 1:v + 2, u - 1:u + 2] = 0  # a leaf hides it in view 0
+    assert fruit_view_share(cap.cameras, masks, points)[0] == share[0] - 1 / 8
+
+
+def test_the_nerf_starts_solid_at_points_most_views_see_as_fruit():
+    """With mask_init_share on and no SfM points, the density grid starts solid at the scene's fruit and nowhere
+    far from them; off, it starts as fog everywhere."""
+    cap = dataclasses.replace(small_capture(n_views=8, width=64, height=48), points=None)
+    centres = np.array([[0.0, 0.0, 0.8], [0.25, 0.1, 0.7], [-0.2, 0.3, 0.9]])  # small_capture's fruit
+    alphas = {}
+    for share in (0.0, 0.5):
+        backend = NerfBackend(dataclasses.replace(NERF_TINY, mask_init_share=share))
+        backend.build(cap, torch.Generator().manual_seed(0))
+        f = backend.nerf
+        to_model = backend.to_model
+        pts = torch.from_numpy(to_model.apply_points(np.vstack([centres, [[0.8, -0.8, 1.4]]]))).float()
+        sigma = f.sigma(f.normalise(pts))
+        alphas[share] = (1 - torch.exp(-sigma * f.sample_step)).detach().numpy()
+    assert (alphas[0.0] < 0.05).all()
+    assert (alphas[0.5][:3] > 0.3).all() and alphas[0.5][3] < 0.05

@@ -5,12 +5,20 @@ for a plum at 256² is a few rays a step. Sampling a share of the rays (NeRF) or
 fruit, its borders and what lies in front of it (the mask dilated by about a fruit's own radius in pixels,
 measured from the masks) spends the budget where the count is decided; the uniform rest keeps the scene
 around it consistent, so no floaters appear there to be mistaken for fruit.
+
+Masks and cameras -> for points in space, the share of the views that see fruit there (`fruit_view_share`),
+where the NeRF's density starts solid besides the SfM points.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:
+    from fruitsplat.capture import Cameras
 
 MIN_BLOB_PIXELS = 4  # smaller mask blobs are slivers of occluded fruit: they say nothing about a fruit's size
 
@@ -36,3 +44,22 @@ def fruit_relevance(masks: np.ndarray, dilate_radii: float) -> np.ndarray | None
     r = max(1, int(round(dilate_radii * radius)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     return np.stack([cv2.dilate((m > 0).astype(np.uint8), kernel) > 0 for m in masks])
+
+
+def fruit_view_share(cameras: Cameras, masks: np.ndarray, points: np.ndarray, chunk: int = 1 << 18) -> np.ndarray:
+    """(P,) for points (P, 3) in the cameras' frame and masks (N, H, W) in [0, 1]: of the views whose image holds a
+    point's projection, the share whose mask shows fruit (≥ 0.5) at that pixel. Occlusion is ignored: a fruit
+    hidden by a leaf in a view loses that view's vote. Points that no view sees get 0."""
+    share = np.zeros(len(points), np.float32)
+    for start in range(0, len(points), chunk):
+        p = points[start:start + chunk]
+        seen, fruit = np.zeros(len(p), np.int32), np.zeros(len(p), np.int32)
+        for i in range(len(cameras)):
+            uv, z = cameras.project(i, p)
+            with np.errstate(invalid="ignore"):
+                u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
+                ok = (z > 0) & (u >= 0) & (v >= 0) & (u < cameras.width) & (v < cameras.height)
+            seen += ok
+            fruit[ok] += masks[i][v[ok].astype(np.int64), u[ok].astype(np.int64)] >= 0.5
+        share[start:start + chunk] = fruit / np.maximum(seen, 1)
+    return share

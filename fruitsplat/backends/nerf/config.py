@@ -24,6 +24,12 @@ class NerfConfig(FitConfig):
     init_alpha_unseeded: float = 1e-2  # ... and without SfM points: a faint fog that gradients can shape
     sfm_init_alpha: float = 0.5  # > 0: grid vertices next to the capture's SfM points start at this alpha per step
     sfm_init_dilate: int = 1  # ... and so do vertices within this many cells of them
+    # > 0: grid vertices in the ROI where at least this share of the views that see them show fruit start solid too
+    # (at sfm_init_alpha; backends.relevance.fruit_view_share). Fruit far from every SfM point otherwise stay
+    # empty: a ray through a transparent start never trains the colour there, and a fog start does not condense
+    # within the fit. A quarter of the views is 4.5x the mean mask coverage; on the seed-0 paper mango it passes
+    # 48 % of the never-dense mangos' centres and 0.13 % of the ROI two radii from any fruit (recall.md)
+    mask_init_share: float = 0.25
     sfm_init_min_points: int = 1000  # fewer SfM points inside the ROI (all on the ground, say): start from fog instead
     samples_per_ray: int = 96  # stratified samples between the ray's box entry and exit
     rays_per_step: int = 2048

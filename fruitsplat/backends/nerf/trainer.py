@@ -19,7 +19,7 @@ from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, mo
 from fruitsplat.backends.loop import LOG_EVERY
 from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.backends.nerf.field import NerfField
-from fruitsplat.backends.relevance import fruit_relevance
+from fruitsplat.backends.relevance import fruit_relevance, fruit_view_share
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
@@ -55,11 +55,25 @@ class NerfBackend(Backend):
         if not seeded:  # nothing marks where matter is: start from fog (the saved config keeps the choice)
             self.cfg = cfg = dataclasses.replace(cfg, init_alpha=cfg.init_alpha_unseeded)
         self.to_model = model_frame_of(capture)
-        self._new_field(capture.roi.transformed(working_to_model(self.to_model, capture)))
+        to_model = working_to_model(self.to_model, capture)
+        self._new_field(capture.roi.transformed(to_model))
         if seeded:
-            pts = torch.from_numpy(working_to_model(self.to_model, capture).apply_points(capture.points)).float()
+            pts = torch.from_numpy(to_model.apply_points(capture.points)).float()
             self.nerf.seed_density(pts, cfg.sfm_init_alpha, cfg.sfm_init_dilate)
+        if cfg.mask_init_share > 0 and capture.masks is not None:
+            self.nerf.seed_density(self._fruit_vertices(capture.transformed(to_model)), cfg.sfm_init_alpha, 0)
         self.optimizer = self._optimizer()
+
+    def _fruit_vertices(self, model_cap: Capture) -> torch.Tensor:
+        """(K, 3) model-frame density-grid vertices in the ROI that cfg.mask_init_share of their views see as fruit."""
+        f, r = self.nerf, self.cfg.density_res
+        lo, hi = (np.asarray(v, np.float64) for v in (model_cap.roi.lo, model_cap.roi.hi))
+        box_lo, box_hi = f.box_lo.double().numpy(), f.box_hi.double().numpy()
+        axes = [box_lo[a] + (box_hi[a] - box_lo[a]) * np.arange(r) / (r - 1) for a in range(3)]
+        axes = [x[(x >= lo[a]) & (x <= hi[a])] for a, x in enumerate(axes)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        share = fruit_view_share(model_cap.cameras, model_cap.masks, grid)
+        return torch.from_numpy(grid[share >= self.cfg.mask_init_share]).float()
 
     def _new_field(self, roi: ROI) -> None:
         lo, hi = (torch.from_numpy(v) for v in modelled_box(roi, self.cfg.box_scale, self.cfg.box_below))
