@@ -111,6 +111,16 @@ class Cameras:
             uv = np.stack([self.fx[i] * p_cam[:, 0] / z + self.cx[i], self.fy[i] * p_cam[:, 1] / z + self.cy[i]], -1)
         return uv, z
 
+    def pixels(self, i: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """World points (M, 3) -> the pixel each falls in within view i's image, column u and row v (M,) int64 (0
+        where it falls outside), whether it falls inside (M,) bool (in front of the camera, within the image),
+        and its depth along the optical axis (M,)."""
+        uv, z = self.project(i, points)
+        with np.errstate(invalid="ignore"):  # points in the camera's plane project to inf or nan
+            u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
+            inside = (z > 0) & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
+        return np.where(inside, u, 0).astype(np.int64), np.where(inside, v, 0).astype(np.int64), inside, z
+
 
 @dataclass(frozen=True)
 class ROI:

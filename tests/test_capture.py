@@ -27,6 +27,21 @@ def test_rays_hit_projected_point():
         np.testing.assert_allclose(o[0] + t * d[0], point[0], atol=1e-9)
 
 
+def test_pixels_are_the_pixels_rays_leave_from_and_only_inside_the_image_in_front():
+    """A point one unit along the ray of pixel (u, v)'s centre falls in pixel (u, v), also on the last row and
+    column; a point behind the camera, one past the right edge and one in the camera's plane fall in none."""
+    cams = ring_cameras(3, 3.0, 1.5, (0, 0, 0.5), 64, 48)
+    u, v = np.array([0, 63, 10]), np.array([0, 47, 30])
+    o, d = cams.rays_at(1, u + 0.5, v + 0.5)
+    right = cams.rays_at(1, np.array([64.5]), np.array([5.5]))
+    side = cams.centres[1] + np.cross(cams.forward[1], [0.0, 0.0, 1.0])
+    points = np.vstack([o + d, o[:1] - d[:1], right[0] + right[1], side])
+    pu, pv, inside, z = cams.pixels(1, points)
+    assert inside.tolist() == [True, True, True, False, False, False]
+    assert pu[:3].tolist() == u.tolist() and pv[:3].tolist() == v.tolist()
+    assert (pu[3:] == 0).all() and (pv[3:] == 0).all() and z[3] < 0
+
+
 def test_pixel_grid_rays_use_pixel_centres():
     cams = ring_cameras(1, 3.0, 1.5, (0, 0, 0.5), 8, 6)
     o, d = cams.rays(0)

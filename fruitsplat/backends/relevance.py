@@ -55,11 +55,8 @@ def fruit_view_share(cameras: Cameras, masks: np.ndarray, points: np.ndarray, ch
         p = points[start:start + chunk]
         seen, fruit = np.zeros(len(p), np.int32), np.zeros(len(p), np.int32)
         for i in range(len(cameras)):
-            uv, z = cameras.project(i, p)
-            with np.errstate(invalid="ignore"):
-                u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
-                ok = (z > 0) & (u >= 0) & (v >= 0) & (u < cameras.width) & (v < cameras.height)
+            u, v, ok, _ = cameras.pixels(i, p)
             seen += ok
-            fruit[ok] += masks[i][v[ok].astype(np.int64), u[ok].astype(np.int64)] >= 0.5
+            fruit[ok] += masks[i][v[ok], u[ok]] >= 0.5
         share[start:start + chunk] = fruit / np.maximum(seen, 1)
     return share

@@ -37,15 +37,12 @@ def simulated_sfm(cameras: Cameras, depths: np.ndarray, n_points: int, noise_px:
 
 
 def views_seeing(cameras: Cameras, depths: np.ndarray, points: np.ndarray, depth_tolerance: float) -> np.ndarray:
-    """(P,) in how many views each point (P, 3) is visible: inside the image and at the depth (N, H, W) that view
-    saw there, within `depth_tolerance` of the depth (relative)."""
-    n, h, w = depths.shape
+    """(P,) in how many views each point (P, 3) is visible: inside the image and at the depth (N, H, W, at the
+    cameras' image size) that view saw there, within `depth_tolerance` of the depth (relative)."""
     seen = np.zeros(len(points), np.int64)
-    for j in range(n):
-        uv, z = cameras.project(j, points)
-        u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
-        inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    for j in range(len(depths)):
+        u, v, inside, z = cameras.pixels(j, points)
         d = np.zeros(len(points))
-        d[inside] = depths[j, v[inside].astype(int), u[inside].astype(int)]
+        d[inside] = depths[j, v[inside], u[inside]]
         seen += inside & (np.abs(d - z) <= depth_tolerance * np.maximum(z, 1e-9))
     return seen

@@ -115,9 +115,7 @@ class OracleBackend(Backend):
         """The nearest surface sample per pixel (a point z-buffer): holes read as background (alpha 0)."""
         cams = cameras.transformed(self.to_model) if world else cameras
         f = self.surface
-        uv, z = cams.project(i, f.points)
-        u, v = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
-        ok = (z > 0) & (u >= 0) & (u < cams.width) & (v >= 0) & (v < cams.height)
+        u, v, ok, z = cams.pixels(i, f.points)
         pixel, z, idx = v[ok] * cams.width + u[ok], z[ok], np.nonzero(ok)[0]
         order = np.lexsort((z, pixel))  # by pixel, nearest first
         first = np.unique(pixel[order], return_index=True)[1]

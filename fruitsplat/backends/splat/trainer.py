@@ -48,9 +48,7 @@ def initial_colours(points: np.ndarray, cap: Capture, views: int, rng: np.random
     """(P, 3) mean colour of the pixels each point projects to in up to `views` random views (grey where none)."""
     total, hits = np.zeros((len(points), 3)), np.zeros(len(points))
     for i in rng.choice(len(cap), size=min(views, len(cap)), replace=False):
-        uv, z = cap.cameras.project(i, points)
-        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-        ok = (z > 0) & (u >= 0) & (u < cap.width) & (v >= 0) & (v < cap.height)
+        u, v, ok, _ = cap.cameras.pixels(i, points)
         total[ok] += cap.image(i)[v[ok], u[ok]]
         hits += ok
     return np.where(hits[:, None] > 0, total / np.maximum(hits, 1)[:, None], 0.5)
