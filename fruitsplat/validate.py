@@ -175,6 +175,7 @@ RULES = (
     Rule("backend.init.n_box", at_least(1), "an integer >= 1"),
     Rule("backend.init.n_background", at_least(0), "an integer >= 0"),
     Rule("backend.init.opacity", open_fraction, "an opacity in (0, 1)"),
+    Rule("backend.init.mask_init_share", fraction, "a share of the views in [0, 1] (0: off)"),
     Rule("backend.densify.max_gaussians", at_least(1), "an integer >= 1"),
     Rule("backend.densify.every", at_least(1), "an integer >= 1"),
     Rule("backend.densify.stop_fraction", fraction, "a fraction of the steps in [0, 1]"),

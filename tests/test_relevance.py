@@ -3,8 +3,10 @@ import dataclasses
 import numpy as np
 import torch
 
+from fruitsplat.backends.base import working_to_model
 from fruitsplat.backends.nerf import NerfBackend
-from fruitsplat.backends.relevance import fruit_pixel_radius, fruit_relevance, fruit_view_share
+from fruitsplat.backends.relevance import (fruit_model_radius, fruit_pixel_radius, fruit_relevance, fruit_seed_points,
+                                          fruit_view_share)
 from fruitsplat.backends.splat import SplatBackend
 from scenes import small_capture
 from test_nerf import TINY as NERF_TINY
@@ -95,3 +97,55 @@ def test_the_nerf_starts_solid_at_points_most_views_see_as_fruit():
         alphas[share] = (1 - torch.exp(-sigma * f.sample_step)).detach().numpy()
     assert (alphas[0.0] < 0.05).all()
     assert (alphas[0.5][:3] > 0.3).all() and alphas[0.5][3] < 0.05
+
+
+SMALL_FRUIT = np.array([[0.0, 0.0, 0.8], [0.25, 0.1, 0.7], [-0.2, 0.3, 0.9]])  # small_capture's fruit, radius 0.12
+
+
+def test_a_whole_fruits_radius_in_scene_units_comes_from_the_masks_and_the_camera_distance():
+    """Most blobs are fruit cut by leaves (radius 2.5 px here), a quarter whole ones (6 px): the estimate is the whole
+    fruit's 6 px at the cameras' distance from the centre, in scene units."""
+    cap = small_capture(n_views=8, width=64, height=48)
+    masks = np.stack([disks(48, 64, [(14, 12), (40, 10), (52, 36), (20, 36)], 2.5) for _ in range(8)])
+    masks = np.maximum(masks, disks(48, 64, [(34, 26)], 6.0)[None])
+    distance = np.median(np.linalg.norm(cap.cameras.centres - cap.roi.centre, axis=1))
+    r = fruit_model_radius(cap.cameras, masks, cap.roi.centre)
+    assert abs(r - fruit_pixel_radius(masks[:, 18:35, 26:43]) * distance / cap.cameras.fx[0]) < 1e-9
+    assert abs(r - 6.0 * distance / cap.cameras.fx[0]) < 0.1 * r
+    assert fruit_pixel_radius(masks) < 3.0  # the median is a cut fruit's
+    assert fruit_model_radius(cap.cameras, np.zeros_like(masks), cap.roi.centre) is None
+
+
+def test_seed_points_lie_in_the_fruit_and_nowhere_far_from_them():
+    cap = small_capture(n_views=8, width=64, height=48)
+    seeds = fruit_seed_points(cap.cameras, cap.masks, cap.roi, 0.5, 0.06)
+    to_fruit = np.linalg.norm(seeds[:, None] - SMALL_FRUIT[None], axis=-1)
+    assert len(seeds) and (to_fruit.min(1) < 2.5 * 0.12).all()  # the visual hull's ghosts stay near the fruit
+    assert (to_fruit.min(0) < 0.12).all()  # every fruit holds a seed
+    assert len(fruit_seed_points(cap.cameras, cap.masks, cap.roi, 1.01, 0.06)) == 0
+
+
+def test_a_seed_grid_too_fine_for_the_roi_is_coarsened_not_allocated(monkeypatch):
+    import fruitsplat.backends.relevance as relevance
+
+    monkeypatch.setattr(relevance, "SEED_GRID_MAX", 20_000)
+    cap = small_capture(n_views=8, width=64, height=48)
+    seeds = fruit_seed_points(cap.cameras, cap.masks, cap.roi, 0.5, 1e-6)  # 6e18 points at that step
+    assert 0 < len(seeds) <= 20_000
+
+
+def test_the_splat_starts_gaussians_in_fruit_that_sfm_found_no_points_on():
+    """SfM points only on the ground: with mask_init_share on, Gaussians start inside every fruit; off, none does."""
+    rng = np.random.default_rng(0)
+    ground = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.full(500, 0.02)])
+    cap = dataclasses.replace(small_capture(n_views=8, width=64, height=48), points=ground)
+    nearest = {}
+    for share in (0.0, 0.5):
+        backend = SplatBackend()
+        c = backend.cfg
+        backend.cfg = dataclasses.replace(c, init=dataclasses.replace(c.init, n_box=1, mask_init_share=share))
+        backend.build(cap, torch.Generator().manual_seed(0))
+        to_working = working_to_model(backend.to_model, cap).inverse()
+        means = to_working.apply_points(backend.gaussians.means.detach().double().numpy())
+        nearest[share] = np.linalg.norm(means[:, None] - SMALL_FRUIT[None], axis=-1).min(0)
+    assert (nearest[0.0] > 0.12).all() and (nearest[0.5] < 0.12).all()

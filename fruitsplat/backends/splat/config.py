@@ -25,6 +25,10 @@ class InitConfig:
     opacity: float = 0.1
     scale_neighbours: int = 3  # initial scale = mean distance to this many nearest neighbours
     colour_views: int = 8  # initial colour = mean of the pixels the Gaussian projects to in this many views
+    # Gaussians also start on a grid of one fruit radius (measured from the masks) over the ROI, where at least this
+    # share of a grid point's views see fruit and no other Gaussian starts within a grid step: the fruit that SfM
+    # found no features on (0: off). The NeRF's backend.mask_init_share, the same vote (recall.md).
+    mask_init_share: float = 0.25
 
 
 @dataclass

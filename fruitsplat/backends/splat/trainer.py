@@ -15,13 +15,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from kornia.metrics import ssim
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from torch.profiler import record_function
 
 from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, psnr, register_backend,
                                      working_to_model)
 from fruitsplat.backends.loop import LOG_EVERY
-from fruitsplat.backends.relevance import fruit_relevance
+from fruitsplat.backends.relevance import fruit_model_radius, fruit_relevance, fruit_seed_points
 from fruitsplat.backends.splat.config import SplatConfig
 from fruitsplat.backends.splat.field import FieldSettings, SplatField
 from fruitsplat.backends.splat.gaussians import Densifier, Gaussians, init_gaussians, sphere_points
@@ -81,6 +82,7 @@ class SplatBackend(Backend):
             inner = np.concatenate([cap.points, roi_lo + rng.random((n_fill, 3)) * (roi_hi - roi_lo)])
         else:
             inner = lo + rng.random((c.n_box, 3)) * (hi - lo)
+        inner = np.concatenate([inner, self._fruit_seeds(cap, inner)])
         far = np.linalg.norm(cap.cameras.centres - cap.roi.centre, axis=1).max()
         shell = sphere_points(c.n_background, cap.roi.centre, c.background_radius * far, rng) if c.n_background else np.zeros((0, 3))
         points = np.concatenate([inner, shell])
@@ -91,6 +93,20 @@ class SplatBackend(Backend):
         self.scene_scale = float(SCENE_SCALE_MARGIN * np.linalg.norm(centres - centres.mean(0), axis=1).max())
         self.gaussians.make_optimizers(self.cfg.lr, self.scene_scale)
         self.densifier = Densifier(self.cfg.densify, self.scene_scale, self.cfg.steps)
+
+    def _fruit_seeds(self, model_cap: Capture, points: np.ndarray) -> np.ndarray:
+        """(K, 3) model-frame grid points (`fruit_seed_points`, one fruit radius apart) that cfg.init.mask_init_share
+        of their views see as fruit, less those within a grid step of `points` (N, 3)."""
+        share = self.cfg.init.mask_init_share
+        if share <= 0 or model_cap.masks is None:
+            return np.zeros((0, 3))
+        spacing = fruit_model_radius(model_cap.cameras, model_cap.masks, model_cap.roi.centre)
+        if spacing is None:
+            return np.zeros((0, 3))
+        seeds = fruit_seed_points(model_cap.cameras, model_cap.masks, model_cap.roi, share, spacing)
+        if len(points) and len(seeds):
+            seeds = seeds[~np.isfinite(cKDTree(points).query(seeds, distance_upper_bound=spacing)[0])]
+        return seeds
 
     def prepare(self, capture: Capture) -> None:
         """Per downscale factor of the schedule: the capture in the model frame, its images (N, H, W, 3) and masks
