@@ -11,6 +11,8 @@ from fruitsplat.backends.splat import SplatBackend
 from scenes import small_capture
 from test_nerf import TINY as NERF_TINY
 
+SMALL_FRUIT = np.array([[0.0, 0.0, 0.8], [0.25, 0.1, 0.7], [-0.2, 0.3, 0.9]])  # small_capture's fruit, radius 0.12
+
 
 def disks(h: int, w: int, centres, radius: float) -> np.ndarray:
     v, u = np.mgrid[0:h, 0:w]
@@ -70,7 +72,7 @@ def test_the_view_share_counts_the_views_whose_mask_shows_fruit_at_a_point():
     exactly that view's vote; a point of empty space off every fruit's line of sight is fruit in none, and one
     outside every image counts no view at all."""
     cap = small_capture(n_views=8, width=64, height=48)
-    fruit = np.array([[0.0, 0.0, 0.8]])  # small_capture's first fruit
+    fruit = SMALL_FRUIT[:1]
     points = np.array([fruit[0], [0.9, -0.9, 0.05], [0.0, 0.0, 50.0]])
     share = fruit_view_share(cap.cameras, cap.masks, points)
     assert share[0] >= 6 / 8 and share[1] == 0 and share[2] == 0
@@ -85,21 +87,17 @@ def test_the_nerf_starts_solid_at_points_most_views_see_as_fruit():
     """With mask_init_share on and no SfM points, the density grid starts solid at the scene's fruit and nowhere
     far from them; off, it starts as fog everywhere."""
     cap = dataclasses.replace(small_capture(n_views=8, width=64, height=48), points=None)
-    centres = np.array([[0.0, 0.0, 0.8], [0.25, 0.1, 0.7], [-0.2, 0.3, 0.9]])  # small_capture's fruit
     alphas = {}
     for share in (0.0, 0.5):
         backend = NerfBackend(dataclasses.replace(NERF_TINY, mask_init_share=share))
         backend.build(cap, torch.Generator().manual_seed(0))
         f = backend.nerf
         to_model = backend.to_model
-        pts = torch.from_numpy(to_model.apply_points(np.vstack([centres, [[0.8, -0.8, 1.4]]]))).float()
+        pts = torch.from_numpy(to_model.apply_points(np.vstack([SMALL_FRUIT, [[0.8, -0.8, 1.4]]]))).float()
         sigma = f.sigma(f.normalise(pts))
         alphas[share] = (1 - torch.exp(-sigma * f.sample_step)).detach().numpy()
     assert (alphas[0.0] < 0.05).all()
     assert (alphas[0.5][:3] > 0.3).all() and alphas[0.5][3] < 0.05
-
-
-SMALL_FRUIT = np.array([[0.0, 0.0, 0.8], [0.25, 0.1, 0.7], [-0.2, 0.3, 0.9]])  # small_capture's fruit, radius 0.12
 
 
 def test_a_whole_fruits_radius_in_scene_units_comes_from_the_masks_and_the_camera_distance():

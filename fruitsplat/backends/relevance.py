@@ -82,6 +82,12 @@ def fruit_seed_points(cameras: Cameras, masks: np.ndarray, roi: ROI, min_share: 
     ROI that at least `min_share` of their views see as fruit."""
     lo, hi = np.asarray(roi.lo, np.float64), np.asarray(roi.hi, np.float64)
     spacing = max(spacing, float(np.prod(hi - lo) / SEED_GRID_MAX) ** (1 / 3))
-    axes = [np.arange(lo[a] + spacing / 2, hi[a], spacing) for a in range(3)]
+    return fruit_grid_points(cameras, masks, [np.arange(lo[a] + spacing / 2, hi[a], spacing) for a in range(3)],
+                             min_share)
+
+
+def fruit_grid_points(cameras: Cameras, masks: np.ndarray, axes: list[np.ndarray], min_share: float) -> np.ndarray:
+    """(K, 3) points of the grid axes[0] × axes[1] × axes[2] (coordinates per axis) that at least `min_share` of
+    their views see as fruit (`fruit_view_share`)."""
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     return grid[fruit_view_share(cameras, masks, grid) >= min_share]

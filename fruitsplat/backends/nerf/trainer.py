@@ -19,7 +19,7 @@ from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, mo
 from fruitsplat.backends.loop import LOG_EVERY
 from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.backends.nerf.field import NerfField
-from fruitsplat.backends.relevance import fruit_relevance, fruit_view_share
+from fruitsplat.backends.relevance import fruit_grid_points, fruit_relevance
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
@@ -71,9 +71,8 @@ class NerfBackend(Backend):
         box_lo, box_hi = f.box_lo.double().numpy(), f.box_hi.double().numpy()
         axes = [box_lo[a] + (box_hi[a] - box_lo[a]) * np.arange(r) / (r - 1) for a in range(3)]
         axes = [x[(x >= lo[a]) & (x <= hi[a])] for a, x in enumerate(axes)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        share = fruit_view_share(model_cap.cameras, model_cap.masks, grid)
-        return torch.from_numpy(grid[share >= self.cfg.mask_init_share]).float()
+        return torch.from_numpy(fruit_grid_points(model_cap.cameras, model_cap.masks, axes,
+                                                  self.cfg.mask_init_share)).float()
 
     def _new_field(self, roi: ROI) -> None:
         lo, hi = (torch.from_numpy(v) for v in modelled_box(roi, self.cfg.box_scale, self.cfg.box_below))
