@@ -426,7 +426,7 @@ def metrics_record(result: RunResult, conf) -> dict:
         "peak_rss_mb": peak_rss_mb(),
         "backend": conf.backend.name,
         "preset": conf.backend.preset,
-        "fit_steps": result.backend.cfg.steps,  # as planned from the views (backends.base.planned_steps)
+        "fit_steps": result.backend.cfg.steps,  # as planned for the views (Backend.plan)
         "device": str(result.backend.device),
         "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
         "versions": versions(),

@@ -190,6 +190,7 @@ RULES = (
     Rule("backend.grid_kernel", lambda v: v in ("auto", "torch", "c"), "one of auto, torch, c"),
     Rule("backend.query_kernel", lambda v: v in ("auto", "torch", "c"), "one of auto, torch, c"),
     Rule("backend.rays_per_step", at_least(1), "an integer >= 1"),
+    Rule("backend.ray_passes", non_negative, "passes >= 0 (0: backend.steps and rays_per_step as given)"),
     Rule("backend.samples_per_ray", at_least(2), "an integer >= 2"),
     Rule("backend.lr_grid", positive, "a learning rate > 0"),
     Rule("backend.lr_mlp", positive, "a learning rate > 0"),

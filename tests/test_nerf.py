@@ -8,7 +8,9 @@ import torch.nn.functional as F
 
 from fruitsplat.backends import Field, fit, kernels
 from fruitsplat.backends.nerf import NerfBackend, NerfConfig, NerfField
+from fruitsplat.backends.nerf.config import planned_rays
 from fruitsplat.backends.nerf.grid import DenseGrid
+from fruitsplat.capture import Cameras
 from recorders import ListRecorder, interrupted_and_resumed
 from scenes import small_capture
 
@@ -37,6 +39,31 @@ def test_loss_decreases(trained, capture):
     untrained = NerfBackend(dataclasses.replace(TINY, steps=1))
     fit(untrained, capture, progress=False)
     assert backend.evaluate(capture)["psnr"] > untrained.evaluate(capture)["psnr"] + 2.0
+
+
+def test_larger_views_get_more_steps_and_rays_until_each_pixel_is_drawn_ray_passes_times():
+    """The default's 2,048 rays x 1,200 steps draw 90 views of 256² 0.42 times each, so it runs as configured; at 512²
+    they would draw each pixel a quarter as often, and steps and rays each grow by the square root of that."""
+    cfg = NerfConfig()
+    views = {size: Cameras(np.tile(np.eye(4), (90, 1, 1)), size, size, size / 2, size / 2, size, size)
+             for size in (256, 512, 1024)}
+    assert planned_rays(cfg, views[256]) == cfg
+    for size in (512, 1024):
+        plan = planned_rays(cfg, views[size])
+        assert plan.steps * plan.rays_per_step >= cfg.ray_passes * 90 * size * size
+        assert plan.steps / cfg.steps == pytest.approx(plan.rays_per_step / cfg.rays_per_step, rel=1e-3)
+        assert plan.steps * plan.rays_per_step < 1.01 * cfg.ray_passes * 90 * size * size
+    assert planned_rays(dataclasses.replace(cfg, ray_passes=0.0), views[1024]) == dataclasses.replace(cfg, ray_passes=0.0)
+
+
+def test_a_fit_runs_the_planned_steps_and_rays(capture):
+    pixels = len(capture.cameras) * capture.cameras.width * capture.cameras.height
+    cfg = dataclasses.replace(TINY, steps=4, rays_per_step=64, ray_passes=3.5 * 4 * 64 / pixels)  # 3.5x short
+    backend = NerfBackend(cfg)
+    rec = ListRecorder()
+    fit(backend, capture, recorder=rec, progress=False)
+    assert (backend.step, backend.cfg.steps, backend.cfg.rays_per_step) == (8, 8, 120)  # both x sqrt(3.5), rounded up
+    assert len(rec.values["train/loss"]) == 8
 
 
 def test_semantic_loss_never_reaches_density_or_colour():

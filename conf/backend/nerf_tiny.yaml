@@ -11,6 +11,7 @@ fruit_res: 24
 outer_res: 16
 samples_per_ray: 48
 rays_per_step: 1024
+ray_passes: 0  # as configured at any view size: a check, not a fit
 occupancy_warmup: 60
 occupancy_every: 20
 eval_every: 0

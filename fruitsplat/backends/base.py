@@ -135,8 +135,7 @@ def planned_steps(cfg: FitConfig, cameras: Cameras) -> int:
     The crops keep a step's cost the same at any image size, so at a larger image size the last stage (full
     resolution) sees less of each view: at 512² a 128-px crop is 1/16 of a view, and a fruit seen in a few views
     is barely trained on there. The other stages keep their share of the steps. A NeRF draws its rays from every
-    pixel of every view, so the rays that land on a fruit in a step are its share of the image area at any size,
-    and its full_res_passes is 0."""
+    pixel of every view and plans its rays instead (`nerf.config.planned_rays`); its full_res_passes is 0."""
     last = cfg.schedule[-1]
     if cfg.full_res_passes <= 0 or not last.crop or last.from_fraction >= 1:
         return cfg.steps
@@ -214,6 +213,10 @@ class Backend(ABC):
     @abstractmethod
     def load_state_dict(self, state: dict, training: bool) -> None:
         """The inverse of state_dict (self.cfg and self.to_model are already restored)."""
+
+    def plan(self, cameras: Cameras) -> FitConfig:
+        """self.cfg as a fresh fit on the training views `cameras` runs it: by default with `planned_steps`."""
+        return replace(self.cfg, steps=planned_steps(self.cfg, cameras))
 
     def finish(self) -> None:
         """Called once when the last step is done (e.g. a final cache for rendering)."""

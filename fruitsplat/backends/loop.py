@@ -15,13 +15,12 @@ import threading
 import time
 import warnings
 from contextlib import contextmanager
-from dataclasses import replace
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from fruitsplat.backends.base import Backend, FitReport, NullRecorder, Recorder, planned_steps, stage_at
+from fruitsplat.backends.base import Backend, FitReport, NullRecorder, Recorder, stage_at
 from fruitsplat.capture import Capture
 
 LOG_EVERY = 50  # steps between figures on the progress bar and in the recording (the loss goes every step)
@@ -29,7 +28,7 @@ LOG_EVERY = 50  # steps between figures on the progress bar and in the recording
 
 def fit(backend: Backend, capture: Capture, recorder: Recorder | None = None, eval_capture: Capture | None = None,
         resume: str | Path | None = None, progress: bool = True, checkpoint: str | Path | None = None) -> FitReport:
-    """Train `backend` on `capture` (working frame) for its planned steps (`planned_steps`), from scratch or from
+    """Train `backend` on `capture` (working frame) as planned for its views (`Backend.plan`), from scratch or from
     the resumable checkpoint `resume`. With `checkpoint`, one is written there every cfg.checkpoint_every steps
     and when the run is interrupted (Ctrl-C), which then still raises KeyboardInterrupt."""
     recorder = recorder or NullRecorder()
@@ -43,8 +42,8 @@ def fit(backend: Backend, capture: Capture, recorder: Recorder | None = None, ev
         generator.set_state(rng["generator"])
         torch.set_rng_state(rng["torch"])
     else:
-        # planned for a fresh fit only: a resumed one keeps the steps its checkpoint's config planned
-        backend.cfg = replace(backend.cfg, steps=planned_steps(backend.cfg, capture.cameras))
+        # planned for a fresh fit only: a resumed one keeps what its checkpoint's config planned
+        backend.cfg = backend.plan(capture.cameras)
         backend.build(capture, generator)
     cfg = backend.cfg
     backend.prepare(capture)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 from fruitsplat.backends.base import FitConfig
+from fruitsplat.capture import Cameras
 
 
 @dataclass
@@ -32,8 +34,11 @@ class NerfConfig(FitConfig):
     mask_init_share: float = 0.25
     sfm_init_min_points: int = 1000  # fewer SfM points inside the ROI (all on the ground, say): start from fog instead
     samples_per_ray: int = 96  # stratified samples between the ray's box entry and exit
-    rays_per_step: int = 2048
+    rays_per_step: int = 2048  # at least, and steps too: larger views get more of both (ray_passes)
     steps: int = 1200
+    # the fit draws each training pixel at least this often (planned_rays): 2,048 rays x 1,200 steps draw the
+    # default capture's 90 training views of 256² 0.42 times each, so it runs as configured
+    ray_passes: float = 0.4
     lr_grid: float = 0.1
     lr_mlp: float = 1e-3
     lr_decay: float = 0.1  # learning rates fall by this factor over training
@@ -58,3 +63,21 @@ class NerfConfig(FitConfig):
     fruit_share: float = 0.0
     # grid lookups on CPU: "auto" = compiled (kernels/grid.c) where a C compiler builds it, "torch", "c" (or an error)
     grid_kernel: str = "auto"
+
+
+def planned_rays(cfg: NerfConfig, cameras: Cameras) -> NerfConfig:
+    """cfg with the steps and rays per step a fit on the training views `cameras` runs: as configured, or both
+    grown by the square root of the shortfall where they would draw each pixel fewer than cfg.ray_passes times.
+
+    Rays drawn uniformly land on a fruit in proportion to its share of the image area, so at 512² the configured
+    rays find each fruit pixel a quarter as often as at 256², and a fruit seen in a few views is barely trained.
+    Neither factor alone is the cheaper: a step's cost is mostly the grids' update, which more rays do not grow
+    (twice the rays cost 1.2x the fit), but twice the steps found more of the seed-0 plum at 512² than twice the
+    rays did (experiments/results/recall.md), so the shortfall is split evenly between them."""
+    if cfg.ray_passes <= 0 or len(cameras) == 0:
+        return cfg
+    passes = cfg.steps * cfg.rays_per_step / (len(cameras) * cameras.height * cameras.width)
+    if passes >= cfg.ray_passes:
+        return cfg
+    grow = math.sqrt(cfg.ray_passes / passes)
+    return replace(cfg, steps=math.ceil(cfg.steps * grow), rays_per_step=math.ceil(cfg.rays_per_step * grow))

@@ -17,7 +17,7 @@ from torch.profiler import record_function
 from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, psnr, register_backend,
                                      working_to_model)
 from fruitsplat.backends.loop import LOG_EVERY
-from fruitsplat.backends.nerf.config import NerfConfig
+from fruitsplat.backends.nerf.config import NerfConfig, planned_rays
 from fruitsplat.backends.nerf.field import NerfField
 from fruitsplat.backends.relevance import fruit_grid_points, fruit_relevance
 from fruitsplat.capture import ROI, Cameras, Capture
@@ -45,6 +45,9 @@ class NerfBackend(Backend):
         self.optimizer: torch.optim.Optimizer | None = None
 
     # --- set-up --------------------------------------------------------------------------------
+    def plan(self, cameras: Cameras) -> NerfConfig:
+        return planned_rays(self.cfg, cameras)
+
     def build(self, capture: Capture, generator: torch.Generator) -> None:
         cfg = self.cfg
         if any(stage.crop or stage.downscale != 1 for stage in cfg.schedule):
