@@ -54,6 +54,7 @@ def test_larger_views_get_more_steps_and_rays_until_each_pixel_is_drawn_ray_pass
         assert plan.steps / cfg.steps == pytest.approx(plan.rays_per_step / cfg.rays_per_step, rel=1e-3)
         assert plan.steps * plan.rays_per_step < 1.01 * cfg.ray_passes * 90 * size * size
     assert planned_rays(dataclasses.replace(cfg, ray_passes=0.0), views[1024]) == dataclasses.replace(cfg, ray_passes=0.0)
+    assert planned_rays(dataclasses.replace(cfg, steps=0), views[1024]).steps == 0
 
 
 def test_a_fit_runs_the_planned_steps_and_rays(capture):

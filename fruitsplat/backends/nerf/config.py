@@ -71,10 +71,10 @@ def planned_rays(cfg: NerfConfig, cameras: Cameras) -> NerfConfig:
 
     Rays drawn uniformly land on a fruit in proportion to its share of the image area, so at 512² the configured
     rays find each fruit pixel a quarter as often as at 256², and a fruit seen in a few views is barely trained.
-    Neither factor alone is the cheaper: a step's cost is mostly the grids' update, which more rays do not grow
-    (twice the rays cost 1.2x the fit), but twice the steps found more of the seed-0 plum at 512² than twice the
-    rays did (experiments/results/recall.md), so the shortfall is split evenly between them."""
-    if cfg.ray_passes <= 0 or len(cameras) == 0:
+    A step's cost is mostly the grids' update, so twice the rays cost 1.2-1.5x the fit and twice the steps 2x, but
+    twice the steps found more of the seed-0 plum at 512² than twice the rays did (experiments/results/recall.md):
+    the shortfall is split evenly between them. A fit of no steps stays one."""
+    if cfg.ray_passes <= 0 or cfg.steps <= 0 or len(cameras) == 0:
         return cfg
     passes = cfg.steps * cfg.rays_per_step / (len(cameras) * cameras.height * cameras.width)
     if passes >= cfg.ray_passes:
