@@ -154,6 +154,19 @@ def test_sfm_points_seed_a_solid_start_only_where_they_are():
     assert torch.equal(field.sigma(field.normalise(far)), before)
 
 
+def test_fruit_view_vertices_start_solid_with_their_neighbours_within_mask_init_dilate(capture):
+    """The vote passes vertices inside a fruit; mask_init_dilate grows the solid start out to the fruit's surface,
+    keeping every vertex the vote passed."""
+    def seeded(dilate):
+        backend = NerfBackend(dataclasses.replace(TINY, sfm_init_alpha=0.5, mask_init_dilate=dilate))
+        backend.build(capture, torch.Generator().manual_seed(0))
+        table = backend.nerf.density.table[:, 0]
+        return table == table.max()  # the solid start: every other vertex starts at the far lower init_alpha
+
+    inside, grown = seeded(0), seeded(1)
+    assert 0 < int(inside.sum()) < int(grown.sum()) and bool(grown[inside].all())
+
+
 def test_fruit_support_keeps_exactly_the_dense_points():
     """The exporter queries only points in fruit_support, so it must hold wherever the density reaches the
     exporter's min_density, whether or not the occupancy shortcut applies, and drop every other point."""

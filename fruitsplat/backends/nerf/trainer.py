@@ -64,7 +64,8 @@ class NerfBackend(Backend):
             pts = torch.from_numpy(to_model.apply_points(capture.points)).float()
             self.nerf.seed_density(pts, cfg.sfm_init_alpha, cfg.sfm_init_dilate)
         if cfg.mask_init_share > 0 and capture.masks is not None:
-            self.nerf.seed_density(self._fruit_vertices(capture.transformed(to_model)), cfg.sfm_init_alpha, 0)
+            self.nerf.seed_density(self._fruit_vertices(capture.transformed(to_model)), cfg.sfm_init_alpha,
+                                   cfg.mask_init_dilate)
         self.optimizer = self._optimizer()
 
     def _fruit_vertices(self, model_cap: Capture) -> torch.Tensor:
