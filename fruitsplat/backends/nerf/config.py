@@ -35,7 +35,7 @@ class NerfConfig(FitConfig):
     # ... and so do vertices within this many cells of them. The vote passes vertices inside a fruit, while the rays
     # that see a hidden one end on its visible surface, up to a cell farther out: with 1 the seed-0 paper mango's
     # fruit never made dense fall 275 -> 147 (F1 +0.05), but a well-seen apple starts a cell too fat and is
-    # counted twice (default capture: F1 0.993 -> 0.963, a slower fit), recall.md
+    # counted twice (default capture: F1 0.993 -> 0.963), recall.md
     mask_init_dilate: int = 0
     sfm_init_min_points: int = 1000  # fewer SfM points inside the ROI (all on the ground, say): start from fog instead
     samples_per_ray: int = 96  # stratified samples between the ray's box entry and exit
