@@ -14,24 +14,19 @@ import sys
 import time
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
 import fruitsplat
-from fruitsplat.cloud import Fill, load_cloud
 from fruitsplat.config import compose
 from fruitsplat.pipeline import count_stage, evaluate_stage, known_size, load_stage
+from saved_run import run_overrides, saved_cloud  # this folder, first on the path of a script
 
 
 def main() -> None:
     run = Path(sys.argv[1])
-    saved = [o for o in OmegaConf.load(run / ".hydra" / "overrides.yaml") if not o.startswith("hydra.")]
+    saved = run_overrides(run)
     conf = compose("config", [*saved, *sys.argv[2:]])
     capture = load_stage(conf)
     size = known_size(conf, capture)
-    metrics = json.loads((run / "metrics.json").read_text())
-    cloud = load_cloud(run / "fruit_points.ply", metrics["count_params"]["voxel"])
-    cloud.fill = Fill(metrics["count_params"]["fill"])  # the PLY does not hold it
-    cloud = cloud.transformed(capture.to_input.inverse())  # the PLY is in the input frame, the counter works in ours
+    cloud = saved_cloud(run, capture)
     start = time.perf_counter()
     result = count_stage(cloud, capture, conf, size)
     seconds = time.perf_counter() - start

@@ -10,19 +10,16 @@ and writes the table to results/<out>.md with the command and date. Nothing is f
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections import Counter
 from datetime import date
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
-from fruitsplat.cloud import Fill, load_cloud
 from fruitsplat.config import compose
 from fruitsplat.evaluate import explain
 from fruitsplat.pipeline import count_stage, evaluate_stage, known_size, load_stage
+from saved_run import run_overrides, saved_cloud  # this folder, first on the path of a script
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -40,12 +37,9 @@ def main() -> None:
     rows = ["| run | scene | backend | instances | count / truth | P | R | F1 | missed | false | split by views | count s |",
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for run in args.runs:
-        saved = [o for o in OmegaConf.load(run / ".hydra" / "overrides.yaml") if not o.startswith("hydra.")]
-        metrics = json.loads((run / "metrics.json").read_text())
+        saved = run_overrides(run)
         capture = load_stage(compose("config", saved))  # count.instances does not change what is loaded
-        cloud = load_cloud(run / "fruit_points.ply", metrics["count_params"]["voxel"])
-        cloud.fill = Fill(metrics["count_params"]["fill"])  # the PLY does not hold it
-        cloud = cloud.transformed(capture.to_input.inverse())  # the PLY is in the input frame
+        cloud = saved_cloud(run, capture)
         for source in args.sources:
             conf = compose("config", [*saved, f"count.instances={source}"])
             start = time.perf_counter()

@@ -14,20 +14,18 @@ Writes nothing.
 
 from __future__ import annotations
 
-import json
 import sys
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from omegaconf import OmegaConf
 from scipy.spatial import cKDTree
 
 import fruitsplat.count.cascade as cascade
-from fruitsplat.cloud import Fill, load_cloud
 from fruitsplat.config import compose
 from fruitsplat.evaluate import explain, match_map
 from fruitsplat.pipeline import count_stage, evaluate_stage, known_size, load_stage
+from saved_run import run_overrides, saved_cloud  # this folder, first on the path of a script
 
 OFF_FRUIT_RADII = 1.3  # a point farther than this from every fruit centre is on none (the cloud's blur included)
 FRUIT_SHARE = 0.05  # a truth fruit is in a cluster when this share of the cluster's points is on it
@@ -35,13 +33,10 @@ FRUIT_SHARE = 0.05  # a truth fruit is in a cluster when this share of the clust
 
 def main() -> None:
     run = Path(sys.argv[1])
-    saved = [o for o in OmegaConf.load(run / ".hydra" / "overrides.yaml") if not o.startswith("hydra.")]
+    saved = run_overrides(run)
     conf = compose("config", [*saved, "count.workers=1", *sys.argv[2:]])
     capture = load_stage(conf)
-    metrics = json.loads((run / "metrics.json").read_text())
-    cloud = load_cloud(run / "fruit_points.ply", metrics["count_params"]["voxel"])
-    cloud.fill = Fill(metrics["count_params"]["fill"])  # the PLY does not hold it
-    cloud = cloud.transformed(capture.to_input.inverse())  # the PLY is in the input frame, the counter works in ours
+    cloud = saved_cloud(run, capture)
 
     splits = []  # (k, whether the views chose it) per searched cluster, in the counter's order
     split_clusters = cascade.split_clusters

@@ -13,16 +13,15 @@ import sys
 import time
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
 from fruitsplat.backends import make_backend
 from fruitsplat.config import compose
 from fruitsplat.pipeline import (RunResult, StageRecord, count_stage, diagnose_stage, evaluate_stage, export_stage,
                                  load_stage, segment_stage, size_stage)
+from saved_run import run_overrides  # this folder, first on the path of a script
 
 
 def rediagnose(run: Path, overrides: list[str]) -> RunResult:
-    saved = [o for o in OmegaConf.load(run / ".hydra" / "overrides.yaml") if not o.startswith("hydra.")]
+    saved = run_overrides(run)
     conf = compose("config", [*saved, *overrides])
     capture = segment_stage(load_stage(conf), conf, progress=False)
     backend = make_backend(conf.backend, conf.device).load(run / "model.pt")

@@ -15,19 +15,17 @@ gone).
 from __future__ import annotations
 
 import argparse
-import json
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from omegaconf import OmegaConf
 
-from fruitsplat.cloud import Fill, load_cloud
 from fruitsplat.config import compose
 from fruitsplat.count.cascade import DEPTH_TOLERANCE_VOXELS
 from fruitsplat.count.instances import visible_points
 from fruitsplat.evaluate import match_map
 from fruitsplat.pipeline import count_stage, evaluate_stage, instance_views, known_size, load_stage
+from saved_run import run_overrides, saved_cloud  # this folder, first on the path of a script
 
 
 def seen_shares(points: np.ndarray, owner: np.ndarray, cloud: np.ndarray, views, tolerance: float) -> np.ndarray:
@@ -40,13 +38,10 @@ def seen_shares(points: np.ndarray, owner: np.ndarray, cloud: np.ndarray, views,
 
 
 def diagnose(run: Path, fractions: list[float], sample: int) -> None:
-    saved = [o for o in OmegaConf.load(run / ".hydra" / "overrides.yaml") if not o.startswith("hydra.")]
-    metrics = json.loads((run / "metrics.json").read_text())
+    saved = run_overrides(run)
     conf = compose("config", [*saved, "count.workers=1"])
     capture = load_stage(conf)
-    cloud = load_cloud(run / "fruit_points.ply", metrics["count_params"]["voxel"])
-    cloud.fill = Fill(metrics["count_params"]["fill"])
-    cloud = cloud.transformed(capture.to_input.inverse())
+    cloud = saved_cloud(run, capture)
     res = count_stage(cloud, capture, conf, known_size(conf, capture))
     gate = evaluate_stage(res, capture, conf)["hungarian"]["gate"]
     owner = np.repeat(np.arange(len(res.clusters)), [c.k for c in res.clusters])
