@@ -167,6 +167,7 @@ RULES = (
     Rule("backend.fruit_share", fraction, "a fraction in [0, 1]"),
     Rule("backend.mask_init_share", fraction, "a share of the views in [0, 1] (0: off)"),
     Rule("backend.mask_init_dilate", at_least(0), "an integer >= 0 (grid cells)"),
+    Rule("backend.mask_init_grow_below", non_negative, "a number of whole fruit >= 0 (0: every part grows)"),
     Rule("backend.full_res_passes", non_negative, "passes >= 0 (0: backend.steps as given)"),
     Rule("backend.fruit_weight", non_negative, "a weight >= 0"),
     Rule("backend.schedule.*.from_fraction", fraction, "a fraction of the steps in [0, 1]"),

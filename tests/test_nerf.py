@@ -156,15 +156,34 @@ def test_sfm_points_seed_a_solid_start_only_where_they_are():
 
 def test_fruit_view_vertices_start_solid_with_their_neighbours_within_mask_init_dilate(capture):
     """The vote passes vertices inside a fruit; mask_init_dilate grows the solid start out to the fruit's surface,
-    keeping every vertex the vote passed."""
-    def seeded(dilate):
-        backend = NerfBackend(dataclasses.replace(TINY, sfm_init_alpha=0.5, mask_init_dilate=dilate))
+    keeping every vertex the vote passed, and with mask_init_grow_below only its parts smaller than a fruit."""
+    def seeded(dilate, grow_below=0.0):
+        backend = NerfBackend(dataclasses.replace(TINY, sfm_init_alpha=0.5, mask_init_dilate=dilate,
+                                                  mask_init_grow_below=grow_below))
         backend.build(capture, torch.Generator().manual_seed(0))
         table = backend.nerf.density.table[:, 0]
         return table == table.max()  # the solid start: every other vertex starts at the far lower init_alpha
 
-    inside, grown = seeded(0), seeded(1)
+    inside, grown, grown_small = seeded(0), seeded(1), seeded(1, grow_below=1.0)
     assert 0 < int(inside.sum()) < int(grown.sum()) and bool(grown[inside].all())
+    assert int(inside.sum()) <= int(grown_small.sum()) <= int(grown.sum())
+    assert bool(grown_small[inside].all()) and bool(grown[grown_small].all())
+
+
+def test_only_parts_smaller_than_grow_below_are_grown():
+    """A lone vertex (a fruit the vote saw in part) grows by `dilate`; a block of 27 vertices (a whole fruit)
+    starts as it is, so a well-seen fruit does not start a cell too fat."""
+    cfg = NerfConfig(density_res=32, color_res=8, fruit_res=8, init_alpha=1e-6)
+    field = NerfField(cfg, torch.tensor([-1.0, -1, -1]), torch.tensor([1.0, 1, 1]))
+    spacing = 2 / (cfg.density_res - 1)
+    lone = torch.tensor([[-0.5, -0.5, -0.5]])
+    offsets = torch.stack(torch.meshgrid(*[torch.tensor([-1.0, 0, 1])] * 3, indexing="ij"), -1).reshape(-1, 3)
+    block = torch.tensor([0.4, 0.4, 0.4]) + offsets * spacing
+    assert field.seed_density(torch.cat([lone, block]), alpha=0.5, dilate=1, grow_below=10) == 27 + 27
+    solid = field.density.table[:, 0] == field.density.table[:, 0].max()
+    assert int(solid.sum()) == 54
+    fresh = NerfField(cfg, torch.tensor([-1.0, -1, -1]), torch.tensor([1.0, 1, 1]))
+    assert fresh.seed_density(torch.cat([lone, block]), alpha=0.5, dilate=1) == 27 + 125
 
 
 def test_fruit_support_keeps_exactly_the_dense_points():

@@ -34,9 +34,14 @@ class NerfConfig(FitConfig):
     mask_init_share: float = 0.25
     # ... and so do vertices within this many cells of them. The vote passes vertices inside a fruit, while the rays
     # that see a hidden one end on its visible surface, up to a cell farther out: with 1 the seed-0 paper mango's
-    # fruit never made dense fall 275 -> 147 (F1 +0.05), but a well-seen apple starts a cell too fat and is
-    # counted twice (default capture: F1 0.993 -> 0.963), recall.md
-    mask_init_dilate: int = 0
+    # fruit never made dense fall 275 -> 162 (F1 0.720 -> 0.779, recall.md) ...
+    mask_init_dilate: int = 1
+    # ... but only the connected parts of the vote's vertices smaller than this many whole fruit (balls of the masks'
+    # whole-fruit radius, backends.relevance.fruit_model_radius; 0: every part). A part smaller than a fruit is one
+    # the vote saw in part; a well-seen fruit's part already reaches its surface and, grown, starts a cell too fat:
+    # growing every part counted apples twice and fused plums (default apple F1 0.993 -> 0.963, plum 0.947 -> 0.932),
+    # growing the small ones left them at 0.991 and 0.949
+    mask_init_grow_below: float = 1.0
     sfm_init_min_points: int = 1000  # fewer SfM points inside the ROI (all on the ground, say): start from fog instead
     samples_per_ray: int = 96  # stratified samples between the ray's box entry and exit
     rays_per_step: int = 2048  # at least, and steps too: larger views get more of both (ray_passes)

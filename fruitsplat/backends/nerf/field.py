@@ -14,8 +14,11 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
 from torch import nn
 
 from fruitsplat.backends.base import Field
@@ -85,10 +88,12 @@ class NerfField(nn.Module, Field):
                 self.color_mlp[-1].bias.zero_()
 
     @torch.no_grad()
-    def seed_density(self, points: torch.Tensor, alpha: float, dilate: int) -> int:
-        """Start the density grid solid near SfM points (P, 3) in the model frame: vertices within `dilate`
-        cells of a point get `alpha` per sample step. A sharp start where matter surely is, so training
-        carves detail instead of condensing fog. Returns the number of seeded vertices."""
+    def seed_density(self, points: torch.Tensor, alpha: float, dilate: int, grow_below: float = 0.0) -> int:
+        """Start the density grid solid near points (P, 3) in the model frame: vertices within `dilate` cells of
+        a point get `alpha` per sample step. A sharp start where matter surely is, so training carves detail
+        instead of condensing fog. With `grow_below` > 0 only the connected parts of the points' vertices with
+        fewer than that many vertices are grown by `dilate`; larger ones start as they are. Returns the number
+        of seeded vertices."""
         r = self.cfg.density_res
         x = self.normalise(points.to(self.box_lo))
         x = x[(x.abs() <= 1).all(-1)]
@@ -98,7 +103,8 @@ class NerfField(nn.Module, Field):
         hit = torch.zeros(r, r, r, device=x.device)
         hit[v[:, 0], v[:, 1], v[:, 2]] = 1
         if dilate > 0:
-            hit = F.max_pool3d(hit[None, None], 2 * dilate + 1, stride=1, padding=dilate)[0, 0]
+            grow = hit if grow_below <= 0 else small_parts(hit > 0, grow_below).to(hit)
+            hit = torch.maximum(hit, F.max_pool3d(grow[None, None], 2 * dilate + 1, stride=1, padding=dilate)[0, 0])
         raw = math.log(math.expm1(-math.log(1 - alpha) / self.sample_step * self.cell)) - self.density_shift
         self.density.table[hit.reshape(-1) > 0, 0] = raw
         return int(hit.sum())
@@ -323,3 +329,12 @@ class NerfField(nn.Module, Field):
         pooled = F.adaptive_max_pool3d(sigma[None], cfg.occupancy_res)[0, 0]
         occ = 1 - torch.exp(-pooled * self.cell) > cfg.occupancy_threshold
         return F.max_pool3d(occ[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
+
+
+def small_parts(hit: torch.Tensor, below: float) -> torch.Tensor:
+    """(R, R, R) bool vertices -> the same, keeping only the 26-connected parts of fewer than `below` vertices."""
+    labels, n = ndimage.label(hit.cpu().numpy(), structure=np.ones((3, 3, 3)))
+    size = np.bincount(labels.ravel(), minlength=n + 1)
+    keep = size < below
+    keep[0] = False
+    return torch.from_numpy(keep[labels]).to(hit.device)

@@ -7,6 +7,7 @@ The model frame puts the ROI's centre at the origin and its largest half-extent 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -19,7 +20,7 @@ from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, mo
 from fruitsplat.backends.loop import LOG_EVERY
 from fruitsplat.backends.nerf.config import NerfConfig, planned_rays
 from fruitsplat.backends.nerf.field import NerfField
-from fruitsplat.backends.relevance import fruit_grid_points, fruit_relevance
+from fruitsplat.backends.relevance import fruit_grid_points, fruit_model_radius, fruit_relevance
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
@@ -64,8 +65,9 @@ class NerfBackend(Backend):
             pts = torch.from_numpy(to_model.apply_points(capture.points)).float()
             self.nerf.seed_density(pts, cfg.sfm_init_alpha, cfg.sfm_init_dilate)
         if cfg.mask_init_share > 0 and capture.masks is not None:
-            self.nerf.seed_density(self._fruit_vertices(capture.transformed(to_model)), cfg.sfm_init_alpha,
-                                   cfg.mask_init_dilate)
+            model_cap = capture.transformed(to_model)
+            self.nerf.seed_density(self._fruit_vertices(model_cap), cfg.sfm_init_alpha, cfg.mask_init_dilate,
+                                   self._fruit_vertex_count(model_cap) * cfg.mask_init_grow_below)
         self.optimizer = self._optimizer()
 
     def _fruit_vertices(self, model_cap: Capture) -> torch.Tensor:
@@ -77,6 +79,14 @@ class NerfBackend(Backend):
         axes = [x[(x >= lo[a]) & (x <= hi[a])] for a, x in enumerate(axes)]
         return torch.from_numpy(fruit_grid_points(model_cap.cameras, model_cap.masks, axes,
                                                   self.cfg.mask_init_share)).float()
+
+    def _fruit_vertex_count(self, model_cap: Capture) -> float:
+        """The density-grid vertices in a ball of the masks' whole-fruit radius (0 when the masks show none)."""
+        radius = fruit_model_radius(model_cap.cameras, model_cap.masks, model_cap.roi.centre)
+        if radius is None:
+            return 0.0
+        spacing = (self.nerf.box_hi - self.nerf.box_lo).double().cpu().numpy() / (self.cfg.density_res - 1)
+        return 4 / 3 * math.pi * radius ** 3 / float(np.prod(spacing))
 
     def _new_field(self, roi: ROI) -> None:
         lo, hi = (torch.from_numpy(v) for v in modelled_box(roi, self.cfg.box_scale, self.cfg.box_below))
