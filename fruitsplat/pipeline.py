@@ -537,7 +537,8 @@ def summary(result: RunResult) -> str:
     params = result.count.params
     if params is not None and params.instance_views:
         lines.append(f"splits       {params.split_by_views} of {result.count.splits_tried()} chosen by the fruit "
-                     f"instances of {params.instance_views} views (count.instances)")
+                     f"instances of {params.instance_views} views (count.instances); {params.kept_by_views} "
+                     "clusters under the prune volume kept as one fruit the views see (count.keep_seen_share_*)")
     if result.masks:
         lines.append("masks        " + ", ".join(f"{k} {v:.3f}" for k, v in result.masks.items())
                      + " (segmenter vs the dataset's masks)")

@@ -1,6 +1,8 @@
 """The views' fruit instances in the count: which id a cloud point shows, how a partition agrees with the views,
 and that the views, where they say enough, decide how many fruit a cluster holds."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -11,7 +13,7 @@ from fruitsplat.count.instances import InstanceViews, agreement, point_labels
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import look_at_c2w
 from fruitsplat.pipeline import instance_views
-from fruitsplat.synth.clouds import cloud_from_fruit
+from fruitsplat.synth.clouds import cloud_from_fruit, with_points
 from scenes import small_capture
 
 R = 0.04
@@ -100,3 +102,34 @@ def test_a_dataset_without_instance_maps_counts_by_shape_unless_they_are_require
     assert instance_views(capture, CountConfig(instances=InstanceSource.none)) is None
     with pytest.raises(ConfigError, match="count.instances=files"):
         instance_views(capture, CountConfig(instances=InstanceSource.files))
+
+
+def test_a_small_solid_cluster_is_one_fruit_where_its_views_see_fruit_and_pruned_where_they_see_none():
+    """Six whole solid fruit, and two solid caps of a seventh's size, each under the prune volume: one where the
+    views show a fruit (the part of a hidden fruit they see), one where they show nothing (density on a leaf). With
+    the views the first counts and the second is pruned; without them, with the rule off, or for shells (where the
+    rule is off by default), both are."""
+    whole = np.array([[x, y, 0.0] for x in (-6 * R, 0.0, 6 * R) for y in (-3 * R, 3 * R)])
+    hidden, leaf = np.array([0.0, 9 * R, 0.0]), np.array([0.0, -9 * R, 0.0])
+    cams = orbit(12, np.zeros(3), 0.8)
+    labels = sphere_instances(cams, np.vstack([whole, hidden]), np.full(7, R), np.arange(1, 8))
+    views, fruit, cfg = InstanceViews(cams, labels), FruitConfig(radius=R), CountConfig()
+
+    def cloud(solid: bool):
+        caps = [cloud_from_fruit(c[None], np.full((1, 3), R), V, view_dirs=np.array([[0.0, 0.0, 1.0]]), cap_cos=0.7,
+                                 solid=solid).points for c in (hidden, leaf)]
+        # a little under the radius, so the volume test calls them single fruit: the share those show sets the bar
+        return with_points(cloud_from_fruit(whole, np.full((6, 3), 0.85 * R), V, solid=solid), np.concatenate(caps))
+
+    seen = count_fruit(cloud(True), fruit, cfg, views=views)
+    small = [c for c in seen.clusters if c.volume < cfg.prune_volume_ratio * seen.params.template_volume]
+    assert len(small) == 2 and all(c.volume >= cfg.keep_seen_volume_ratio * seen.params.template_volume for c in small)
+    assert seen.count == 7 and seen.params.kept_by_views == 1
+    assert np.linalg.norm(seen.centres - hidden, axis=1).min() < R
+    assert np.linalg.norm(seen.centres - leaf, axis=1).min() > 2 * R
+    assert count_fruit(cloud(True), fruit, cfg).count == 6
+    off = count_fruit(cloud(True), fruit, replace(cfg, keep_seen_share_solid=0.0), views=views)
+    assert off.count == 6 and off.params.kept_by_views == 0
+    shells = count_fruit(cloud(False), fruit, cfg, views=views)
+    assert shells.count == 6 and shells.params.kept_by_views == 0
+    assert count_fruit(cloud(False), fruit, replace(cfg, keep_seen_share_surface=0.75), views=views).count == 7

@@ -5,7 +5,9 @@ against the template; 5. split multi-fruit clusters by agglomerative (ward) clus
 k chosen by the smallest robust symmetric Hausdorff distance between the cluster and k templates, where
 each extra fruit must lower it by a margin: half a voxel, and for solids half of one fruit's own score; or,
 where the count is given the views' fruit instances and they show enough of the cluster, k whose groups
-agree best with the fruit the views show (count/instances.py); 6. prune tiny clusters.
+agree best with the fruit the views show (count/instances.py); 6. prune tiny clusters, but keep a solid's where
+the views' fruit instances show fruit at its points nearly as often as at the cloud's single fruit (what a few
+views saw of a fruit hidden in the rest).
 
 Real exports are partial fruit (one side, cut by leaves), as shells or as solids (the cloud's `fill`:
 a NeRF's density stays high inside fruit, Gaussians sit on the surface). So the split compares like
@@ -29,7 +31,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from fruitsplat.cloud import Fill, FruitCloud
 from fruitsplat.count.config import CountConfig, FruitConfig, VolumeMeasure
-from fruitsplat.count.instances import InstanceViews, agreement, point_labels
+from fruitsplat.count.instances import InstanceViews, agreement, fruit_shares, point_labels
 from fruitsplat.count.templates import Template, make_template
 from fruitsplat.deps import open3d as _open3d
 
@@ -55,6 +57,7 @@ SINGLE_SCORE_MIN = 5  # with fewer one-fruit clusters the residual is unknown an
 # separate one fruit from two, and reading them costs a projection per view
 INSTANCE_SAMPLE = 300
 DEPTH_TOLERANCE_VOXELS = 2.0  # the front layer: a surface sampled on the grid is about two voxels thick
+KEEP_SEEN_SINGLES = 200  # single fruit whose view share sets the bar a small cluster must reach
 INSTANCE_TIE = 0.02  # an extra fruit must raise the pair agreement by this much: ids at fruit edges are noisy
 
 
@@ -87,6 +90,7 @@ class CountParams:
     single_score: float = 0.0  # median Hausdorff score of one-fruit clusters (world units; 0: too few to tell)
     instance_views: int = 0  # views whose fruit instances the split read (0: the shape alone)
     split_by_views: int = 0  # clusters whose fruit count the views chose
+    kept_by_views: int = 0  # clusters under the prune volume counted as one fruit because their views see fruit
 
 
 @dataclass
@@ -404,6 +408,28 @@ def instance_evidence(clusters: list[np.ndarray], cloud: np.ndarray, views: Inst
     return [(i, labels[a:b]) for i, a, b in zip(picks, bounds[:-1], bounds[1:])]
 
 
+def keep_seen_small(groups: list[tuple], kept: np.ndarray, views: InstanceViews, voxel: float,
+                    template_volume: float, volume_ratio: float, share: float, min_points: int) -> int:
+    """Turn the pruned clusters of at least `min_points` points and `volume_ratio` of the template's volume whose
+    points the views show as fruit at least `share` times as often as the cloud's single fruit (the median
+    `fruit_shares` of up to KEEP_SEEN_SINGLES of them) into single fruit, in place in `groups` (label, indices into
+    `kept`, volume, extent, test); how many it turned."""
+    small = [n for n, (_, idx, vol, _, test) in enumerate(groups)
+             if test == PRUNED and len(idx) >= min_points and vol >= volume_ratio * template_volume]
+    singles = [n for n, g in enumerate(groups) if g[4] == SINGLE]
+    if not small or len(singles) < SINGLE_SCORE_MIN:
+        return 0
+    picked = np.linspace(0, len(singles) - 1, min(len(singles), KEEP_SEEN_SINGLES)).round().astype(int)
+    singles = [singles[i] for i in picked]
+    shares = fruit_shares(views, kept, [kept[groups[n][1]] for n in small + singles], DEPTH_TOLERANCE_VOXELS * voxel,
+                          INSTANCE_SAMPLE)
+    bar = share * float(np.median(shares[len(small):]))
+    turned = [n for n, s in zip(small, shares) if s >= bar]
+    for n in turned:
+        groups[n] = (*groups[n][:4], SINGLE)
+    return len(turned)
+
+
 def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """One point (the mean) per occupied voxel: points (P, 3) and, per input point, its output index (M,)."""
     keys = np.floor(points / voxel).astype(np.int64)
@@ -530,6 +556,10 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
                  if gain > 0 and len(singles) >= SINGLE_SCORE_MIN else 0.0)
     margin = max(cfg.tie_voxels * v, gain * one_fruit)
     params.single_score = one_fruit
+    keep_share = cfg.keep_seen_share_solid if fill == Fill.solid else cfg.keep_seen_share_surface
+    if views is not None and keep_share > 0:
+        params.kept_by_views = keep_seen_small(groups, kept, views, v, template_volume, cfg.keep_seen_volume_ratio,
+                                               keep_share, cfg.min_points)
     # 5. split: an upper bound on k from both measures keeps each search short
     k_caps = {j: int(min(cfg.max_k, max(2, math.ceil(max(vol / template_volume if template_volume > 0 else 0.0,
                                                           ext / single_extent) * K_CAP_MARGIN) + 1)))

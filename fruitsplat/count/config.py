@@ -73,6 +73,15 @@ class CountConfig:
     # matched ones ~1.3 (experiments/results/recall.md)
     prune_volume_ratio: float = 0.3
     min_points: int = 8  # clusters with fewer points are pruned
+    # ... but with the views' fruit instances, a cluster of at least keep_seen_volume_ratio of the template's volume is
+    # counted as one fruit where the views show fruit at its points at least keep_seen_share_* times as often as at
+    # the cloud's single fruit (0: off). A solid's small cluster is what a few views saw of a fruit hidden in the
+    # rest: on the seed-0 paper mango 48 of the 55 it keeps at 0.75 are fruit (NeRF F1 0.778 -> 0.799). A shell's
+    # small clusters are Gaussians beside fruit, which the views see over fruit pixels as often: 8 of 59 (splat
+    # 0.842 -> 0.824), so it is off there (experiments/results/recall.md)
+    keep_seen_volume_ratio: float = 0.1
+    keep_seen_share_solid: float = 0.75
+    keep_seen_share_surface: float = 0.0
     # 5. split by agglomerative clustering, k chosen by symmetric Hausdorff to k templates
     max_k: int = 6
     min_separation_radii: float = 1.5  # two fruit centres are at least this far apart (non-overlap), in r_lo

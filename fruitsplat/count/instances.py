@@ -70,6 +70,24 @@ def point_labels(views: InstanceViews, occluders: np.ndarray, points: np.ndarray
     return out
 
 
+def fruit_shares(views: InstanceViews, occluders: np.ndarray, clusters: list[np.ndarray], depth_tolerance: float,
+                 sample: int) -> np.ndarray:
+    """(C,) per cluster (M_i, 3): of the (point, view) pairs where one of a fixed random sample of up to `sample` of
+    its points is seen (`visible_points`), the share whose pixel shows a fruit; 0 for a cluster no view sees. Leaves
+    are not in the cloud and hide part of every fruit, so even a fruit's share is well under 1: compare clusters of
+    one cloud with each other."""
+    if not clusters:
+        return np.zeros(0)
+    rng = np.random.default_rng(0)
+    points = [c[rng.choice(len(c), min(len(c), sample), replace=False)] for c in clusters]
+    owner = np.repeat(np.arange(len(points)), [len(p) for p in points])
+    seen_n, fruit_n = np.zeros(len(owner)), np.zeros(len(owner))
+    for i, seen, pix, _ in visible_points(views, occluders, np.concatenate(points), depth_tolerance):
+        seen_n += seen
+        fruit_n += seen & (views.labels[i].reshape(-1)[np.maximum(pix, 0)] > 0)
+    return np.bincount(owner, fruit_n, len(points)) / np.maximum(np.bincount(owner, seen_n, len(points)), 1)
+
+
 def _pixels(cam: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray, w: int,
             h: int) -> tuple[np.ndarray, np.ndarray]:
     """Flat pixel index (-1 outside the image or behind the camera) and depth of points (M, 3) in the view
