@@ -4,9 +4,9 @@
 
 A run folder of a synthetic scene (it needs the views' instance maps and the truth). Each cluster's points (up to
 --sample of them) are projected into every view; a (point, view) pair counts where the point is in view and
-nothing of the fruit cloud lies more than two voxels in front of it there (`visible_points`, the visibility rule
-of the split's instance evidence, without its minimum fruit size in pixels), and it shows fruit where its pixel's
-instance id is not 0. Leaves are not in the cloud, so part of every fruit is hidden and no share is 1. Prints, per
+nothing of the fruit cloud lies more than two voxels in front of it there (`count.instances.fruit_shares`, the
+visibility rule of the split's instance evidence, without its minimum fruit size in pixels), and it shows fruit
+where its pixel's instance id is not 0. Leaves are not in the cloud, so part of every fruit is hidden and no share is 1. Prints, per
 run, the median share of matched and unmatched single clusters, and the F1 after pruning every cluster whose share
 is under each fraction of the median share of the cloud's single clusters (its matched fruit lost, its false ones
 gone).
@@ -22,19 +22,10 @@ import numpy as np
 
 from fruitsplat.config import compose
 from fruitsplat.count.cascade import DEPTH_TOLERANCE_VOXELS
-from fruitsplat.count.instances import visible_points
+from fruitsplat.count.instances import fruit_shares
 from fruitsplat.evaluate import match_map
 from fruitsplat.pipeline import count_stage, evaluate_stage, instance_views, known_size, load_stage
 from saved_run import run_overrides, saved_cloud  # this folder, first on the path of a script
-
-
-def seen_shares(points: np.ndarray, owner: np.ndarray, cloud: np.ndarray, views, tolerance: float) -> np.ndarray:
-    """Per owner (cluster) index: the share of its points' seen (point, view) pairs whose pixel shows a fruit."""
-    seen_n, fruit_n = np.zeros(len(points)), np.zeros(len(points))
-    for i, seen, pix, _ in visible_points(views, cloud, points, tolerance):
-        seen_n += seen
-        fruit_n += seen & (views.labels[i].reshape(-1)[np.maximum(pix, 0)] > 0)
-    return np.bincount(owner, fruit_n) / np.maximum(np.bincount(owner, seen_n), 1)
 
 
 def diagnose(run: Path, fractions: list[float], sample: int) -> None:
@@ -47,12 +38,9 @@ def diagnose(run: Path, fractions: list[float], sample: int) -> None:
     owner = np.repeat(np.arange(len(res.clusters)), [c.k for c in res.clusters])
     matched = Counter(owner[list(match_map(res.centres, capture.truth, gate))])
     counted = [j for j, c in enumerate(res.clusters) if c.k >= 1]
-    rng = np.random.default_rng(0)
-    members = [np.flatnonzero(res.labels == j) for j in counted]
-    picks = [rng.choice(idx, min(len(idx), sample), replace=False) for idx in members]
-    share = seen_shares(cloud.points[np.concatenate(picks)], np.repeat(np.arange(len(counted)), [len(p) for p in picks]),
-                        cloud.points, instance_views(capture, conf.count),
-                        DEPTH_TOLERANCE_VOXELS * res.params.voxel)
+    share = fruit_shares(instance_views(capture, conf.count), cloud.points,
+                         [cloud.points[res.labels == j] for j in counted], DEPTH_TOLERANCE_VOXELS * res.params.voxel,
+                         sample)
     k = np.array([res.clusters[j].k for j in counted])
     hits = np.array([matched.get(j, 0) for j in counted])
     single = k == 1
