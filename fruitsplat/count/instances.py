@@ -1,5 +1,5 @@
-"""Per-view fruit instance maps + cameras -> the instance each sampled cloud point shows in each view, and how well
-a partition of a cluster into fruit agrees with those instances.
+"""Per-view fruit instance maps + cameras -> the instance each sampled cloud point shows in each view, how well
+a partition of a cluster into fruit agrees with those instances, and how often a cluster's points show fruit.
 
 A view's instance ids only have to tell its own fruit apart: nothing here compares ids of two views. Two points
 show one fruit in a view when both are visible there and carry the same id; a partition agrees with the views
