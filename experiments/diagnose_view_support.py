@@ -6,10 +6,10 @@ A run folder of a synthetic scene (it needs the views' instance maps and the tru
 --sample of them) are projected into every view; a (point, view) pair counts where the point is in view and
 nothing of the fruit cloud lies more than two voxels in front of it there (`count.instances.fruit_shares`, the
 visibility rule of the split's instance evidence, without its minimum fruit size in pixels), and it shows fruit
-where its pixel's instance id is not 0. Leaves are not in the cloud, so part of every fruit is hidden and no share is 1. Prints, per
-run, the median share of matched and unmatched single clusters, and the F1 after pruning every cluster whose share
-is under each fraction of the median share of the cloud's single clusters (its matched fruit lost, its false ones
-gone).
+where its pixel's instance id is not 0. Leaves are not in the cloud, so part of every fruit is hidden and no share
+is 1. Prints, per run, the median share of matched and unmatched single clusters, and the F1 after pruning every
+cluster whose share is under each fraction of the median share of the cloud's single clusters (its matched fruit
+lost, its false ones gone).
 """
 
 from __future__ import annotations

@@ -408,6 +408,11 @@ def instance_evidence(clusters: list[np.ndarray], cloud: np.ndarray, views: Inst
     return [(i, labels[a:b]) for i, a, b in zip(picks, bounds[:-1], bounds[1:])]
 
 
+def evenly_spaced(n: int, most: int) -> np.ndarray:
+    """Indices (≤ most,) int of up to `most` of n items in order, spread evenly over them (all when n ≤ most)."""
+    return np.linspace(0, n - 1, min(n, most)).round().astype(int)
+
+
 def keep_seen_small(groups: list[tuple], kept: np.ndarray, views: InstanceViews, voxel: float,
                     template_volume: float, volume_ratio: float, share: float, min_points: int) -> int:
     """Turn the pruned clusters of at least `min_points` points and `volume_ratio` of the template's volume whose
@@ -419,8 +424,7 @@ def keep_seen_small(groups: list[tuple], kept: np.ndarray, views: InstanceViews,
     singles = [n for n, g in enumerate(groups) if g[4] == SINGLE]
     if not small or len(singles) < SINGLE_SCORE_MIN:
         return 0
-    picked = np.linspace(0, len(singles) - 1, min(len(singles), KEEP_SEEN_SINGLES)).round().astype(int)
-    singles = [singles[i] for i in picked]
+    singles = [singles[i] for i in evenly_spaced(len(singles), KEEP_SEEN_SINGLES)]
     shares = fruit_shares(views, kept, [kept[groups[n][1]] for n in small + singles], DEPTH_TOLERANCE_VOXELS * voxel,
                           INSTANCE_SAMPLE)
     bar = share * float(np.median(shares[len(small):]))
@@ -551,7 +555,7 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     # what one fruit's points score against its template in this cloud: the residual a split must beat
     gain = cfg.split_gain_solid if fill == Fill.solid else cfg.split_gain_surface
     singles = [idx for _, idx, _, _, test in groups if test == SINGLE]
-    picked = np.linspace(0, len(singles) - 1, min(len(singles), SINGLE_SCORE_SAMPLE)).round().astype(int)
+    picked = evenly_spaced(len(singles), SINGLE_SCORE_SAMPLE)
     one_fruit = (float(np.median([single_score(kept[singles[i]], template, cfg, fruit) for i in picked]))
                  if gain > 0 and len(singles) >= SINGLE_SCORE_MIN else 0.0)
     margin = max(cfg.tie_voxels * v, gain * one_fruit)
