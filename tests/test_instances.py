@@ -5,11 +5,16 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.cluster.hierarchy import fcluster
 
 from fruitsplat.capture import Cameras
+from fruitsplat.cloud import Fill
 from fruitsplat.count import CountConfig, FruitConfig, count_fruit
+from fruitsplat.count.cascade import split_cluster
 from fruitsplat.count.config import InstanceSource
-from fruitsplat.count.instances import InstanceViews, agreement, point_labels
+from fruitsplat.count.instances import (InstanceViews, agreement, held_out_agreement, instance_tree,
+                                        point_labels, views_halves)
+from fruitsplat.count.templates import make_template
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import look_at_c2w
 from fruitsplat.pipeline import instance_views
@@ -94,6 +99,51 @@ def test_the_views_instances_decide_how_many_fruit_a_cluster_holds():
     assert [c.kind for c in shape.clusters] == ["multi"]  # one cluster the shape splits
     assert (shape.count, as_two.count, as_one.count, blind.count) == (2, 2, 1, 2)
     np.testing.assert_array_equal(blind.centres, shape.centres)
+
+
+def test_the_split_follows_the_boundary_the_views_show_where_position_shows_none():
+    """A blurred solid with no neck between its two fruit (an ellipsoid 4 R long), whose views show a small fruit
+    at one end and a large one at the other: position alone cuts it in the middle, the views' own partition where
+    they put the boundary, and k-means must not move it back."""
+    grid = np.arange(-2 * R, 2 * R + V / 2, V)
+    cube = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), -1).reshape(-1, 3)
+    points = cube[((cube / [2 * R, R, R]) ** 2).sum(1) <= 1]
+    small = points[:, 0] < -0.5 * R
+    evidence = np.flatnonzero(np.random.default_rng(0).random(len(points)) < 0.1)
+    labels = np.where(small[evidence], 1, 2)[:, None] * np.ones(6, np.int32)  # six views that agree
+    fruit, cfg = FruitConfig(radius=R), CountConfig()
+    template = make_template(fruit, R, V, Fill.solid)
+    k, centres, *_, by_views = split_cluster(points, template, cfg, fruit, 0.0, 3, (evidence, labels))
+    assert by_views and k == 2
+    expected = np.stack([points[small].mean(0), points[~small].mean(0)])
+    np.testing.assert_allclose(np.sort(centres[:, 0]), expected[:, 0], atol=V)
+
+
+def test_a_partition_copying_its_views_edge_noise_scores_well_only_on_those_views():
+    """Six points of one fruit; in the even views the last two read a neighbour's id at the fruit's edge, in the
+    odd views the first two do. A partition built from either half splits off the points that half got wrong and
+    agrees better with that half than with none, but not with the other half: held out, it scores under one group."""
+    labels = np.array([[1, 1, 1, 1]] * 2 + [[1, 1, 1, 1]] * 2 + [[2, 1, 2, 1]] * 2)  # (6 points, 4 views)
+    labels[:2, 1::2] = 2
+    from_even = np.array([0, 0, 0, 0, 1, 1])
+    from_odd = np.array([1, 1, 0, 0, 0, 0])
+    even, odd = views_halves(labels)
+    one = np.zeros(6, int)
+    assert agreement(from_even, even)[0] > agreement(one, even)[0]
+    assert agreement(from_odd, odd)[0] > agreement(one, odd)[0]
+    assert held_out_agreement(from_even, from_odd, labels) < held_out_agreement(one, one, labels)
+
+
+def test_the_views_partition_tree_groups_what_the_views_show_as_one_fruit_before_what_lies_closer():
+    """Four points on a rectangle R wide and 2 R high: the views show the left pair and the right pair as two
+    fruit, so the tree's two groups are those pairs, though the top pair and the bottom pair lie closer. With no
+    view showing them, position alone groups the closer pairs."""
+    points = np.array([[0.0, 0.0, 0.0], [0.0, 2 * R, 0.0], [R, 0.0, 0.0], [R, 2 * R, 0.0]])
+    labels = np.array([[1, 5, 2]] * 2 + [[2, 6, 3]] * 2)  # three views, ids their own in each
+    groups = fcluster(instance_tree(points, labels, reach=4 * R, prior_views=2.0), 2, criterion="maxclust")
+    assert groups[0] == groups[1] != groups[2] == groups[3]
+    blind = fcluster(instance_tree(points, np.zeros_like(labels), reach=4 * R, prior_views=2.0), 2, "maxclust")
+    assert blind[0] == blind[2] != blind[1] == blind[3]
 
 
 def test_a_dataset_without_instance_maps_counts_by_shape_unless_they_are_required():

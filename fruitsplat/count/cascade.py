@@ -31,7 +31,8 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from fruitsplat.cloud import Fill, FruitCloud
 from fruitsplat.count.config import CountConfig, FruitConfig, VolumeMeasure
-from fruitsplat.count.instances import InstanceViews, agreement, fruit_shares, point_labels
+from fruitsplat.count.instances import (InstanceViews, agreement, fruit_shares, held_out_agreement, instance_tree,
+                                        point_labels, views_halves)
 from fruitsplat.count.templates import Template, make_template
 from fruitsplat.deps import open3d as _open3d
 
@@ -251,7 +252,9 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
 
     With `evidence` (indices (S,) into points, their instance ids (S, N) from count.instances.point_labels) that
     holds at least cfg.instance_min_pairs pairs showing one fruit, the views choose instead: the valid k whose
-    groups agree best with the instances, where a larger k must raise that agreement by INSTANCE_TIE."""
+    groups agree best with the instances, where a larger k must raise that agreement by INSTANCE_TIE. Each k then
+    has two candidate partitions, the ward tree's and the views' own (`instance_tree`), and the one that agrees
+    better stands for it."""
     from scipy.cluster.hierarchy import fcluster, ward
 
     r_lo, r_hi = radius_bounds(template, fruit)
@@ -268,14 +271,14 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
     def centre_of(group):
         return fruit_centre(group, template.fill, r_lo, r_hi)
 
-    def settle(labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, list] | None:
-        """(labels, centres, groups) of a k-partition of the points after k-means for spheres, or None where a
-        group is too small or two centres are closer than fruit can be."""
+    def settle(labels: np.ndarray, k: int, refine: bool = True) -> tuple[np.ndarray, np.ndarray, list] | None:
+        """(labels, centres, groups) of a k-partition of the points, after k-means for spheres where `refine`, or
+        None where a group is too small or two centres are closer than fruit can be."""
         groups = [points[labels == j] for j in range(k)]
         if any(len(g) < min_group for g in groups):
             return None
         centres = np.stack([centre_of(g) for g in groups])
-        for _ in range(REFINE_STEPS if k > 1 else 0):
+        for _ in range(REFINE_STEPS if k > 1 and refine else 0):
             # each point goes to the surface (shells) or centre (solids) nearest to it
             dist = np.linalg.norm(points[:, None] - centres[None], axis=-1)
             near = (np.abs(dist - template.mean_radius) if template.fill == Fill.surface else dist).argmin(1)
@@ -291,6 +294,27 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
                 return None
         return labels, centres, groups
 
+    trees = []  # the views' own partition trees (instance_tree): of all views, of the even ones, of the odd ones
+    if use_views and max_k > 1:
+        shown = points[evidence[0]]
+        trees = [instance_tree(shown, ids, 2 * r_hi, cfg.instance_prior_views)
+                 for ids in (evidence[1], *views_halves(evidence[1]))]
+        nearest = cKDTree(shown).query(points)[1]  # every point joins its nearest evidence point's group
+
+    def views_cut(tree: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, list] | None:
+        """A views' tree cut at k groups, settled without k-means: that would pull the boundary between a large and
+        a small fruit back to where position alone puts it."""
+        sub = fcluster(tree, k, criterion="maxclust") - 1
+        return settle(sub[nearest], k, refine=False) if sub.max() + 1 == k else None
+
+    def views_candidate(k: int) -> tuple[tuple[np.ndarray, np.ndarray, list], float] | None:
+        """The all-views tree's k groups and the agreement of the halves' trees with the views they were not built
+        from (`held_out_agreement`), or None where a tree has no valid k groups."""
+        cuts = [views_cut(tree, k) for tree in trees]
+        if any(c is None for c in cuts):
+            return None
+        return cuts[0], held_out_agreement(cuts[1][0][evidence[0]], cuts[2][0][evidence[0]], evidence[1])
+
     scores, best = [], (1, centre_of(points)[None], math.inf)
     best_agreement = -math.inf
     for k in range(1, max_k + 1):
@@ -301,6 +325,11 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
                 means = np.stack([sample[sub == j].mean(0) for j in range(k)])
                 labels = cKDTree(means).query(points)[1]
         settled = None if labels is None else settle(labels, k)
+        agree = (agreement(settled[0][evidence[0]], evidence[1])[0] if use_views and settled is not None
+                 else -math.inf)
+        by_views = views_candidate(k) if trees and k > 1 else None
+        if by_views is not None and by_views[1] > agree:
+            settled, agree = by_views
         if settled is None:
             scores.append(math.nan)
             continue
@@ -309,7 +338,6 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
         score = _hausdorff(points, union, cfg.hausdorff_percentile)
         scores.append(score)
         if use_views:
-            agree = agreement(labels[evidence[0]], evidence[1])[0]
             if agree > best_agreement + (INSTANCE_TIE if k > 1 else 0.0):
                 best, best_agreement = (k, centres, score), agree
         elif score < best[2] - margin:

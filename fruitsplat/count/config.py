@@ -99,6 +99,9 @@ class CountConfig:
     # make at least instance_min_pairs pairs that show one fruit in some view; elsewhere the shape alone decides
     instances: InstanceSource = InstanceSource.auto
     instance_min_pairs: int = 200
+    # views' worth of the position prior in the views' partition tree (count.instances.instance_tree): a pair
+    # that fewer views show together is grouped by its distance more than by its ids
+    instance_prior_views: float = 2.0
     # processes that split clusters and threads of the outlier search; 0: one per CPU this process may use, the
     # processes only where the splits are enough work to pay for starting them; 1: none
     workers: int = 0

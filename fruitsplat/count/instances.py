@@ -1,5 +1,6 @@
 """Per-view fruit instance maps + cameras -> the instance each sampled cloud point shows in each view, how well
-a partition of a cluster into fruit agrees with those instances, and how often a cluster's points show fruit.
+a partition of a cluster into fruit agrees with those instances, a partition tree that follows them, and how
+often a cluster's points show fruit.
 
 A view's instance ids only have to tell its own fruit apart: nothing here compares ids of two views. Two points
 show one fruit in a view when both are visible there and carry the same id; a partition agrees with the views
@@ -12,6 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
+from scipy.cluster.hierarchy import linkage
+from scipy.spatial.distance import pdist, squareform
 
 from fruitsplat.capture import Cameras
 
@@ -99,6 +103,39 @@ def _pixels(cam: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray, 
         u, v = np.floor(fx * p[:, 0] / z + cx), np.floor(fy * p[:, 1] / z + cy)
     inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     return np.where(inside, v * w + u, -1).astype(np.int64), z
+
+
+def instance_tree(points: np.ndarray, labels: np.ndarray, reach: float, prior_views: float) -> np.ndarray:
+    """Average-linkage tree (scipy's (S - 1, 4) linkage matrix) of points (S, 3) with their ids (S, N) from
+    `point_labels`, by how often the views show two points as one fruit: a pair's distance is one minus the share
+    of the views showing both as fruit that show them as the same fruit. `prior_views` views' worth of what their
+    positions say (one fruit at one spot, never at `reach` world units apart or more) join that share, so a pair
+    few views show together follows its distance. Cut at k groups it gives the k fruit the views tell apart, where
+    a split by position alone can cut the larger of two touching fruit and join the smaller to its neighbour."""
+    rows, views = np.nonzero(labels > 0)
+    # one column per (view, id): a pair shares a column where a view shows both as that fruit
+    keys = np.unique(views.astype(np.int64) * (int(labels.max()) + 1) + labels[rows, views], return_inverse=True)[1]
+    shows = sparse.csr_matrix((np.ones(len(rows)), (rows, keys)), shape=(len(points), int(keys.max(initial=-1)) + 1))
+    seen = sparse.csr_matrix((np.ones(len(rows)), (rows, views)), shape=labels.shape)
+    same, both = (shows @ shows.T).toarray(), (seen @ seen.T).toarray()
+    near = np.clip(1 - squareform(pdist(points)) / reach, 0, 1)
+    distance = 1 - (same + prior_views * near) / (both + prior_views)
+    np.fill_diagonal(distance, 0)
+    return linkage(squareform(distance, checks=False), "average")
+
+
+def views_halves(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ids (S, N) of the even views and of the odd ones: two disjoint sets of views to build and score on."""
+    return labels[:, 0::2], labels[:, 1::2]
+
+
+def held_out_agreement(from_even: np.ndarray, from_odd: np.ndarray, labels: np.ndarray) -> float:
+    """How well partitions built from one half of the views (`views_halves`) agree with the other half: the mean
+    `agreement` of groups (S,) built from the even views with the odd views' ids and of those built from the odd
+    views with the even ones'. A partition fitted to its views' noisy edge ids agrees a little with those views
+    whatever the fruit are, so a partition built from views is scored on the others."""
+    even, odd = views_halves(labels)
+    return (agreement(from_even, odd)[0] + agreement(from_odd, even)[0]) / 2
 
 
 def pair_counts(groups: np.ndarray, labels: np.ndarray) -> tuple[int, int, int]:
