@@ -253,8 +253,8 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
     With `evidence` (indices (S,) into points, their instance ids (S, N) from count.instances.point_labels) that
     holds at least cfg.instance_min_pairs pairs showing one fruit, the views choose instead: the valid k whose
     groups agree best with the instances, where a larger k must raise that agreement by INSTANCE_TIE. Each k then
-    has two candidate partitions, the ward tree's and the views' own (`instance_tree`), and the one that agrees
-    better stands for it."""
+    has two candidate partitions, the ward tree's and the views' own (`instance_tree`, scored on views it was not
+    built from), and the one that agrees better stands for it."""
     from scipy.cluster.hierarchy import fcluster, ward
 
     r_lo, r_hi = radius_bounds(template, fruit)
