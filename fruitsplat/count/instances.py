@@ -105,6 +105,14 @@ def _pixels(cam: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray, 
     return np.where(inside, v * w + u, -1).astype(np.int64), z
 
 
+def _shown(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The entries of ids (S, N) that show a fruit: their points (E,), views (E,) and one int64 key per (view, id)
+    (E,), which ids of two views never share."""
+    rows, views = np.nonzero(labels > 0)
+    ids = labels[rows, views].astype(np.int64)
+    return rows, views, views * (int(ids.max(initial=0)) + 1) + ids
+
+
 def instance_tree(points: np.ndarray, labels: np.ndarray, reach: float, prior_views: float) -> np.ndarray:
     """Average-linkage tree (scipy's (S - 1, 4) linkage matrix) of points (S, 3) with their ids (S, N) from
     `point_labels`, by how often the views show two points as one fruit: a pair's distance is one minus the share
@@ -112,9 +120,9 @@ def instance_tree(points: np.ndarray, labels: np.ndarray, reach: float, prior_vi
     positions say (one fruit at one spot, never at `reach` world units apart or more) join that share, so a pair
     few views show together follows its distance. Cut at k groups it gives the k fruit the views tell apart, where
     a split by position alone can cut the larger of two touching fruit and join the smaller to its neighbour."""
-    rows, views = np.nonzero(labels > 0)
+    rows, views, id_key = _shown(labels)
     # one column per (view, id): a pair shares a column where a view shows both as that fruit
-    keys = np.unique(views.astype(np.int64) * (int(labels.max()) + 1) + labels[rows, views], return_inverse=True)[1]
+    keys = np.unique(id_key, return_inverse=True)[1]
     shows = sparse.csr_matrix((np.ones(len(rows)), (rows, keys)), shape=(len(points), int(keys.max(initial=-1)) + 1))
     seen = sparse.csr_matrix((np.ones(len(rows)), (rows, views)), shape=labels.shape)
     same, both = (shows @ shows.T).toarray(), (seen @ seen.T).toarray()
@@ -141,12 +149,11 @@ def held_out_agreement(from_even: np.ndarray, from_odd: np.ndarray, labels: np.n
 def pair_counts(groups: np.ndarray, labels: np.ndarray) -> tuple[int, int, int]:
     """Over all views, pairs of points that (show one fruit and share a group, show one fruit, share a group),
     counting only points that show a fruit in that view. groups (S,) int, labels (S, N) from point_labels."""
-    rows, views = np.nonzero(labels > 0)
+    rows, views, id_key = _shown(labels)
     if len(rows) == 0:
         return 0, 0, 0
-    ids, grp = labels[rows, views].astype(np.int64), groups[rows].astype(np.int64)
-    # one int64 key per (view, id[, group]): ids and groups are small, views few
-    id_key = views * (int(ids.max()) + 1) + ids
+    grp = groups[rows].astype(np.int64)
+    # one int64 key per (view, id, group) and per (view, group): groups are small, views few
     g_max = int(grp.max()) + 1
 
     def pairs(key: np.ndarray) -> int:
