@@ -159,6 +159,7 @@ RULES = (
     Rule("count.tie_voxels", non_negative, "a number >= 0"),
     Rule("count.split_gain_solid", non_negative, "a number >= 0 (0: the tie margin only)"),
     Rule("count.split_gain_surface", non_negative, "a number >= 0 (0: the tie margin only)"),
+    Rule("count.instance_min_pairs", at_least(1), "an integer >= 1 (pairs showing one fruit)"),
     Rule("count.instance_prior_views", positive, "a number of views > 0 (pairs no view shows together need it)"),
     Rule("count.workers", at_least(0), "an integer >= 0 (0: one per CPU)"),
     Rule("count.estimate_min_points", at_least(1), "an integer >= 1"),

@@ -152,6 +152,7 @@ CONFIG_CASES = [
     (["count.outlier_fill=2"], "count.outlier_fill"),
     (["count.dbscan_min_samples=0"], "count.dbscan_min_samples"),
     (["count.split_gain_solid=-1"], "count.split_gain_solid"),
+    (["count.instance_min_pairs=0"], "count.instance_min_pairs"),
     (["count.instance_prior_views=0"], "count.instance_prior_views"),
     (["backend.raster.kernel=cuda"], "backend.raster.kernel"),
     (["backend=nerf", "backend.grid_kernel=fast"], "backend.grid_kernel"),
