@@ -13,7 +13,7 @@ from fruitsplat.count import CountConfig, FruitConfig, count_fruit
 from fruitsplat.count.cascade import split_cluster
 from fruitsplat.count.config import InstanceSource
 from fruitsplat.count.instances import (InstanceViews, agreement, held_out_agreement, instance_tree,
-                                        point_labels, views_halves)
+                                        point_labels, views_halves, visible_points)
 from fruitsplat.count.templates import make_template
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import look_at_c2w
@@ -49,6 +49,30 @@ def sphere_instances(cams: Cameras, centres: np.ndarray, radii: np.ndarray, ids:
             best[closer], hit[closer] = t[closer], fid
         out[i] = hit.reshape(cams.height, cams.width)
     return out
+
+
+def test_visible_points_fall_in_the_pixels_the_cameras_project_them_to():
+    """With nothing in front, every point in view is seen, at the pixel and depth of the cameras' own (float64)
+    projection, on the last row and column too; points behind a camera or past an edge are not."""
+    target = np.array([0.3, -0.2, 1.0])
+    cams = orbit(5, target, 2.0, size=64)
+    rng = np.random.default_rng(3)
+    for i in range(len(cams)):
+        u = np.r_[rng.integers(0, 64, 40), 63, 0]
+        v = np.r_[rng.integers(0, 64, 40), 0, 63]
+        o, d = cams.rays_at(i, u + 0.5, v + 0.5)
+        depth = rng.uniform(0.5, 3.0, len(u))
+        ahead = o + depth[:, None] * d
+        behind = o[:2] - d[:2]
+        # half a pixel past the right edge and past the left one (where truncation is not the floor)
+        past = np.vstack([np.add(*cams.rays_at(i, np.array([x]), np.array([3.5]))) for x in (64.5, -0.5)])
+        points = np.vstack([ahead, behind, past])
+        views = InstanceViews(cams.subset([i]), np.zeros((1, 64, 64), np.int32))
+        [(_, seen, pix, z)] = visible_points(views, np.empty((0, 3)), points, 0.0)
+        assert seen.tolist() == [True] * len(ahead) + [False] * 4
+        assert pix[: len(ahead)].tolist() == (v * 64 + u).tolist()
+        _, _, _, z_ref = cams.pixels(i, ahead)
+        np.testing.assert_allclose(z[: len(ahead)], z_ref, rtol=1e-5)
 
 
 def test_pair_agreement_is_one_for_the_fruit_and_lower_for_a_merge_or_a_split():

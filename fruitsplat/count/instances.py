@@ -97,12 +97,24 @@ def _pixels(cam: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray, 
     """Flat pixel index (-1 outside the image or behind the camera) and depth of points (M, 3) in the view
     cam = (rotation (3, 3), translation (3,), (fx, fy, cx, cy)), OpenCV convention."""
     rot, t, (fx, fy, cx, cy) = cam
-    p = points @ rot.T + t
-    z = p[:, 2]
+    # camera coordinates as three contiguous rows, updated in place: every view projects the whole cloud, and
+    # strided columns and temporaries made this ten times slower
+    p = rot @ points.T
+    p += t[:, None]
+    u, v, z = p
     with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = np.floor(fx * p[:, 0] / z + cx), np.floor(fy * p[:, 1] / z + cy)
-    inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    return np.where(inside, v * w + u, -1).astype(np.int64), z
+        u *= fx
+        u /= z
+        u += cx
+        v *= fy
+        v /= z
+        v += cy
+        inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        pix = v.astype(np.int64)  # truncation is the floor where inside (u, v >= 0); the rest is overwritten
+        pix *= w
+        pix += u.astype(np.int64)
+    pix[~inside] = -1
+    return pix, z
 
 
 def _shown(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
