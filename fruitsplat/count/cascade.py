@@ -282,6 +282,8 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
             # each point goes to the surface (shells) or centre (solids) nearest to it
             dist = np.linalg.norm(points[:, None] - centres[None], axis=-1)
             near = (np.abs(dist - template.mean_radius) if template.fill == Fill.surface else dist).argmin(1)
+            if np.array_equal(near, labels):
+                break  # converged: the same groups would give the same centres
             groups = [points[near == j] for j in range(k)]
             if any(len(g) < min_group for g in groups):
                 return None
