@@ -98,7 +98,7 @@ def _pixels(cam: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray, 
     cam = (rotation (3, 3), translation (3,), (fx, fy, cx, cy)), OpenCV convention."""
     rot, t, (fx, fy, cx, cy) = cam
     # camera coordinates as three contiguous rows, updated in place: every view projects the whole cloud, and
-    # strided columns and temporaries made this ten times slower
+    # strided columns and temporaries made this 2.4 times slower (800k points: 19 ms a view, alone on 2 cores)
     p = rot @ points.T
     p += t[:, None]
     u, v, z = p
