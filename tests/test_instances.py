@@ -12,7 +12,7 @@ from fruitsplat.cloud import Fill
 from fruitsplat.count import CountConfig, FruitConfig, count_fruit
 from fruitsplat.count.cascade import split_cluster
 from fruitsplat.count.config import InstanceSource
-from fruitsplat.count.instances import (InstanceViews, agreement, held_out_agreement, instance_tree,
+from fruitsplat.count.instances import (InstanceViews, agreement, halves_agreement, instance_tree,
                                         point_labels, views_halves, visible_points)
 from fruitsplat.count.templates import make_template
 from fruitsplat.errors import ConfigError
@@ -143,6 +143,31 @@ def test_the_split_follows_the_boundary_the_views_show_where_position_shows_none
     np.testing.assert_allclose(np.sort(centres[:, 0]), expected[:, 0], atol=V)
 
 
+def test_a_split_that_only_one_half_of_the_views_supports_is_refused():
+    """An ellipsoid 4 R long that the even views show as two fruit and the odd views, seeing fewer of its points,
+    as one: over all views two groups agree better than one, but the odd views disagree, so it stays one; where the
+    odd views show the same two fruit, it is split."""
+    grid = np.arange(-2 * R, 2 * R + V / 2, V)
+    cube = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), -1).reshape(-1, 3)
+    points = cube[((cube / [2 * R, R, R]) ** 2).sum(1) <= 1]
+    rng = np.random.default_rng(1)
+    evidence = np.flatnonzero(rng.random(len(points)) < 0.1)
+    left = points[evidence, 0] < 0
+    labels = np.zeros((len(evidence), 8), np.int32)
+    labels[:, 0::2] = np.where(left, 1, 2)[:, None]
+    sparse_odd = rng.random(len(evidence)) < 0.3  # the odd views see a third of the points, all as one fruit
+    labels[sparse_odd, 1::2] = 1
+    fruit, cfg = FruitConfig(radius=R), CountConfig()
+    template = make_template(fruit, R, V, Fill.solid)
+    halves = left.astype(int)
+    assert agreement(halves, labels)[0] > agreement(np.zeros_like(halves), labels)[0] + 0.1
+    k, *_, by_views = split_cluster(points, template, cfg, fruit, 0.0, 3, (evidence, labels))
+    assert by_views and k == 1
+    labels[sparse_odd, 1::2] = np.where(left[sparse_odd], 1, 2)[:, None]
+    k, *_, by_views = split_cluster(points, template, cfg, fruit, 0.0, 3, (evidence, labels))
+    assert by_views and k == 2
+
+
 def test_a_partition_copying_its_views_edge_noise_scores_well_only_on_those_views():
     """Six points of one fruit; in the even views the last two read a neighbour's id at the fruit's edge, in the
     odd views the first two do. A partition built from either half splits off the points that half got wrong and
@@ -155,7 +180,7 @@ def test_a_partition_copying_its_views_edge_noise_scores_well_only_on_those_view
     one = np.zeros(6, int)
     assert agreement(from_even, even)[0] > agreement(one, even)[0]
     assert agreement(from_odd, odd)[0] > agreement(one, odd)[0]
-    assert held_out_agreement(from_even, from_odd, labels) < held_out_agreement(one, one, labels)
+    assert sum(halves_agreement(from_odd, from_even, labels)) < sum(halves_agreement(one, one, labels))
 
 
 def test_the_views_partition_tree_groups_what_the_views_show_as_one_fruit_before_what_lies_closer():

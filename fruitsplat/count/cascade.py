@@ -31,7 +31,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from fruitsplat.cloud import Fill, FruitCloud
 from fruitsplat.count.config import CountConfig, FruitConfig, VolumeMeasure
-from fruitsplat.count.instances import (InstanceViews, agreement, fruit_shares, held_out_agreement, instance_tree,
+from fruitsplat.count.instances import (InstanceViews, agreement, fruit_shares, halves_agreement, instance_tree,
                                         point_labels, views_halves)
 from fruitsplat.count.templates import Template, make_template
 from fruitsplat.deps import open3d as _open3d
@@ -252,9 +252,10 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
 
     With `evidence` (indices (S,) into points, their instance ids (S, N) from count.instances.point_labels) that
     holds at least cfg.instance_min_pairs pairs showing one fruit, the views choose instead: the valid k whose
-    groups agree best with the instances, where a larger k must raise that agreement by INSTANCE_TIE. Each k then
-    has two candidate partitions, the ward tree's and the views' own (`instance_tree`, scored on views it was not
-    built from), and the one that agrees better stands for it."""
+    groups agree best with the instances, where a larger k must raise that agreement by INSTANCE_TIE and its
+    agreement with each half of the views (`halves_agreement`). Each k then has two candidate partitions, the ward
+    tree's and the views' own (`instance_tree`, scored on views it was not built from), and the one that agrees
+    better stands for it."""
     from scipy.cluster.hierarchy import fcluster, ward
 
     r_lo, r_hi = radius_bounds(template, fruit)
@@ -309,16 +310,17 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
         sub = fcluster(tree, k, criterion="maxclust") - 1
         return settle(sub[nearest], k, refine=False) if sub.max() + 1 == k else None
 
-    def views_candidate(k: int) -> tuple[tuple[np.ndarray, np.ndarray, list], float] | None:
-        """The all-views tree's k groups and the agreement of the halves' trees with the views they were not built
-        from (`held_out_agreement`), or None where a tree has no valid k groups."""
+    def views_candidate(k: int) -> tuple[tuple[np.ndarray, np.ndarray, list], float, tuple[float, float]] | None:
+        """The all-views tree's k groups, and the agreement of the halves' trees with the views they were not built
+        from (`halves_agreement`): their mean and each; None where a tree has no valid k groups."""
         cuts = [views_cut(tree, k) for tree in trees]
         if any(c is None for c in cuts):
             return None
-        return cuts[0], held_out_agreement(cuts[1][0][evidence[0]], cuts[2][0][evidence[0]], evidence[1])
+        halves = halves_agreement(cuts[2][0][evidence[0]], cuts[1][0][evidence[0]], evidence[1])
+        return cuts[0], sum(halves) / 2, halves
 
     scores, best = [], (1, centre_of(points)[None], math.inf)
-    best_agreement = -math.inf
+    best_agreement, best_halves = -math.inf, (-math.inf, -math.inf)
     for k in range(1, max_k + 1):
         labels = np.zeros(len(points), int) if k == 1 else None
         if k > 1 and len(sample) >= k * min_group:
@@ -327,11 +329,14 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
                 means = np.stack([sample[sub == j].mean(0) for j in range(k)])
                 labels = cKDTree(means).query(points)[1]
         settled = None if labels is None else settle(labels, k)
-        agree = (agreement(settled[0][evidence[0]], evidence[1])[0] if use_views and settled is not None
-                 else -math.inf)
+        agree, halves = -math.inf, (-math.inf, -math.inf)
+        if use_views and settled is not None:
+            shown_groups = settled[0][evidence[0]]
+            agree = agreement(shown_groups, evidence[1])[0]
+            halves = halves_agreement(shown_groups, shown_groups, evidence[1])
         by_views = views_candidate(k) if trees and k > 1 else None
         if by_views is not None and by_views[1] > agree:
-            settled, agree = by_views
+            settled, agree, halves = by_views
         if settled is None:
             scores.append(math.nan)
             continue
@@ -340,8 +345,11 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
         score = _hausdorff(points, union, cfg.hausdorff_percentile)
         scores.append(score)
         if use_views:
-            if agree > best_agreement + (INSTANCE_TIE if k > 1 else 0.0):
-                best, best_agreement = (k, centres, score), agree
+            # an extra fruit must raise the agreement, and with each half of the views: a split that one half
+            # alone supports follows that half's ids at the fruit's edges
+            if (agree > best_agreement + (INSTANCE_TIE if k > 1 else 0.0)
+                    and all(h > b for h, b in zip(halves, best_halves))):
+                best, best_agreement, best_halves = (k, centres, score), agree, halves
         elif score < best[2] - margin:
             best = (k, centres, score)
     return best[0], best[1], best[2], scores, use_views

@@ -149,13 +149,14 @@ def views_halves(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return labels[:, 0::2], labels[:, 1::2]
 
 
-def held_out_agreement(from_even: np.ndarray, from_odd: np.ndarray, labels: np.ndarray) -> float:
-    """How well partitions built from one half of the views (`views_halves`) agree with the other half: the mean
-    `agreement` of groups (S,) built from the even views with the odd views' ids and of those built from the odd
-    views with the even ones'. A partition fitted to its views' noisy edge ids agrees a little with those views
-    whatever the fruit are, so a partition built from views is scored on the others."""
+def halves_agreement(on_even: np.ndarray, on_odd: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
+    """(`agreement` of groups `on_even` (S,) with the even views' ids (S, N) (`views_halves`), of groups `on_odd`
+    with the odd views'). A partition built without the views is passed twice. One built from the views has a
+    version from each half, and each is scored on the half it was not built from (the odd half's on the even
+    views): a partition fitted to its views' noisy edge ids agrees a little with those views whatever the fruit
+    are."""
     even, odd = views_halves(labels)
-    return (agreement(from_even, odd)[0] + agreement(from_odd, even)[0]) / 2
+    return agreement(on_even, even)[0], agreement(on_odd, odd)[0]
 
 
 def pair_counts(groups: np.ndarray, labels: np.ndarray) -> tuple[int, int, int]:
