@@ -12,8 +12,8 @@ from fruitsplat.cloud import Fill
 from fruitsplat.count import CountConfig, FruitConfig, count_fruit
 from fruitsplat.count.cascade import split_cluster
 from fruitsplat.count.config import InstanceSource
-from fruitsplat.count.instances import (InstanceViews, agreement, halves_agreement, instance_tree,
-                                        point_labels, views_halves, visible_points)
+from fruitsplat.count.instances import (InstanceViews, agreement, agreement_and_halves, halves_agreement,
+                                        instance_tree, point_labels, views_halves, visible_points)
 from fruitsplat.count.templates import make_template
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import look_at_c2w
@@ -181,6 +181,10 @@ def test_a_partition_copying_its_views_edge_noise_scores_well_only_on_those_view
     assert agreement(from_even, even)[0] > agreement(one, even)[0]
     assert agreement(from_odd, odd)[0] > agreement(one, odd)[0]
     assert sum(halves_agreement(from_odd, from_even, labels)) < sum(halves_agreement(one, one, labels))
+    # a partition built without the views: its agreement with all of them comes from the halves' pair counts
+    for groups in (one, from_even, from_odd):
+        assert agreement_and_halves(groups, labels) == (agreement(groups, labels)[0],
+                                                        halves_agreement(groups, groups, labels))
 
 
 def test_the_views_partition_tree_groups_what_the_views_show_as_one_fruit_before_what_lies_closer():

@@ -31,8 +31,8 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from fruitsplat.cloud import Fill, FruitCloud
 from fruitsplat.count.config import CountConfig, FruitConfig, VolumeMeasure
-from fruitsplat.count.instances import (InstanceViews, agreement, fruit_shares, halves_agreement, instance_tree,
-                                        point_labels, views_halves)
+from fruitsplat.count.instances import (InstanceViews, agreement, agreement_and_halves, fruit_shares,
+                                        halves_agreement, instance_tree, point_labels, views_halves)
 from fruitsplat.count.templates import Template, make_template
 from fruitsplat.deps import open3d as _open3d
 
@@ -331,9 +331,7 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
         settled = None if labels is None else settle(labels, k)
         agree, halves = -math.inf, (-math.inf, -math.inf)
         if use_views and settled is not None:
-            shown_groups = settled[0][evidence[0]]
-            agree = agreement(shown_groups, evidence[1])[0]
-            halves = halves_agreement(shown_groups, shown_groups, evidence[1])
+            agree, halves = agreement_and_halves(settled[0][evidence[0]], evidence[1])
         by_views = views_candidate(k) if trees and k > 1 else None
         if by_views is not None and by_views[1] > agree:
             settled, agree, halves = by_views

@@ -151,10 +151,10 @@ def views_halves(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def halves_agreement(on_even: np.ndarray, on_odd: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
     """(`agreement` of groups `on_even` (S,) with the even views' ids (S, N) (`views_halves`), of groups `on_odd`
-    with the odd views'). A partition built without the views is passed twice. One built from the views has a
-    version from each half, and each is scored on the half it was not built from (the odd half's on the even
-    views): a partition fitted to its views' noisy edge ids agrees a little with those views whatever the fruit
-    are."""
+    with the odd views'). For a partition built from the views, which has a version from each half: each is scored
+    on the half it was not built from (the odd half's on the even views), since a partition fitted to its views'
+    noisy edge ids agrees a little with those views whatever the fruit are. A partition built without the views
+    is scored by `agreement_and_halves`."""
     even, odd = views_halves(labels)
     return agreement(on_even, even)[0], agreement(on_odd, odd)[0]
 
@@ -176,11 +176,23 @@ def pair_counts(groups: np.ndarray, labels: np.ndarray) -> tuple[int, int, int]:
     return pairs(id_key * g_max + grp), pairs(id_key), pairs(views * g_max + grp)
 
 
+def _f_measure(both: int, same_fruit: int, same_group: int) -> float:
+    """The pair F-measure of `pair_counts`, 0 where no pair shows one fruit or shares a group."""
+    total = same_fruit + same_group
+    return 2 * both / total if total else 0.0
+
+
 def agreement(groups: np.ndarray, labels: np.ndarray) -> tuple[float, int]:
     """(pair F-measure in [0, 1], pairs of points that show one fruit): 1 when the groups are exactly the fruit
     the views show. A split of one fruit loses pairs that show it (recall); a group over two fruit gains pairs
     that show different ones (precision)."""
-    both, same_fruit, same_group = pair_counts(groups, labels)
-    total = same_fruit + same_group
-    return (2 * both / total if total else 0.0), same_fruit
+    counts = pair_counts(groups, labels)
+    return _f_measure(*counts), counts[1]
+
+
+def agreement_and_halves(groups: np.ndarray, labels: np.ndarray) -> tuple[float, tuple[float, float]]:
+    """`agreement` of groups (S,) with all the views' ids (S, N) and `halves_agreement` of the same groups, from
+    one count per half: pairs are counted view by view, so all the views' counts are the halves' sums."""
+    halves = [pair_counts(groups, ids) for ids in views_halves(labels)]
+    return _f_measure(*map(sum, zip(*halves))), (_f_measure(*halves[0]), _f_measure(*halves[1]))
 
