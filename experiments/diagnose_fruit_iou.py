@@ -36,16 +36,19 @@ def edge_pixels(truth: np.ndarray) -> np.ndarray:
 
 
 def score(render, capture) -> dict:
-    """IoU per threshold (mean over views) and the pixel tallies at 0.5 of `render(cameras, i)["fruit"]`."""
+    """IoU per threshold (mean over views; the held-out score's `mask_iou`) and the pixel tallies at 0.5 of
+    `render(cameras, i)["fruit"]`."""
+    import torch
+
+    from fruitsplat.backends.base import mask_iou
+
     cap = capture.transformed(capture.to_input)
     ious = {t: [] for t in THRESHOLDS}
     tally = np.zeros(5)
     for i in range(len(cap)):
         prob, truth = render(cap.cameras, i)["fruit"], cap.masks[i] > 0.5
         for t in THRESHOLDS:
-            p = prob > t
-            union = (p | truth).sum()
-            ious[t].append((p & truth).sum() / union if union else 1.0)
+            ious[t].append(mask_iou(torch.from_numpy(prob), torch.from_numpy(cap.masks[i]), t))
         p, edge = prob > 0.5, edge_pixels(truth)
         false, missed = p & ~truth, ~p & truth
         tally += [truth.sum(), false.sum(), (false & edge).sum(), missed.sum(), (missed & edge).sum()]

@@ -23,21 +23,11 @@ from scipy.spatial import cKDTree
 
 from fruitsplat.backends.relevance import fruit_model_radius, fruit_seed_points, fruit_view_share
 from fruitsplat.config import compose
+from fruitsplat.deps import open3d as _open3d
 from fruitsplat.pipeline import load_stage, split_views
 from saved_run import run_overrides  # this folder, first on the path of a script
 
 FAR_SAMPLES = 20000  # random ROI points for the far-from-fruit rate
-
-
-def read_gaussians(path: Path) -> dict[str, np.ndarray]:
-    """gaussians.ply (binary little-endian float32, as the splat writes it) -> {property: (N,) array}."""
-    raw = path.read_bytes()
-    end = raw.index(b"end_header\n") + len(b"end_header\n")
-    header = raw[:end].decode().splitlines()
-    n = int(next(line for line in header if line.startswith("element vertex")).split()[-1])
-    names = [line.split()[-1] for line in header if line.startswith("property")]
-    table = np.frombuffer(raw[end:], np.float32, count=n * len(names)).reshape(n, len(names))
-    return {name: table[:, i] for i, name in enumerate(names)}
 
 
 def main() -> None:
@@ -63,11 +53,17 @@ def main() -> None:
         groups.setdefault(cause.get(int(fid), "matched"), []).append(j)
 
     # the working frame is the input frame of a synthetic dataset, where the PLY's means are
-    g = read_gaussians(args.run / "gaussians.ply")
-    means = np.stack([g["x"], g["y"], g["z"]], 1)
-    fruit_opaque = (1 / (1 + np.exp(-g["fruit_logit"])) > 0.5) & (1 / (1 + np.exp(-g["opacity"])) > 0.1)
+    gaussians = _open3d().t.io.read_point_cloud(str(args.run / "gaussians.ply")).point
+    means = gaussians.positions.numpy()
+    logit, opacity = (gaussians[name].numpy().ravel() for name in ("fruit_logit", "opacity"))
+    fruit_opaque = (1 / (1 + np.exp(-logit)) > 0.5) & (1 / (1 + np.exp(-opacity)) > 0.1)
     spacing = fruit_model_radius(train.cameras, train.masks, train.roi.centre)
     seeds = {s: fruit_seed_points(train.cameras, train.masks, train.roi, s, spacing) for s in args.shares}
+    # distance to each share's nearest seed (inf where it seeds nothing)
+    seed_trees = {s: cKDTree(p) if len(p) else None for s, p in seeds.items()}
+
+    def to_seed(s: float, x: np.ndarray) -> np.ndarray:
+        return seed_trees[s].query(x)[0] if seed_trees[s] is not None else np.full(len(x), np.inf)
     share_at_centre = fruit_view_share(train.cameras, train.masks, centres)
     sfm = cKDTree(capture.points)
     fitted = cKDTree(means[fruit_opaque])
@@ -80,7 +76,7 @@ def main() -> None:
     for name, idx in sorted(groups.items(), key=lambda kv: -len(kv[1])):
         c, r = centres[idx], radii[idx]
         near_sfm = sfm.query(c)[0] < 1.5 * r
-        seeded = [cKDTree(p).query(c)[0] < r if len(p) else np.zeros(len(c), bool) for p in seeds.values()]
+        seeded = [to_seed(s, c) < r for s in args.shares]
         held = [len(x) for x in fitted.query_ball_point(c, 1.2 * r)]
         print(f"| {name} | {len(idx)} | {np.median(share_at_centre[idx]):.2f} | {near_sfm.mean():.2f} | "
               + " | ".join(f"{s.mean():.2f}" for s in seeded) + f" | {np.median(held):.0f} |")
@@ -88,8 +84,7 @@ def main() -> None:
     pts = rng.uniform(train.roi.lo, train.roi.hi, size=(FAR_SAMPLES, 3))
     far = pts[cKDTree(centres).query(pts)[0] > 2 * radii.max()]
     print(f"ROI points more than 2 radii from every fruit ({len(far)}), within one grid step of a seed: "
-          + ", ".join(f"{s}: {np.mean(cKDTree(p).query(far)[0] < spacing) if len(p) else 0:.4f}"
-                      for s, p in seeds.items()))
+          + ", ".join(f"{s}: {np.mean(to_seed(s, far) < spacing):.4f}" for s in args.shares))
 
 
 if __name__ == "__main__":
