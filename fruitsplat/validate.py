@@ -184,6 +184,7 @@ RULES = (
     Rule("backend.init.opacity", open_fraction, "an opacity in (0, 1)"),
     Rule("backend.init.mask_init_share", fraction, "a share of the views in [0, 1] (0: off)"),
     Rule("backend.densify.max_gaussians", at_least(1), "an integer >= 1"),
+    Rule("backend.densify.cap_side", at_least(0), "pixels >= 0 (0: max_gaussians at any image size)"),
     Rule("backend.densify.every", at_least(1), "an integer >= 1"),
     Rule("backend.densify.stop_fraction", fraction, "a fraction of the steps in [0, 1]"),
     Rule("backend.densify.fruit_agreement", fraction, "a fraction in [0, 1]"),

@@ -14,6 +14,7 @@ from fruitsplat.backends.splat.config import DensifyConfig, InitConfig, Learning
 from fruitsplat.backends.splat.field import FieldSettings
 from fruitsplat.backends.splat.gaussians import PARAMS, SPLIT_SHRINK, Densifier, Gaussians
 from fruitsplat.backends.splat.rasterize import covariances
+from fruitsplat.backends.splat.trainer import planned_cap
 from fruitsplat.capture import ROI, Cameras
 from recorders import ListRecorder, interrupted_and_resumed
 from scenes import small_capture
@@ -336,6 +337,23 @@ def test_the_planned_steps_draw_each_full_resolution_pixel_as_often_as_full_res_
     assert planned_steps(dataclasses.replace(cfg, full_res_passes=2.0), views[512]) == 7200
     assert planned_steps(dataclasses.replace(cfg, full_res_passes=0.0), views[512]) == cfg.steps
     assert planned_steps(dataclasses.replace(cfg, schedule=[ScheduleStage(0.0, 1, 0)]), views[512]) == cfg.steps
+
+
+def test_the_gaussian_cap_grows_with_the_views_side_above_cap_side_and_never_shrinks():
+    """max_gaussians holds at 256² and below; 512² views (twice the side) plan twice the cap, at the last stage's
+    scale; cap_side=0 keeps max_gaussians at any size. The backend's plan carries the cap with the steps."""
+    cfg = SplatConfig()
+    views = {size: Cameras(np.tile(np.eye(4), (90, 1, 1)), size, size, size / 2, size / 2, size, size)
+             for size in (128, 256, 512)}
+    assert (cfg.densify.max_gaussians, cfg.densify.cap_side) == (30000, 256)
+    assert planned_cap(cfg, views[128]) == planned_cap(cfg, views[256]) == 30000
+    assert planned_cap(cfg, views[512]) == 60000
+    assert planned_cap(dataclasses.replace(cfg, densify=DensifyConfig(cap_side=0)), views[512]) == 30000
+    # a schedule that ends at half resolution trains 512² views at 256²
+    assert planned_cap(dataclasses.replace(cfg, schedule=[ScheduleStage(0.0, 2, 0)]), views[512]) == 30000
+    planned = SplatBackend(cfg).plan(views[512])
+    assert (planned.steps, planned.densify.max_gaussians) == (3600, 60000)
+    assert cfg.densify.max_gaussians == 30000  # the plan is a new config
 
 
 def test_a_fit_on_crops_runs_the_steps_its_views_need(capture):

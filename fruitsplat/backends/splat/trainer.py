@@ -7,6 +7,7 @@ the capture's `to_input` keeps the way back to the input world frame.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -19,8 +20,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from torch.profiler import record_function
 
-from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, psnr, register_backend,
-                                     working_to_model)
+from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, planned_steps, psnr,
+                                     register_backend, working_to_model)
 from fruitsplat.backends.loop import LOG_EVERY
 from fruitsplat.backends.relevance import fruit_model_radius, fruit_relevance, fruit_seed_points
 from fruitsplat.backends.splat.config import SplatConfig
@@ -43,6 +44,18 @@ def view_camera(cams: Cameras, i: int, device: torch.device) -> Camera:
     R = c2w[:3, :3].T.contiguous()
     return Camera(R, -R @ c2w[:3, 3], float(cams.fx[i]), float(cams.fy[i]), float(cams.cx[i]), float(cams.cy[i]),
                   cams.width, cams.height)
+
+
+def planned_cap(cfg: SplatConfig, cameras: Cameras) -> int:
+    """The Gaussian cap a fit on the training views `cameras` runs under: cfg.densify.max_gaussians, raised in
+    proportion to the views' side (the square root of width × height at the schedule's last stage) where it is
+    above cfg.densify.cap_side."""
+    d = cfg.densify
+    if d.cap_side <= 0:
+        return d.max_gaussians
+    stage = cameras.scaled(cfg.schedule[-1].downscale)
+    side = math.sqrt(stage.width * stage.height)
+    return max(d.max_gaussians, round(d.max_gaussians * side / d.cap_side))
 
 
 def initial_colours(points: np.ndarray, cap: Capture, views: int, rng: np.random.Generator) -> np.ndarray:
@@ -69,6 +82,12 @@ class SplatBackend(Backend):
         self.densifier: Densifier | None = None
 
     # --- set-up ------------------------------------------------------------------------------------
+    def plan(self, cameras: Cameras) -> SplatConfig:
+        """The steps (`planned_steps`) and the Gaussian cap (`planned_cap`) the training views `cameras` need."""
+        cfg = self.cfg
+        return dataclasses.replace(cfg, steps=planned_steps(cfg, cameras),
+                                   densify=dataclasses.replace(cfg.densify, max_gaussians=planned_cap(cfg, cameras)))
+
     def build(self, capture: Capture, generator: torch.Generator) -> None:
         """Gaussians at the SfM points, else random in the modelled box; plus a background sphere."""
         self.to_model = model_frame_of(capture)
