@@ -120,6 +120,7 @@ CONFIG_CASES = [
     (["backend.lr.means=0"], "backend.lr.means"),
     (["backend.lr.fruit=-0.01"], "backend.lr.fruit"),
     (["backend.densify.max_gaussians=0"], "backend.densify.max_gaussians"),
+    (["backend.densify.cap_side=-1"], "backend.densify.cap_side"),
     (["backend.densify.every=0"], "backend.densify.every"),
     (["backend.densify.fruit_room=2"], "backend.densify.fruit_room"),
     (["backend.densify.fruit_overflow=-1"], "backend.densify.fruit_overflow"),
