@@ -17,8 +17,10 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from fruitsplat.backends import make_backend
+from fruitsplat.backends.base import mask_iou
 from fruitsplat.config import compose
 from fruitsplat.pipeline import load_stage, split_views
 from saved_run import run_overrides  # this folder, first on the path of a script
@@ -38,10 +40,6 @@ def edge_pixels(truth: np.ndarray) -> np.ndarray:
 def score(render, capture) -> dict:
     """IoU per threshold (mean over views; the held-out score's `mask_iou`) and the pixel tallies at 0.5 of
     `render(cameras, i)["fruit"]`."""
-    import torch
-
-    from fruitsplat.backends.base import mask_iou
-
     cap = capture.transformed(capture.to_input)
     ious = {t: [] for t in THRESHOLDS}
     tally = np.zeros(5)

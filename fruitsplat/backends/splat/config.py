@@ -66,8 +66,8 @@ class DensifyConfig:
     max_gaussians: int = 30000  # cap on the screen-space growth: keeps the CPU step time predictable
     # max_gaussians holds for views of this many pixels on a side (the square root of width × height, at the last
     # stage's scale); larger views raise it in proportion to their side, since the fruit edges a fit must resolve
-    # lengthen with it (0: never raised). At 512² the mango's cap binds early: twice the cap found 100 more mangos
-    # at 1.1× the fit (experiments/results/recall.md); the 256² fits keep the cap and are the fits they were.
+    # lengthen with it (0: never raised). At 512² the mango's cap binds early: twice the cap found 68 more mangos
+    # (seed 0) at 1.1× the fit (experiments/results/recall.md); the 256² fits keep the cap and are the fits they were.
     cap_side: int = 256
     # The fruit channel trains on detached geometry, so its error never reaches the screen-space gradient above.
     # A Gaussian across a fruit's edge is pulled both ways by the masks of the views that see it: the sum of its

@@ -20,8 +20,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from torch.profiler import record_function
 
-from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, planned_steps, psnr,
-                                     register_backend, working_to_model)
+from fruitsplat.backends.base import (Backend, ScheduleStage, model_frame_of, modelled_box, psnr, register_backend,
+                                     working_to_model)
 from fruitsplat.backends.loop import LOG_EVERY
 from fruitsplat.backends.relevance import fruit_model_radius, fruit_relevance, fruit_seed_points
 from fruitsplat.backends.splat.config import SplatConfig
@@ -84,9 +84,9 @@ class SplatBackend(Backend):
     # --- set-up ------------------------------------------------------------------------------------
     def plan(self, cameras: Cameras) -> SplatConfig:
         """The steps (`planned_steps`) and the Gaussian cap (`planned_cap`) the training views `cameras` need."""
-        cfg = self.cfg
-        return dataclasses.replace(cfg, steps=planned_steps(cfg, cameras),
-                                   densify=dataclasses.replace(cfg.densify, max_gaussians=planned_cap(cfg, cameras)))
+        cfg = super().plan(cameras)
+        densify = dataclasses.replace(cfg.densify, max_gaussians=planned_cap(cfg, cameras))
+        return dataclasses.replace(cfg, densify=densify)
 
     def build(self, capture: Capture, generator: torch.Generator) -> None:
         """Gaussians at the SfM points, else random in the modelled box; plus a background sphere."""
