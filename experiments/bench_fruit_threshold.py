@@ -16,7 +16,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from diagnose_run import rediagnose  # noqa: E402
 
-from fruitsplat.pipeline import causes_line  # noqa: E402
+from fruitsplat.evaluate import causes_line  # noqa: E402
 
 
 def main() -> None:

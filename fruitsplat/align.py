@@ -14,12 +14,14 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from fruitsplat.capture import ROI
 from fruitsplat.errors import DatasetError, FruitsplatError
-from fruitsplat.evaluate import evaluate, truth_radius
+from fruitsplat.evaluate import causes_line, evaluate, explain, truth_radius
 from fruitsplat.frames import Similarity, opengl_to_opencv_c2w
 from fruitsplat.io.images import write_json
 from fruitsplat.io.nerfstudio import load_json, read_fruits
@@ -64,19 +66,72 @@ def read_truth(truth_dir: Path):
     return truth, radius, camera_centres(_frames_json(cam_path, "camera frames"), cam_path)
 
 
-def read_run(run_dir: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Fruit centres (K, 3) from fruits.csv and camera centres by image stem from cameras.json, both in the
-    run's output frame."""
+def read_run(run_dir: Path) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
+    """Fruit centres (K, 3) and their cluster indices (K,) (None where fruits.csv has no `cluster` column) from
+    fruits.csv, and camera centres by image stem from cameras.json, both in the run's output frame."""
     csv_path = run_dir / "fruits.csv"
     if not csv_path.is_file():
         raise DatasetError(f"{csv_path}: file not found; expected a finished fruitsplat run folder")
     with csv_path.open() as f:
-        try:
-            centres = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in csv.DictReader(f)])
-        except (KeyError, ValueError) as e:
-            raise DatasetError(f"{csv_path}: expected columns x, y, z with numbers ({e})") from None
+        rows = list(csv.DictReader(f))
+    try:
+        centres = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in rows])
+        has_clusters = bool(rows) and all(r.get("cluster") not in (None, "") for r in rows)
+        clusters = np.array([int(r["cluster"]) for r in rows], np.int64) if has_clusters else None
+    except (KeyError, ValueError) as e:
+        raise DatasetError(f"{csv_path}: expected columns x, y, z (and cluster) with numbers ({e})") from None
     cam_path = run_dir / "cameras.json"
-    return centres.reshape(-1, 3), camera_centres(_frames_json(cam_path, "the run's cameras.json"), cam_path)
+    return (centres.reshape(-1, 3), clusters,
+            camera_centres(_frames_json(cam_path, "the run's cameras.json"), cam_path))
+
+
+@dataclass
+class CountedCloud:
+    """The counter's view of a finished run, read back from its files."""
+
+    points: np.ndarray  # (M, 3) the exported fruit cloud, the run's output frame
+    point_cluster: np.ndarray  # (M,) each point's cluster index, -1: removed as an outlier or noise
+    cluster_k: list[int]  # fruit each cluster counted (0: pruned)
+    roi: ROI  # the run's ROI, in its working frame
+    to_output: Similarity  # the run's working frame -> its output frame
+
+
+def read_counted_cloud(run_dir: Path, fruit_cluster: np.ndarray | None) -> CountedCloud:
+    """clusters.ply, the counted fruit's clusters (fruits.csv) and the ROI and frame of metrics.json; a
+    DatasetError names what is missing (runs written before these files held it have no causes)."""
+    from fruitsplat.deps import open3d
+
+    ply, metrics_path = run_dir / "clusters.ply", run_dir / "metrics.json"
+    if fruit_cluster is None:
+        raise DatasetError(f"{run_dir / 'fruits.csv'}: no 'cluster' column")
+    if not ply.is_file():
+        raise DatasetError(f"{ply}: file not found")
+    frame = load_json(metrics_path).get("frame") or {}
+    if frame.get("roi") is None or frame.get("to_output") is None:
+        raise DatasetError(f"{metrics_path}: no 'frame' with 'roi' and 'to_output'")
+    pc = open3d().t.io.read_point_cloud(str(ply))
+    if "cluster" not in pc.point:
+        raise DatasetError(f"{ply}: no per-point 'cluster' property")
+    points = pc.point.positions.numpy().astype(np.float64).reshape(-1, 3)
+    labels = pc.point.cluster.numpy().astype(np.int64).ravel()
+    n_clusters = max(int(labels.max(initial=-1)), int(fruit_cluster.max(initial=-1))) + 1
+    if len(fruit_cluster) and np.any(np.diff(fruit_cluster) < 0):
+        raise DatasetError(f"{run_dir / 'fruits.csv'}: rows are not in the order of their clusters")
+    try:
+        roi = ROI.from_list(frame["roi"])
+        to_output = Similarity.from_matrix(np.asarray(frame["to_output"], np.float64))
+    except ValueError as e:
+        raise DatasetError(f"{metrics_path}: frame: {e}") from None
+    return CountedCloud(points, labels, np.bincount(fruit_cluster, minlength=n_clusters).tolist(), roi, to_output)
+
+
+def explain_aligned(run: CountedCloud, to_truth: Similarity, centres: np.ndarray, truth, gate: float) -> dict:
+    """A cause for every missed truth fruit and false prediction (evaluate.explain), in the truth's frame.
+    Fruit with no exported point near them are not probed further: that needs the run's field and data."""
+    to_working = run.to_output.inverse().compose(to_truth.inverse())  # truth frame -> the run's working frame
+    found = explain(centres, truth, gate, to_truth.apply_points(run.points), run.point_cluster, run.cluster_k,
+                    lambda p: run.roi.contains(to_working.apply_points(p)))
+    return {**found.counts(), "fruit": found.missed, "predictions": found.false}
 
 
 def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:
@@ -84,7 +139,7 @@ def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:
     written to RUN_DIR/evaluation.json and returned."""
     run_dir, truth_dir = Path(run_dir), Path(truth_dir)
     truth, radius, true_cams = read_truth(truth_dir)
-    centres, run_cams = read_run(run_dir)
+    centres, fruit_cluster, run_cams = read_run(run_dir)
     names = sorted(set(run_cams) & set(true_cams))
     if len(names) < 3:
         raise DatasetError(f"{run_dir}: only {len(names)} of the run's {len(run_cams)} views match a true camera "
@@ -99,8 +154,14 @@ def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:
     spread = float(np.median(np.linalg.norm(dst - dst.mean(0), axis=1)))
     metrics = evaluate(sim.apply_points(centres), truth, radius)
     h = metrics["hungarian"]
+    try:
+        diagnosis = explain_aligned(read_counted_cloud(run_dir, fruit_cluster), sim, sim.apply_points(centres),
+                                    truth, h["gate"])
+        unexplained = None
+    except DatasetError as e:
+        diagnosis, unexplained = None, str(e)
     out = {"count": h["count"], "truth": h["truth"], "precision": h["precision"], "recall": h["recall"],
-           "f1": h["f1"], "metrics": metrics,
+           "f1": h["f1"], "metrics": metrics, "diagnosis": diagnosis, "diagnosis_unavailable": unexplained,
            "alignment": {"views": len(names), "run_views": len(run_cams), "scale": sim.scale,
                          "to_truth": sim.matrix().tolist(), "rms_residual": float(np.sqrt((residual**2).mean())),
                          "max_residual": float(residual.max()),
@@ -124,6 +185,12 @@ def main(argv: list[str] | None = None) -> None:
     a = r["alignment"]
     print(f"count        {r['count']} (truth {r['truth']}): precision {r['precision']:.3f}, recall {r['recall']:.3f}, "
           f"F1 {r['f1']:.3f}")
+    d = r["diagnosis"]
+    if d is not None:
+        print("missed       " + causes_line(d["missed"]))
+        print("false        " + causes_line(d["false"]))
+    else:
+        print(f"causes       not available: {r['diagnosis_unavailable']}")
     print(f"alignment    {a['views']} views, scale {a['scale']:.4g}, camera residual rms {a['rms_residual']:.3g} "
           f"({100 * a['rms_residual_relative']:.2f}% of the cameras' spread), max {a['max_residual']:.3g}")
     print(f"written      {args.run_dir / EVALUATION}")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fruitsplat.align import EVALUATION
 from fruitsplat.evaluate import FALSE_CAUSES, MISS_CAUSES
 from fruitsplat.io.images import write_bytes_atomic, write_image
 
@@ -48,7 +49,13 @@ def override_values(overrides: str) -> dict[str, str]:
 
 
 def row_of(run: Path, root: Path) -> dict:
+    """One table row; a run without truth of its own (photos) is scored by its evaluation.json where
+    fruitsplat-evaluate wrote one."""
     m = json.loads((run / "metrics.json").read_text())
+    scored = run / EVALUATION
+    if m.get("f1") is None and scored.is_file():
+        m = {**m, **{k: v for k, v in json.loads(scored.read_text()).items()
+                     if k in ("count", "truth", "precision", "recall", "f1", "diagnosis")}}
     stages = m.get("stages", {})
     heldout = m.get("heldout") or {}  # empty when the run held out no views
     return {"run": str(run.relative_to(root)), "overrides": overrides_of(run), "backend": m.get("backend"),

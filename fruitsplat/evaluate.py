@@ -209,3 +209,14 @@ def explain(pred: np.ndarray, truth: Truth, gate: float, points: np.ndarray, poi
     else:
         false = [{"index": i, "cause": "spurious", "distance": None} for i in range(len(pred))]
     return Explained(missed, false)
+
+
+def causes_line(counts: dict[str, int], no_point: dict[str, int] | None = None) -> str:
+    """{"merged": 3, "no_point": 2, ...} -> "no_point 2 (empty 1, not_learned 1), merged 3" (zeros left out)."""
+    parts = []
+    for cause, n in counts.items():
+        if not n:
+            continue
+        detail = ", ".join(f"{k} {v}" for k, v in (no_point or {}).items() if v) if cause == "no_point" else ""
+        parts.append(f"{cause} {n}" + (f" ({detail})" if detail else ""))
+    return ", ".join(parts) or "none"

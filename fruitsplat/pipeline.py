@@ -26,7 +26,7 @@ from fruitsplat.errors import ConfigError
 from fruitsplat.count.colours import cluster_colours
 from fruitsplat.count.config import InstanceSource
 from fruitsplat.count.instances import InstanceViews
-from fruitsplat.evaluate import evaluate, match_map
+from fruitsplat.evaluate import causes_line, evaluate, match_map
 from fruitsplat.cloud import FruitCloud, save_points
 from fruitsplat.export import ExportStats, export_fruit_cloud
 from fruitsplat.frames import Similarity, opencv_to_opengl_c2w
@@ -373,14 +373,17 @@ def cameras_record(capture: Capture, to_output: Similarity) -> dict:
 
 
 def fruits_table(result: CountResult, metrics: dict | None, capture: Capture, to_output: Similarity) -> list[dict]:
-    """One row per counted fruit: centre (output frame), its cluster's kind, and its truth match."""
+    """One row per counted fruit: centre (output frame), its cluster (the `cluster` index of clusters.ply) and
+    that cluster's kind, and its truth match."""
     rows = []
-    kinds = [c.kind for c in result.clusters for _ in range(c.k)]
+    owners = [i for i, c in enumerate(result.clusters) for _ in range(c.k)]
     matched = {}
     if metrics is not None and capture.truth is not None:
         matched = match_map(result.centres, capture.truth, metrics["hungarian"]["gate"])
     for i, (x, y, z) in enumerate(to_output.apply_points(np.asarray(result.centres).reshape(-1, 3))):
-        row = {"id": i, "x": float(x), "y": float(y), "z": float(z), "kind": kinds[i] if i < len(kinds) else ""}
+        owner = owners[i] if i < len(owners) else None
+        row = {"id": i, "x": float(x), "y": float(y), "z": float(z), "cluster": "" if owner is None else owner,
+               "kind": "" if owner is None else result.clusters[owner].kind}
         if capture.truth is not None:
             row["truth_id"] = matched.get(i, "")
         rows.append(row)
@@ -435,7 +438,8 @@ def metrics_record(result: RunResult, conf) -> dict:
         "frame": {"working": "canonical" if result.capture.source.get("frame") else "input",
                   "orientation": result.capture.source.get("frame"),
                   "units": "metres" if result.size and result.size.metres_per_unit else "input",
-                  "to_output": output_frame(result.capture, result.size).matrix().tolist() if result.size else None},
+                  "to_output": output_frame(result.capture, result.size).matrix().tolist() if result.size else None,
+                  "roi": result.capture.roi.to_list()},  # working frame, [xmin, ymin, zmin, xmax, ymax, zmax]
         "fruit_size": result.size.summary() if result.size else None,
         "diagnosis": result.diagnosis,
     }
@@ -501,7 +505,7 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
                 fruit_prob=cloud.fruit_prob)
     write_clusters(out_dir / "clusters.ply", cloud, count, to_output)
     rows = fruits_table(count, metrics, capture, to_output)
-    header = ["id", "x", "y", "z", "kind"] + (["truth_id"] if capture.truth is not None else [])
+    header = ["id", "x", "y", "z", "cluster", "kind"] + (["truth_id"] if capture.truth is not None else [])
     write_csv(out_dir / "fruits.csv", rows, header)
     write_json(out_dir / CAMERAS, cameras_record(capture, to_output))
     record = metrics_record(result, conf)
@@ -509,17 +513,6 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
         recorder.result(result, record)
     write_json(out_dir / METRICS, {"status": "complete", **record})  # last: see RUN_FILES
     return result
-
-
-def causes_line(counts: dict[str, int], no_point: dict[str, int] | None = None) -> str:
-    """{"merged": 3, "no_point": 2, ...} -> "no_point 2 (empty 1, not_learned 1), merged 3" (zeros left out)."""
-    parts = []
-    for cause, n in counts.items():
-        if not n:
-            continue
-        detail = ", ".join(f"{k} {v}" for k, v in (no_point or {}).items() if v) if cause == "no_point" else ""
-        parts.append(f"{cause} {n}" + (f" ({detail})" if detail else ""))
-    return ", ".join(parts) or "none"
 
 
 def summary(result: RunResult) -> str:

@@ -264,3 +264,6 @@ def test_count_does_not_depend_on_the_frame_the_dataset_comes_in(first_run):
     scored = align_and_evaluate(work / "run_moved_large", original)
     assert scored["alignment"]["rms_residual_relative"] < 1e-6
     assert scored["f1"] == pytest.approx(large["f1"], abs=0.01)
+    # read back from the run's files in the original frame, the causes are the run's own
+    assert scored["diagnosis"]["missed"] == large["diagnosis"]["missed"]
+    assert scored["diagnosis"]["false"] == large["diagnosis"]["false"]

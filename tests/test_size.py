@@ -50,13 +50,13 @@ def test_shape_factor_is_one_for_a_sphere_and_below_one_for_elongated_fruit():
     assert 0.75 < shape_factor([0.75, 0.75, 1.0]) < 1.0
 
 
-def write_run(run_dir, centres, cams, names):
+def write_run(run_dir, centres, cams, names, clusters=None):
     run_dir.mkdir(parents=True)
     with (run_dir / "fruits.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["id", "x", "y", "z", "kind"])
+        w.writerow(["id", "x", "y", "z", "kind"] + (["cluster"] if clusters is not None else []))
         for i, c in enumerate(centres):
-            w.writerow([i, *c, "single"])
+            w.writerow([i, *c, "single"] + ([clusters[i]] if clusters is not None else []))
     frames = [{"name": n, "transform_matrix": opencv_to_opengl_c2w(m).tolist()} for n, m in zip(names, cams.c2w)]
     (run_dir / "cameras.json").write_text(json.dumps({"frames": frames}))
 
@@ -88,9 +88,60 @@ def test_evaluate_aligns_a_run_in_another_frame_to_the_truth(tmp_path):
     assert out["metrics"]["hungarian"]["tp"] == 25 and out["alignment"]["rms_residual"] < 1e-9
     assert out["alignment"]["scale"] == pytest.approx(1 / 0.37)
     assert json.loads((tmp_path / "run" / "evaluation.json").read_text())["f1"] == pytest.approx(out["f1"])
+    assert out["diagnosis"] is None and "cluster" in out["diagnosis_unavailable"]  # a run without its clusters
     with pytest.raises(DatasetError, match="cameras.json"):
         (tmp_path / "run" / "cameras.json").unlink()
         align_and_evaluate(tmp_path / "run", tmp_path / "truth")
+
+
+def test_evaluate_gives_every_miss_and_false_fruit_of_a_run_in_another_frame_its_cause(tmp_path, capsys):
+    """fruitsplat-evaluate reads the run's clusters.ply, the fruit's clusters in fruits.csv and the ROI of
+    metrics.json (its working frame, neither the output nor the truth frame) and names each miss's cause."""
+    from fruitsplat.align import main
+    from fruitsplat.capture import ROI
+    from fruitsplat.cloud import save_points
+    from fruitsplat.collect import row_of
+
+    rng = np.random.default_rng(3)
+    r = 0.04
+    cams = ring_cameras(10, 3.5, 1.8, (0, 0, 1), 64, 48)
+    names = [f"view_{i:03d}.png" for i in range(10)]
+    grid = np.stack(np.meshgrid(*[np.arange(4) * 0.25] * 2, np.arange(2) * 0.25, indexing="ij"), -1).reshape(-1, 3)
+    truth = (grid - grid.mean(0) + [0, 0, 1])[:30]  # fruit 0.25 apart: no fruit's points reach another
+    truth[29] = [3.0, -3.0, 1.0]  # outside the run's ROI
+    write_truth(tmp_path / "truth", truth, cams, names, r)
+    work = Similarity(2.0, Rotation.random(random_state=7).as_matrix(), np.array([1.0, 2.0, 3.0]))  # truth -> working
+    to_output = Similarity(0.37, Rotation.random(random_state=5).as_matrix(), np.array([3.0, -2.0, 7.0]))
+    roi = ROI(tuple(work.apply_points(truth[:29]).min(0) - 0.2), tuple(work.apply_points(truth[:29]).max(0) + 0.2))
+
+    def shell(centre, n=30):
+        d = rng.normal(size=(n, 3))
+        return centre + 0.9 * r * d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    spurious = np.array([0.0, 0.0, 2.5])
+    parts = [(shell(truth[i]), i) for i in range(25)]  # fruit 0-24 found, cluster i each
+    parts += [(shell(truth[25]), 0), (shell(truth[27]), -1), (shell(truth[28]), 25), (shell(spurious), 26)]
+    # 25: in fruit 0's cluster (merged); 26: no point; 27: outliers only; 28: a pruned cluster
+    points = np.concatenate([p for p, _ in parts])
+    labels = np.concatenate([np.full(len(p), k) for p, k in parts])
+    centres = np.concatenate([truth[:1], truth[:1] + [0.5 * r, 0, 0], truth[1:25], spurious[None]])
+    clusters = [0, 0, *range(1, 25), 26]  # cluster 0 counted two fruit: one is a duplicate
+    run = tmp_path / "run"
+    to_run = to_output.compose(work)
+    write_run(run, to_run.apply_points(centres), cams.transformed(to_run), names, clusters)
+    save_points(run / "clusters.ply", to_run.apply_points(points), np.zeros((len(points), 3)),
+                cluster=labels.astype(np.int32))
+    (run / "metrics.json").write_text(json.dumps({"frame": {"roi": roi.to_list(),
+                                                            "to_output": to_output.matrix().tolist()}}))
+    main([str(run), str(tmp_path / "truth")])
+    printed = capsys.readouterr().out
+    assert "missed       outside_roi 1, no_point 1, outlier 1, pruned 1, merged 1" in printed
+    assert "false        duplicate 1, spurious 1" in printed
+    d = json.loads((run / "evaluation.json").read_text())["diagnosis"]
+    assert {m["id"]: m["cause"] for m in d["fruit"]} == {25: "merged", 26: "no_point", 27: "outlier",
+                                                          28: "pruned", 29: "outside_roi"}
+    row = row_of(run, tmp_path)  # fruitsplat-collect scores a run without truth of its own by its evaluation
+    assert (row["count"], row["truth"], row["fn_merged"], row["fp_duplicate"]) == (27, 30, 1, 1)
 
 
 def test_size_m_makes_the_output_frame_metric():
