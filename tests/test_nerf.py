@@ -230,6 +230,24 @@ def test_outer_shell_models_what_lies_beyond_the_box():
     assert out["fruit_prob"][0] < 1e-3
 
 
+def test_depth_is_where_a_ray_meets_half_its_opacity_not_pulled_forward_by_fog():
+    """A fog that takes 40 % of a ray's opacity in front of a solid core: the rendered depth is the core's front
+    face (the weighted mean would lie ~0.2 in front of it, three cells), and a ray that meets nothing reads 0."""
+    cfg = dataclasses.replace(TINY, outer_res=0, samples_per_ray=256, min_transmittance=0)
+    field = NerfField(cfg, torch.full((3,), -1.0), torch.full((3,), 1.0))
+    fog = -math.log(0.6) / 0.77  # the ray crosses 0.77 of fog before the core
+    with torch.no_grad():
+        field.density.table.fill_(math.log(math.expm1(fog * field.cell)) - field.density_shift)
+        field.density.table.view(32, 32, 32)[12:20, 12:20, 12:20] = 30.0  # a solid core from z = -0.226
+    out = field.render(torch.tensor([[0.0, 0.0, -5.0]]), torch.tensor([[0.0, 0.0, 1.0]]), None, randomise=False)
+    front = 5.0 - 1 + 12 * 2 / 31
+    assert out["alpha"][0] > 0.99 and abs(float(out["depth"][0]) - front) < 2 / 31
+    with torch.no_grad():
+        field.density.table.fill_(-60.0)
+    assert float(field.render(torch.tensor([[0.0, 0.0, -5.0]]), torch.tensor([[0.0, 0.0, 1.0]]), None,
+                              randomise=False)["depth"][0]) == 0.0
+
+
 def test_export_with_the_support_test_keeps_the_same_cloud():
     """Skipping the points fruit_support rejects (and the bricks support_boxes miss) is only a speed-up:
     the cloud equals a full query's."""

@@ -228,7 +228,8 @@ class NerfField(nn.Module, Field):
     def render(self, origins: torch.Tensor, dirs: torch.Tensor, occupancy: torch.Tensor | None,
                randomise: bool, generator: torch.Generator | None = None,
                weight_threshold: float | None = None) -> dict[str, torch.Tensor]:
-        """Volume rendering of R rays -> rgb (R, 3), fruit_logit (R,), fruit_prob (R,), depth (R,), alpha (R,),
+        """Volume rendering of R rays -> rgb (R, 3), fruit_logit (R,), fruit_prob (R,), depth (R,) (the median,
+        _median_depth), alpha (R,),
         and the distortion loss terms. Samples in empty occupancy cells are skipped, and the colour and
         fruit heads run only where the weight exceeds `weight_threshold` (default cfg.weight_threshold)."""
         cfg = self.cfg
@@ -279,13 +280,13 @@ class NerfField(nn.Module, Field):
         rgb_pts = torch.sigmoid(rgb_pts)
         background = torch.sigmoid(self.background(dirs))
         rgb = (weights[..., None] * rgb_pts).sum(1)
-        depth = (weights * t).sum(1)
         acc_all = acc
         if cfg.outer_res:
             rgb_out = torch.sigmoid(self.outer_rgb(g)).view(*delta_c.shape, 3)
             rgb = rgb + (weights_out[..., None] * rgb_out).sum(1)
-            depth = depth + (weights_out * t_out).sum(1)
             acc_all = acc + weights_out.sum(1)
+        depth = self._median_depth(torch.cat([weights, weights_out], 1) if cfg.outer_res else weights,
+                                   torch.cat([t, t_out], 1) if cfg.outer_res else t)
         rgb = rgb + (1 - acc_all)[:, None] * background
         w_d, acc_d = weights.detach(), acc.detach()
         # everything outside the box (outer shell and sky) is never fruit
@@ -298,6 +299,17 @@ class NerfField(nn.Module, Field):
         distortion = (2 * weights * (mid * w_cum - wm_cum)).sum(1) + (weights**2).sum(1) / (3 * n)
         return {"rgb": rgb, "fruit_logit": fruit_logit, "fruit_prob": fruit_prob, "depth": depth, "alpha": acc,
                 "distortion": distortion}
+
+    @staticmethod
+    @torch.no_grad()
+    def _median_depth(weights: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(R, S) weights and distances of samples in ray order -> (R,) the distance where the ray has met half of
+        its opacity (0 for a ray that meets none). The weighted mean is pulled toward the camera by the faint
+        density in front of a surface: at the fruit blobs of the SfM photo lemon it read 0.90x the splat's depth,
+        and the fruit radius measured from it 0.87x the truth (experiments/results/photos_sfm.md)."""
+        cum = torch.cumsum(weights, 1)
+        first = (cum < 0.5 * cum[:, -1:]).sum(1, keepdim=True).clamp_max(t.shape[1] - 1)
+        return torch.where(cum[:, -1] > 0, t.gather(1, first)[:, 0], torch.zeros_like(t[:, 0]))
 
     @staticmethod
     def _scatter(mask: torch.Tensor, fn, x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
