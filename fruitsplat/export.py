@@ -45,7 +45,10 @@ class ExportConfig:
     brick_voxels: int = 16  # the grid is walked in bricks of this many voxels a side, skipping those the
     # field's support boxes miss (0: walk every point)
     diagnostic_points: int = 200000  # random grid points whose density distribution the stats report
-    max_grid_points: int = 1_000_000_000  # refuse grids larger than this (a voxel size far too small)
+    # refuse to test more grid points than this (a voxel size far too small); only the walked bricks count, since
+    # nothing else grows with the grid: a small fruit's grid over a whole crown passes 1e9 (the SfM photo plum's
+    # 1220 x 1220 x 915 at radius / 8) while its bricks hold a few percent of it
+    max_grid_points: int = 1_000_000_000
     progress: bool = True
 
 
@@ -217,13 +220,15 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     t = thresholds(cfg, fruit_radius, to_world)
     field = field.prefiltered(t.voxel)  # fields of discrete primitives (Gaussians) are low-passed to the grid spacing
     grid = Grid(roi, t.voxel)
-    if grid.size > cfg.max_grid_points:
-        raise ConfigError(f"export grid {grid.shape} has {grid.size:.3g} points > export.max_grid_points="
-                          f"{cfg.max_grid_points:.3g}; raise export.voxel_size or lower export.voxels_per_radius")
     # a field that can box in where fruit may be has the grid walked brick by brick, skipping the rest
     everywhere = cfg.fruit_threshold <= 0 and t.min_density <= 0
     boxes = None if everywhere or cfg.brick_voxels <= 0 else field.support_boxes(cfg.fruit_threshold, t.min_density)
     bricks = None if boxes is None else occupied_bricks(*boxes, grid.axes, t.voxel, cfg.brick_voxels)
+    n_to_walk = grid.size if bricks is None else brick_points(bricks, cfg.brick_voxels, grid.shape)
+    if n_to_walk > cfg.max_grid_points:
+        where = "" if bricks is None else f" in the bricks where the field may hold fruit (of {grid.size:.3g})"
+        raise ConfigError(f"export grid {grid.shape}: {n_to_walk:.3g} points to test{where} > export.max_grid_points"
+                          f"={cfg.max_grid_points:.3g}; raise export.voxel_size or lower export.voxels_per_radius")
     rng = np.random.default_rng(0)
     # the density distribution for the diagnostics, from random grid points (the support test would bias it)
     pick = torch.from_numpy(rng.choice(grid.size, size=min(cfg.diagnostic_points, grid.size), replace=False))
@@ -231,7 +236,6 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
     # a bounded reservoir of the dense points' fruit probabilities, so it does not grow with the grid
     prob_sample = []
     per_chunk_sample = max(1, cfg.diagnostic_points // max(1, math.ceil(grid.size / cfg.chunk_points)))
-    n_to_walk = grid.size if bricks is None else brick_points(bricks, cfg.brick_voxels, grid.shape)
     bar = tqdm(total=n_to_walk, desc="export", unit="pt", unit_scale=True, disable=not cfg.progress)
     keep_idx, keep_rgb, keep_prob, tested = [], [], [], [False]
     n_dense = n_evaluated = 0

@@ -6,6 +6,7 @@ import torch
 
 from fruitsplat.backends.base import Field
 from fruitsplat.capture import ROI
+from fruitsplat.errors import ConfigError
 from fruitsplat.count import CountConfig, Fill, FruitConfig, count_fruit, estimate_radius
 from fruitsplat.evaluate import match_hungarian
 from fruitsplat.cloud import FruitCloud, load_cloud, save_cloud
@@ -109,6 +110,19 @@ def test_walking_bricks_keeps_the_same_cloud():
     assert 0 < fast_stats.n_walked < full_stats.n_grid / 20
     np.testing.assert_array_equal(fast.points, full.points)
     np.testing.assert_array_equal(fast.fruit_prob, full.fruit_prob)
+
+
+def test_the_grid_point_limit_counts_the_points_tested_not_the_grid():
+    """A grid over the ROI larger than export.max_grid_points exports where the field's bricks hold fewer (a
+    small fruit in a wide crown), and a field that cannot box in its fruit is refused with the key named."""
+    rng = np.random.default_rng(1)
+    centres = rng.uniform(-0.3, 0.3, (5, 3))
+    roi = ROI((-0.4,) * 3, (0.4,) * 3)
+    cfg = ExportConfig(progress=False, chunk_points=30_000, brick_voxels=8, max_grid_points=100_000)
+    cloud, stats = export_fruit_cloud(BoxedSpheresField(centres, [R] * 5), roi, cfg, R)
+    assert stats.n_grid > cfg.max_grid_points >= stats.n_walked and len(cloud) > 1000
+    with pytest.raises(ConfigError, match=r"export.max_grid_points=1e\+05"):
+        export_fruit_cloud(SpheresField(centres, [R] * 5), roi, cfg, R)
 
 
 def test_thresholds_that_pass_empty_space_walk_the_whole_grid():
