@@ -73,10 +73,12 @@ def read_run(run_dir: Path) -> tuple[np.ndarray, np.ndarray | None, dict[str, np
     if not csv_path.is_file():
         raise DatasetError(f"{csv_path}: file not found; expected a finished fruitsplat run folder")
     with csv_path.open() as f:
-        rows = list(csv.DictReader(f))
+        reader = csv.DictReader(f)
+        rows = list(reader)
     try:
         centres = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in rows])
-        has_clusters = bool(rows) and all(r.get("cluster") not in (None, "") for r in rows)
+        # a run that counted nothing still has the column, and its misses still have causes
+        has_clusters = "cluster" in (reader.fieldnames or ()) and all(r["cluster"] != "" for r in rows)
         clusters = np.array([int(r["cluster"]) for r in rows], np.int64) if has_clusters else None
     except (KeyError, ValueError) as e:
         raise DatasetError(f"{csv_path}: expected columns x, y, z (and cluster) with numbers ({e})") from None

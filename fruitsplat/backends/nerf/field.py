@@ -229,8 +229,7 @@ class NerfField(nn.Module, Field):
                randomise: bool, generator: torch.Generator | None = None,
                weight_threshold: float | None = None) -> dict[str, torch.Tensor]:
         """Volume rendering of R rays -> rgb (R, 3), fruit_logit (R,), fruit_prob (R,), depth (R,) (the median,
-        _median_depth), alpha (R,),
-        and the distortion loss terms. Samples in empty occupancy cells are skipped, and the colour and
+        _median_depth), alpha (R,), and the distortion loss terms. Samples in empty occupancy cells are skipped, and the colour and
         fruit heads run only where the weight exceeds `weight_threshold` (default cfg.weight_threshold)."""
         cfg = self.cfg
         n = cfg.samples_per_ray
@@ -280,13 +279,13 @@ class NerfField(nn.Module, Field):
         rgb_pts = torch.sigmoid(rgb_pts)
         background = torch.sigmoid(self.background(dirs))
         rgb = (weights[..., None] * rgb_pts).sum(1)
-        acc_all = acc
+        acc_all, weights_all, t_all = acc, weights, t
         if cfg.outer_res:
             rgb_out = torch.sigmoid(self.outer_rgb(g)).view(*delta_c.shape, 3)
             rgb = rgb + (weights_out[..., None] * rgb_out).sum(1)
             acc_all = acc + weights_out.sum(1)
-        depth = self._median_depth(torch.cat([weights, weights_out], 1) if cfg.outer_res else weights,
-                                   torch.cat([t, t_out], 1) if cfg.outer_res else t)
+            weights_all, t_all = torch.cat([weights, weights_out], 1), torch.cat([t, t_out], 1)
+        depth = self._median_depth(weights_all, t_all)
         rgb = rgb + (1 - acc_all)[:, None] * background
         w_d, acc_d = weights.detach(), acc.detach()
         # everything outside the box (outer shell and sky) is never fruit
