@@ -42,8 +42,11 @@ class ExportConfig:
     # good as 0.9 on all six models measured, both backends, apple and plum (experiments/results/recall.md)
     fruit_threshold: float = 0.7
     chunk_points: int = 262144  # grid points per field query: bounds peak memory
-    brick_voxels: int = 16  # the grid is walked in bricks of this many voxels a side, skipping those the
-    # field's support boxes miss (0: walk every point)
+    # the grid is walked in bricks of this many voxels a side, skipping those the field's support boxes miss (0: walk
+    # every point). Smaller bricks walk fewer points that the support test then rejects: 4 exported both backends'
+    # photo trees fastest of 16, 8 and 4 (experiments/results/export_support_*.md); the per-brick counts it builds
+    # number a 64th of the grid's points (20 M on the photo plum's 1.3e9-point grid)
+    brick_voxels: int = 4
     diagnostic_points: int = 200000  # random grid points whose density distribution the stats report
     # refuse to test more grid points than this (a voxel size far too small); only the walked bricks count, since
     # nothing else grows with the grid: a small fruit's grid over a whole crown passes 1e9 (the SfM photo plum's

@@ -187,8 +187,8 @@ def test_only_parts_smaller_than_grow_below_are_grown():
 
 
 def test_fruit_support_keeps_exactly_the_dense_points():
-    """The exporter queries only points in fruit_support, so it must hold wherever the density reaches the
-    exporter's min_density, whether or not the occupancy shortcut applies, and drop every other point."""
+    """Without a fruit threshold the exporter queries exactly the points in fruit_support, so it must hold wherever
+    the density reaches the exporter's min_density, low or high, and drop every other point."""
     cfg = NerfConfig(density_res=32, color_res=8, fruit_res=8, occupancy_res=16, init_alpha=1e-6,
                      occupancy_threshold=1e-2)
     field = NerfField(cfg, torch.tensor([-1.0, -1, -1]), torch.tensor([1.0, 1, 1]))
@@ -201,11 +201,11 @@ def test_fruit_support_keeps_exactly_the_dense_points():
     for min_density in (0.5 * occupied_density, 2 * occupied_density, float(sigma[inside].max()) / 3):
         dense = inside & (sigma >= min_density)
         assert dense.sum() > 30
-        assert torch.equal(field.fruit_support(points, 0.5, min_density), dense)
-    # a later edit of the density is seen (the cached occupancy is rebuilt)
+        assert torch.equal(field.fruit_support(points, 0.0, min_density), dense)
+    # a later edit of the density is seen (the cached cells are rebuilt)
     with torch.no_grad():
         field.density.table.fill_(20.0)
-    assert torch.equal(field.fruit_support(points, 0.5, 2 * occupied_density), inside)
+    assert torch.equal(field.fruit_support(points, 0.0, 2 * occupied_density), inside)
 
 
 def test_outer_shell_models_what_lies_beyond_the_box():
@@ -249,8 +249,8 @@ def test_depth_is_where_a_ray_meets_half_its_opacity_not_pulled_forward_by_fog()
 
 
 def test_export_with_the_support_test_keeps_the_same_cloud():
-    """Skipping the points fruit_support rejects (and the bricks support_boxes miss) is only a speed-up:
-    the cloud equals a full query's."""
+    """Skipping the points fruit_support rejects (and the bricks support_boxes miss) is only a speed-up: the cloud
+    equals a full query's, and only the bricks around the dense blobs are walked."""
     from fruitsplat.capture import ROI
     from fruitsplat.export import ExportConfig, export_fruit_cloud
 
@@ -263,12 +263,14 @@ def test_export_with_the_support_test_keeps_the_same_cloud():
             return field.query(points)
 
     roi = ROI((-0.9, -0.9, -0.9), (0.9, 0.9, 0.9))
-    export = ExportConfig(voxel_size=0.02, fruit_threshold=0.0, progress=False, chunk_points=20_000)
+    export = ExportConfig(voxel_size=0.02, fruit_threshold=0.0, progress=False, chunk_points=20_000, brick_voxels=16)
     fast, fast_stats = export_fruit_cloud(field, roi, export, fruit_radius=0.1)
     full, full_stats = export_fruit_cloud(QueryOnly(), roi, export, fruit_radius=0.1)
     assert len(full) > 100
     assert 0 < fast_stats.n_evaluated < full_stats.n_grid / 10
-    assert 0 < fast_stats.n_walked < full_stats.n_grid  # only the bricks of occupied cells were walked
+    # only the bricks of the density cells that may reach the threshold were walked: the two blobs' (the coarser,
+    # dilated occupancy grid would walk 199,168 of the 729,000 grid points)
+    assert 0 < fast_stats.n_walked <= 100_000
     np.testing.assert_array_equal(fast.points, full.points)
     np.testing.assert_array_equal(fast.fruit_prob, full.fruit_prob)
 

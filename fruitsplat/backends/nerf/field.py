@@ -25,6 +25,10 @@ from fruitsplat.backends.nerf.config import NerfConfig
 from fruitsplat.backends.nerf.grid import DenseGrid
 from fruitsplat.cloud import Fill
 
+# relative slack on a cell's density bound: float32 rounding in the lookups is orders of magnitude smaller, and a
+# cell kept by the slack alone costs only its queries
+BOUND_SLACK = 1e-3
+
 
 def sample_offsets(rays: int, k: int, randomise: bool, generator: torch.Generator | None,
                    device: torch.device) -> torch.Tensor:
@@ -45,7 +49,7 @@ class NerfField(nn.Module, Field):
         self.cfg = cfg
         self.register_buffer("box_lo", box_lo.float())
         self.register_buffer("box_hi", box_hi.float())
-        self._support: tuple[int | None, torch.Tensor | None] = (None, None)  # (density version, its occupancy grid)
+        self._support: tuple[tuple | None, torch.Tensor | None] = (None, None)  # (density version and bar, cells)
         # Density is parameterised per grid cell (σ = softplus(raw + shift) / cell): a raw value of a few
         # units already makes a cell opaque, so Adam's bounded steps reach solid surfaces in tens of
         # steps instead of hundreds. The shift makes the initial alpha of one sample step init_alpha.
@@ -139,28 +143,26 @@ class NerfField(nn.Module, Field):
     def fruit_logit(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         return self.fruit_mlp(torch.cat([self.fruit(x), features.detach()], -1))[:, 0]
 
-    def _occupied_density(self) -> float:
-        """The density below which the occupancy grid marks a cell empty (1 / model-frame length)."""
-        return -math.log1p(-self.cfg.occupancy_threshold) / self.cell
-
-    def _export_occupancy(self) -> torch.Tensor:
-        """The occupancy grid of the current density, rebuilt only when the density has changed."""
-        version = self.density.table._version
-        if self._support[0] != version:
-            self._support = (version, self.occupancy_grid())
+    def _support_cells(self, min_density: float) -> torch.Tensor:
+        """(D-1, D-1, D-1) bool over the density grid's cells (D = density_res): False only where no point of the
+        cell reaches `min_density`. A lookup is a convex combination of its cell's eight vertices, so the densest
+        vertex bounds the cell. Rebuilt when the density has changed."""
+        key = (self.density.table._version, min_density)
+        if self._support[0] != key:
+            raw_max = F.max_pool3d(self.density.as_volume()[None], 2, stride=1)[0, 0]
+            sigma_max = F.softplus(raw_max + self.density_shift) / self.cell
+            self._support = (key, sigma_max * (1 + BOUND_SLACK) >= min_density)
         return self._support[1]
 
     @torch.no_grad()
     def fruit_support(self, points: torch.Tensor, threshold: float, min_density: float = 0.0) -> torch.Tensor:
-        """(M,) bool: points inside the box whose density reaches `min_density`; the exporter queries
-        only these. Cells the occupancy test marks empty are rejected without a lookup when min_density is
-        above the occupancy threshold's density, which holds for every export test in use. (fruit_prob
-        comes from an MLP and has no cheap bound, so `threshold` is not used.)"""
+        """(M,) bool: points inside the box whose density reaches `min_density`; the exporter queries only these.
+        Points in cells whose vertices all lie below it are rejected without a lookup. (fruit_prob comes from an
+        MLP, whose bound over a cell is too loose to rule out more: `threshold` is not used.)"""
         pts = points.to(self.box_lo)
         x = self.normalise(pts)
         keep = self.inside(pts)
-        if min_density > self._occupied_density():
-            keep &= self.occupied(self._export_occupancy(), x)
+        keep &= self.occupied(self._support_cells(min_density), x)
         idx = keep.nonzero()[:, 0]
         if len(idx):
             keep[idx] = self.sigma(x[idx]) >= min_density
@@ -168,14 +170,12 @@ class NerfField(nn.Module, Field):
 
     @torch.no_grad()
     def support_boxes(self, threshold: float, min_density: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
-        """(lo, hi), (K, 3) each, model frame: nothing outside these boxes reaches `min_density`. The
-        occupied cells of the occupancy grid when min_density is above its threshold's density, else the box."""
-        if min_density <= self._occupied_density():
-            return self.box_lo[None], self.box_hi[None]
-        occupancy = self._export_occupancy()
-        cell = (self.box_hi - self.box_lo) / occupancy.shape[0]
-        lo = self.box_lo + torch.nonzero(occupancy).to(cell) * cell
-        return lo, lo + cell
+        """(lo, hi), (K, 3) each, model frame: the density grid's cells that may reach `min_density`; nothing
+        outside them does."""
+        cells = self._support_cells(min_density)
+        size = (self.box_hi - self.box_lo) / cells.shape[0]
+        lo = self.box_lo + torch.nonzero(cells).to(size) * size
+        return lo, lo + size
 
     @torch.no_grad()
     def query(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
