@@ -43,8 +43,9 @@ class ExportConfig:
     fruit_threshold: float = 0.7
     chunk_points: int = 262144  # grid points per field query: bounds peak memory
     # the grid is walked in bricks of this many voxels a side, skipping those the field's support boxes miss (0: walk
-    # every point). Smaller bricks walk fewer points that the support test then rejects: 4 exported both backends'
-    # photo trees fastest of 16, 8 and 4 (experiments/results/export_support_*.md); the per-brick counts it builds
+    # every point). Smaller bricks walk fewer points that the support test then rejects: of 16, 8 and 4, 4 exported
+    # fastest on every tree measured, both backends, photos and synthetic (experiments/results/export_support_*.md:
+    # 0.52-0.72 of 16's time on the paper capture's mango and plum); the per-brick counts it builds
     # number a 64th of the grid's points (20 M on the photo plum's 1.3e9-point grid)
     brick_voxels: int = 4
     diagnostic_points: int = 200000  # random grid points whose density distribution the stats report
