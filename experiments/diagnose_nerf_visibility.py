@@ -56,7 +56,8 @@ def visible_share(cameras, masks, depth, alpha, stride: int, points: np.ndarray,
     for i in range(len(cameras)):
         u, v, inside, _ = cameras.pixels(i, points)
         distance = np.linalg.norm(points - cameras.c2w[i, :3, 3], axis=1)
-        hidden = (alpha[i][v // stride, u // stride] >= 0.5) & (distance > depth[i][v // stride, u // stride] + tolerance)
+        row, col = v // stride, u // stride
+        hidden = (alpha[i][row, col] >= 0.5) & (distance > depth[i][row, col] + tolerance)
         sees = inside & ~hidden
         seen += sees
         fruit += sees & (masks[i][v, u] >= 0.5)

@@ -229,8 +229,9 @@ class NerfField(nn.Module, Field):
                randomise: bool, generator: torch.Generator | None = None,
                weight_threshold: float | None = None) -> dict[str, torch.Tensor]:
         """Volume rendering of R rays -> rgb (R, 3), fruit_logit (R,), fruit_prob (R,), depth (R,) (the median,
-        _median_depth), alpha (R,), and the distortion loss terms. Samples in empty occupancy cells are skipped, and the colour and
-        fruit heads run only where the weight exceeds `weight_threshold` (default cfg.weight_threshold)."""
+        _median_depth), alpha (R,), and the distortion loss terms. Samples in empty occupancy cells are skipped, and
+        the colour and fruit heads run only where the weight exceeds `weight_threshold` (default
+        cfg.weight_threshold)."""
         cfg = self.cfg
         n = cfg.samples_per_ray
         near, far = self.ray_box(origins, dirs)
