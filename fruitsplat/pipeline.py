@@ -275,20 +275,28 @@ def count_stage(cloud: FruitCloud, capture: Capture, conf, size: FruitSize) -> C
 
 
 def instance_views(capture: Capture, count) -> InstanceViews | None:
-    """The views' fruit instances the count reads (count.instances), in the capture's working frame like the cloud."""
+    """The views' fruit instances the count reads (count.instances), in the capture's working frame like the cloud:
+    the dataset's instance maps, or ids cut from the capture's fruit masks where it has none."""
     from fruitsplat.io.nerfstudio import read_instance_maps
+    from fruitsplat.segment.instances import mask_instances
 
     source = InstanceSource(count.instances)
     if source == InstanceSource.none:
         return None
-    labels = read_instance_maps(capture)
-    if labels is None:
-        if source == InstanceSource.files:
-            raise ConfigError(f"count.instances=files: {capture.source.get('path') or 'the dataset'} names no "
-                              "instance map (transforms.json frames' instance_path) for some view; expected one "
-                              "16-bit PNG of fruit instance ids per image (0: no fruit), or count.instances=auto")
+    labels = read_instance_maps(capture) if source != InstanceSource.masks else None
+    if labels is not None:
+        return InstanceViews(capture.cameras, labels)
+    if source == InstanceSource.files:
+        raise ConfigError(f"count.instances=files: {capture.source.get('path') or 'the dataset'} names no "
+                          "instance map (transforms.json frames' instance_path) for some view; expected one "
+                          "16-bit PNG of fruit instance ids per image (0: no fruit), or count.instances=auto")
+    if capture.masks is None:
+        if source == InstanceSource.masks:
+            raise ConfigError("count.instances=masks: the capture has no fruit masks to cut into instances; expected "
+                              "a segmenter that makes them (segment=...), or count.instances=auto")
         return None
-    return InstanceViews(capture.cameras, labels)
+    return InstanceViews(capture.cameras, mask_instances(capture.masks, count.instance_core),
+                         max_id_area=count.instance_max_id_area, source=InstanceSource.masks.value)
 
 
 def cross_check_size(cloud: FruitCloud, conf, size: FruitSize, tolerance: float = 0.35) -> None:
@@ -530,7 +538,8 @@ def summary(result: RunResult) -> str:
     params = result.count.params
     if params is not None and params.instance_views:
         lines.append(f"splits       {params.split_by_views} of {result.count.splits_tried()} chosen by the fruit "
-                     f"instances of {params.instance_views} views (count.instances); {params.kept_by_views} "
+                     f"instances of {params.instance_views} views (count.instances: {params.instance_source}); "
+                     f"{params.kept_by_views} "
                      "clusters under the prune volume kept as one fruit the views see (count.keep_seen_share_*)")
     if result.masks:
         lines.append("masks        " + ", ".join(f"{k} {v:.3f}" for k, v in result.masks.items())

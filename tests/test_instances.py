@@ -18,6 +18,7 @@ from fruitsplat.count.templates import make_template
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import look_at_c2w
 from fruitsplat.pipeline import instance_views
+from fruitsplat.segment.instances import mask_instances, view_instances
 from fruitsplat.synth.clouds import cloud_from_fruit, with_points
 from scenes import small_capture
 
@@ -100,10 +101,52 @@ def test_a_point_shows_its_pixels_id_unless_another_fruit_is_in_front_or_the_fru
     labels[0, uv[1, 1], uv[1, 0]] = 9
     views = InstanceViews(cams, labels)
     occluders, points = np.concatenate([front, beside]), np.concatenate([front, behind, beside])
-    shown = point_labels(views, occluders, points, depth_tolerance=2 * V, fruit_size=R)  # R spans 6 px here
+    shown = point_labels(views, occluders, points, 2 * V, R, np.pi * R**2)  # R spans 6 px here
     assert shown[:, 0].tolist() == [4, 0, 9]
     # a fruit a pixel wide: every id read is an edge's, so none is read
-    assert not point_labels(views, occluders, points, depth_tolerance=2 * V, fruit_size=R / 8).any()
+    assert not point_labels(views, occluders, points, 2 * V, R / 8, np.pi * R**2 / 64).any()
+
+
+def test_an_id_over_more_pixels_than_a_fruit_covers_is_no_evidence_where_ids_are_cut_from_masks():
+    """A fruit of radius R about a world unit away covers some 110 pixels here. An id cut from a mask over 100 of
+    them is read; one over 144 is more than one fruit, and shows none; a dataset's own ids are all read."""
+    cams = orbit(1, np.zeros(3), 1.0)
+    u, v = np.floor(cams.project(0, np.zeros((1, 3)))[0][0]).astype(int)
+    point = np.zeros((1, 3))
+    assert CountConfig().instance_max_id_area == 1.0  # the pixel counts below are set against one silhouette
+    for half, shown in ((5, 4), (6, 0)):
+        labels = np.zeros((1, cams.height, cams.width), np.int32)
+        labels[0, v - half : v + half, u - half : u + half] = 4
+        cut = InstanceViews(cams, labels, max_id_area=1.0, source="masks")
+        silhouette = np.pi * R**2
+        assert point_labels(cut, point, point, 2 * V, R, silhouette)[0, 0] == shown
+        assert point_labels(InstanceViews(cams, labels), point, point, 2 * V, R, silhouette)[0, 0] == 4
+
+
+def disc(shape: tuple[int, int], centre: tuple[float, float], radius: float) -> np.ndarray:
+    rows, cols = np.mgrid[: shape[0], : shape[1]]
+    return (rows - centre[0]) ** 2 + (cols - centre[1]) ** 2 <= radius**2
+
+
+def test_mask_instances_cut_touching_silhouettes_and_keep_each_convex_one_whole():
+    """Two touching discs of different sizes and a tilted ellipse twice as long as wide: three ids, each covering
+    its own shape; two discs whose centres lie closer than the cores can tell apart (under 1.05 r at 0.85) stay one."""
+    shape = (96, 96)
+    rows, cols = np.mgrid[:96, :96]
+    a, b, t = 18.0, 9.0, np.radians(30)
+    x, y = (cols - 60) * np.cos(t) + (rows - 70) * np.sin(t), -(cols - 60) * np.sin(t) + (rows - 70) * np.cos(t)
+    shapes = [disc(shape, (25, 20), 12), disc(shape, (25, 40), 8), (x / a) ** 2 + (y / b) ** 2 <= 1]
+    mask = np.any(shapes, axis=0).astype(np.float32) * 0.8  # a soft mask: fruit where at least half is
+    ids = view_instances(mask, CountConfig().instance_core)
+    owners = [np.bincount(ids[s]).argmax() for s in shapes]
+    assert len(set(owners)) == 3 and 0 not in owners and len(np.unique(ids[ids > 0])) == 3
+    for s, owner in zip(shapes, owners):
+        assert (ids[s] == owner).mean() >= 0.95
+    overlapping = (disc(shape, (50, 40), 12) | disc(shape, (50, 51), 12)).astype(np.float32)
+    apart = (disc(shape, (50, 40), 12) | disc(shape, (50, 54), 12)).astype(np.float32)
+    core = CountConfig().instance_core
+    assert [len(np.unique(ids)) - 1 for ids in mask_instances(np.stack([overlapping, apart]), core)] == [1, 2]
+    assert not view_instances(np.zeros(shape, np.float32), core).any()
 
 
 def test_the_views_instances_decide_how_many_fruit_a_cluster_holds():
@@ -123,6 +166,13 @@ def test_the_views_instances_decide_how_many_fruit_a_cluster_holds():
     assert [c.kind for c in shape.clusters] == ["multi"]  # one cluster the shape splits
     assert (shape.count, as_two.count, as_one.count, blind.count) == (2, 2, 1, 2)
     np.testing.assert_array_equal(blind.centres, shape.centres)
+    # ids cut from the views' masks tell the two apart; one id over both, more pixels than a fruit, is no evidence
+    cut = count_fruit(cloud, fruit, cfg, views=InstanceViews(cams, mask_instances(two > 0, cfg.instance_core),
+                                                                max_id_area=cfg.instance_max_id_area))
+    merged = count_fruit(cloud, fruit, cfg, views=InstanceViews(cams, np.minimum(two, 1),
+                                                                   max_id_area=cfg.instance_max_id_area))
+    assert cut.count == 2 and cut.params.split_by_views == 1
+    assert merged.count == 2 and merged.params.split_by_views == 0
 
 
 def test_the_split_follows_the_boundary_the_views_show_where_position_shows_none():
@@ -199,12 +249,17 @@ def test_the_views_partition_tree_groups_what_the_views_show_as_one_fruit_before
     assert blind[0] == blind[2] != blind[1] == blind[3]
 
 
-def test_a_dataset_without_instance_maps_counts_by_shape_unless_they_are_required():
+def test_a_dataset_without_instance_maps_reads_ids_cut_from_its_masks_unless_they_are_required():
     capture = small_capture()
-    assert instance_views(capture, CountConfig()) is None  # auto: none to read, the shape decides
+    views = instance_views(capture, CountConfig())  # auto: no maps to read, so the masks' ids
+    assert views is not None and views.max_id_area == CountConfig().instance_max_id_area
+    np.testing.assert_array_equal(views.labels > 0, capture.masks >= 0.5)
     assert instance_views(capture, CountConfig(instances=InstanceSource.none)) is None
     with pytest.raises(ConfigError, match="count.instances=files"):
         instance_views(capture, CountConfig(instances=InstanceSource.files))
+    assert instance_views(replace(capture, masks=None), CountConfig()) is None  # nothing to cut: the shape decides
+    with pytest.raises(ConfigError, match="count.instances=masks"):
+        instance_views(replace(capture, masks=None), CountConfig(instances=InstanceSource.masks))
 
 
 def test_a_small_solid_cluster_is_one_fruit_where_its_views_see_fruit_and_pruned_where_they_see_none():

@@ -90,6 +90,7 @@ class CountParams:
     fill: str = Fill.surface.value  # shells or solids, as the cascade read the cloud
     single_score: float = 0.0  # median Hausdorff score of one-fruit clusters (world units; 0: too few to tell)
     instance_views: int = 0  # views whose fruit instances the split read (0: the shape alone)
+    instance_source: str = ""  # where those instances came from (count.instances: files or masks)
     split_by_views: int = 0  # clusters whose fruit count the views chose
     kept_by_views: int = 0  # clusters under the prune volume counted as one fruit because their views see fruit
 
@@ -439,7 +440,7 @@ def instance_evidence(clusters: list[np.ndarray], cloud: np.ndarray, views: Inst
     if not picks:
         return []
     labels = point_labels(views, cloud, np.concatenate([c[i] for c, i in zip(clusters, picks)]),
-                          DEPTH_TOLERANCE_VOXELS * voxel, float(template.semi_axes.min()))
+                          DEPTH_TOLERANCE_VOXELS * voxel, float(template.semi_axes.min()), template.silhouette_area)
     bounds = np.cumsum([0] + [len(i) for i in picks])
     return [(i, labels[a:b]) for i, a, b in zip(picks, bounds[:-1], bounds[1:])]
 
@@ -553,7 +554,8 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     eps = cfg.dbscan_eps or cfg.dbscan_eps_voxels * v
     merge_distance = cfg.merge_distance or cfg.merge_radii * r
     params = CountParams(r, estimated, v, outlier_radius, min_nb, eps, cfg.dbscan_min_samples, merge_distance,
-                         template_volume, vol_voxel, fill.value, instance_views=len(views.cameras) if views else 0)
+                         template_volume, vol_voxel, fill.value, instance_views=len(views.cameras) if views else 0,
+                         instance_source=views.source if views else "")
     result = CountResult(0, np.empty((0, 3)), [], params, len(pts_in), 0, np.full(len(pts_in), -1))
     if len(pts) == 0:
         return result

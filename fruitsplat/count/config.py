@@ -18,8 +18,9 @@ from fruitsplat.size import SizeOptions
 class InstanceSource(str, Enum):
     """Where the count reads which fruit each view shows, to decide how many fruit a cluster holds."""
 
-    auto = "auto"  # the dataset's per-view instance maps where it has them (fruitsplat-synth writes them), else none
+    auto = "auto"  # the dataset's per-view instance maps where it has them (fruitsplat-synth writes them), else masks
     files = "files"  # the dataset's instance maps, an error where a view has none
+    masks = "masks"  # ids cut from the views' fruit masks (segment.instances), an error where the capture has none
     none = "none"  # the shape alone
 
 
@@ -102,6 +103,14 @@ class CountConfig:
     # views' worth of the position prior in the views' partition tree (count.instances.instance_tree): a pair
     # that fewer views show together is grouped by its distance more than by its ids
     instance_prior_views: float = 2.0
+    # ids cut from masks (segment.instances): a peak of the distance to the mask's edge is a fruit of its own where
+    # the pixels at instance_core of its height around it reach no higher peak, so two silhouettes of radius r are
+    # told apart where their centres lie more than 2 r sqrt(1 - c²) apart (1.05 r at 0.85; 0.7 joined more touching
+    # fruit and lost plums and apples, experiments/results/photos_sfm.md). Such an id is evidence only where it
+    # covers at most instance_max_id_area of one fruit's whole silhouette at the point's depth: an id over more is
+    # fruit the cut could not tell apart, which would join them
+    instance_core: float = 0.85
+    instance_max_id_area: float = 1.0
     # processes that split clusters and threads of the outlier search; 0: one per CPU this process may use, the
     # processes only where the splits are enough work to pay for starting them; 1: none
     workers: int = 0

@@ -29,6 +29,10 @@ class InstanceViews:
 
     cameras: Cameras
     labels: np.ndarray  # (N, H, W) int32: instance id per pixel, 0 where no fruit; ids need not agree across views
+    # ids that may hold several fruit (cut from masks, segment.instances) are evidence only where they cover at most
+    # this share of one fruit's silhouette at the point's depth; None: every id is one fruit (the dataset's maps)
+    max_id_area: float | None = None
+    source: str = "files"  # where the ids came from: the dataset's maps (files) or cut from masks (masks)
 
 
 def visible_points(views: InstanceViews, occluders: np.ndarray, points: np.ndarray, depth_tolerance: float,
@@ -58,19 +62,26 @@ def visible_points(views: InstanceViews, occluders: np.ndarray, points: np.ndarr
 
 
 def point_labels(views: InstanceViews, occluders: np.ndarray, points: np.ndarray, depth_tolerance: float,
-                 fruit_size: float, chunk: int = 1_000_000) -> np.ndarray:
+                 fruit_size: float, silhouette: float, chunk: int = 1_000_000) -> np.ndarray:
     """(S, N) int32: the instance id each of `points` (S, 3) shows in each view, 0 where it shows none.
 
     A point shows its pixel's id where it is seen (`visible_points`): a fruit seen through the gap between two
     others must not take the front one's id. Where a leaf hides a fruit the pixel's id is 0, which counts as no
     evidence. Nor does a view where a length of `fruit_size` (world units, the fruit's smallest semi-axis) at the
     point's depth spans fewer than MIN_FRUIT_PIXELS: there every pixel of the fruit is within a pixel of its edge,
-    and an exported point a voxel off the true surface reads its neighbour's id or none."""
+    and an exported point a voxel off the true surface reads its neighbour's id or none. Where the views' ids may
+    hold several fruit (`InstanceViews.max_id_area`), an id whose pixels outnumber that share of `silhouette`
+    (world units², one fruit's largest silhouette) at the point's depth shows no fruit: it is two fruit the mask
+    could not cut, or one fruit with another's edge, and reading it would join them."""
     cams = views.cameras
     out = np.zeros((len(points), len(views.labels)), np.int32)
     for i, seen, pix, z in visible_points(views, occluders, points, depth_tolerance, chunk):
         seen &= min(cams.fx[i], cams.fy[i]) * fruit_size >= MIN_FRUIT_PIXELS * z
-        out[seen, i] = views.labels[i].reshape(-1)[pix[seen]]
+        ids = views.labels[i].reshape(-1)[pix[seen]]
+        if views.max_id_area is not None:
+            pixels = np.bincount(views.labels[i].reshape(-1))[ids]
+            ids[pixels > views.max_id_area * silhouette * cams.fx[i] * cams.fy[i] / z[seen] ** 2] = 0
+        out[seen, i] = ids
     return out
 
 

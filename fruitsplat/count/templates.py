@@ -28,6 +28,12 @@ class Template:
         """Radius of the sphere of equal volume: a rotation-free stand-in for the shape."""
         return float(np.cbrt(np.prod(self.semi_axes)))
 
+    @property
+    def silhouette_area(self) -> float:
+        """World units²: the largest silhouette the shape casts, its ellipse across the two longest semi-axes."""
+        long, mid = np.sort(self.semi_axes)[::-1][:2]
+        return float(np.pi * long * mid)
+
 
 def _grid_points(extent: np.ndarray, voxel: float) -> np.ndarray:
     axes = [np.arange(-e - voxel, e + voxel + 1e-12, voxel) for e in extent]
