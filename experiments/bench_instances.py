@@ -5,10 +5,11 @@
 
 Each run's capture is loaded once (RUN_DIR/.hydra/overrides.yaml) and its cloud counted with each source in turn;
 a source may carry count overrides after colons (`masks:instance_core=0.85`). The cloud is the run's
-fruit_points.ply, or with --export the run's model.pt exported again with today's code and `--set` overrides
-(what the count of a run made today would read). A synthetic run is scored against its dataset's truth; a run on
-photos (RUN_DIR/evaluation.json from `fruitsplat-align`) against its truth folder through that file's alignment.
-Prints one line per count (F1, misses and false positives by cause, seconds) and writes the table to
+fruit_points.ply, or with --export the run's model.pt exported again with today's code (what the count of a run
+made today would read). `--set` overrides apply to every run, in place of the run's own for the same key. A
+synthetic run is scored against its dataset's truth; a run on photos (RUN_DIR/evaluation.json from
+`fruitsplat-evaluate`) against its truth folder through that file's alignment. Prints one line per count (F1,
+misses and false positives by cause, seconds) and writes the table to
 results/<out>.md with the command and date.
 """
 
@@ -51,7 +52,8 @@ def main() -> None:
     rows = ["| run | scene | backend | instances | count / truth | P | R | F1 | missed | false | split by views | count s |",
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for run in args.runs:
-        saved = [*run_overrides(run), *args.set]
+        keys = {o.split("=")[0].lstrip("+~") for o in args.set}
+        saved = [*(o for o in run_overrides(run) if o.split("=")[0].lstrip("+~") not in keys), *args.set]
         conf = compose("config", saved)
         capture = segment_stage(load_stage(conf), conf, progress=False)  # the masks are what `masks` cuts
         if args.export:
@@ -64,6 +66,9 @@ def main() -> None:
         if photo is not None:  # centres into the truth's frame, where the truth's own gate applies
             to_truth = Similarity.from_matrix(np.asarray(photo["alignment"]["to_truth"])).compose(capture.to_input)
             truth, radius, _ = read_truth(Path(photo["truth_dir"]))
+        elif capture.truth is None:
+            print(f"{run.name}: no truth to score against (a synthetic dataset's, or RUN_DIR/evaluation.json)")
+            continue
         else:
             to_truth, truth = Similarity(), capture.truth
             radius = capture.fruit.radius if capture.fruit is not None else None
