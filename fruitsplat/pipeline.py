@@ -296,7 +296,7 @@ def instance_views(capture: Capture, count) -> InstanceViews | None:
                               "a segmenter that makes them (segment=...), or count.instances=auto")
         return None
     return InstanceViews(capture.cameras, mask_instances(capture.masks, count.instance_core),
-                         max_id_area=count.instance_max_id_area, source=InstanceSource.masks.value)
+                         max_id_area=count.instance_max_id_area)
 
 
 def cross_check_size(cloud: FruitCloud, conf, size: FruitSize, tolerance: float = 0.35) -> None:

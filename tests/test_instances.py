@@ -18,7 +18,7 @@ from fruitsplat.count.templates import make_template
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import look_at_c2w
 from fruitsplat.pipeline import instance_views
-from fruitsplat.segment.instances import mask_instances, view_instances
+from fruitsplat.segment.instances import MASK_THRESHOLD, mask_instances, view_instances
 from fruitsplat.synth.clouds import cloud_from_fruit, with_points
 from scenes import small_capture
 
@@ -117,7 +117,7 @@ def test_an_id_over_more_pixels_than_a_fruit_covers_is_no_evidence_where_ids_are
     for half, shown in ((5, 4), (6, 0)):
         labels = np.zeros((1, cams.height, cams.width), np.int32)
         labels[0, v - half : v + half, u - half : u + half] = 4
-        cut = InstanceViews(cams, labels, max_id_area=1.0, source="masks")
+        cut = InstanceViews(cams, labels, max_id_area=1.0)
         silhouette = np.pi * R**2
         assert point_labels(cut, point, point, 2 * V, R, silhouette)[0, 0] == shown
         assert point_labels(InstanceViews(cams, labels), point, point, 2 * V, R, silhouette)[0, 0] == 4
@@ -252,8 +252,8 @@ def test_the_views_partition_tree_groups_what_the_views_show_as_one_fruit_before
 def test_a_dataset_without_instance_maps_reads_ids_cut_from_its_masks_unless_they_are_required():
     capture = small_capture()
     views = instance_views(capture, CountConfig())  # auto: no maps to read, so the masks' ids
-    assert views is not None and views.max_id_area == CountConfig().instance_max_id_area
-    np.testing.assert_array_equal(views.labels > 0, capture.masks >= 0.5)
+    assert views is not None and views.max_id_area == CountConfig().instance_max_id_area and views.source == "masks"
+    np.testing.assert_array_equal(views.labels > 0, capture.masks >= MASK_THRESHOLD)
     assert instance_views(capture, CountConfig(instances=InstanceSource.none)) is None
     with pytest.raises(ConfigError, match="count.instances=files"):
         instance_views(capture, CountConfig(instances=InstanceSource.files))

@@ -32,7 +32,11 @@ class InstanceViews:
     # ids that may hold several fruit (cut from masks, segment.instances) are evidence only where they cover at most
     # this share of one fruit's silhouette at the point's depth; None: every id is one fruit (the dataset's maps)
     max_id_area: float | None = None
-    source: str = "files"  # where the ids came from: the dataset's maps (files) or cut from masks (masks)
+
+    @property
+    def source(self) -> str:
+        """Where the ids came from (count.instances): cut from masks where they may hold several fruit, else files."""
+        return "files" if self.max_id_area is None else "masks"
 
 
 def visible_points(views: InstanceViews, occluders: np.ndarray, points: np.ndarray, depth_tolerance: float,

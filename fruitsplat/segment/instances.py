@@ -24,11 +24,12 @@ def view_instances(mask: np.ndarray, core_fraction: float) -> np.ndarray:
     """(H, W) int32 instance ids (0: no fruit) of one view's fruit mask (H, W) in [0, 1]. Two discs of radius r
     whose centres lie d apart in the image get two ids where d > 2 r sqrt(1 - core_fraction²)."""
     fruit = mask >= MASK_THRESHOLD
-    n, components = cv2.connectedComponents(fruit.astype(np.uint8), connectivity=8)
+    fruit_u8 = fruit.astype(np.uint8)
+    n, components = cv2.connectedComponents(fruit_u8, connectivity=8)
     ids = np.zeros(mask.shape, np.int32)
     if n <= 1:
         return ids
-    dist = cv2.distanceTransform(fruit.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    dist = cv2.distanceTransform(fruit_u8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     _, peaks = cv2.connectedComponents((fruit & (dist >= ndimage.maximum_filter(dist, footprint=EIGHT))).astype(
         np.uint8), connectivity=8)
     next_id = 1
