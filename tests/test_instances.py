@@ -175,6 +175,31 @@ def test_the_views_instances_decide_how_many_fruit_a_cluster_holds():
     assert merged.count == 2 and merged.params.split_by_views == 0
 
 
+def test_a_tie_between_mask_ids_one_fruit_and_the_shapes_two_goes_to_the_shape():
+    """Two touching fruit that a third of the views show as one id (their silhouettes joined) and the rest as two:
+    the views' agreement with two groups is within INSTANCE_TIE of one group's. Ids cut from masks lean to joining
+    fruit, so there the shape, which sees two, decides; the same ids as a dataset's maps keep the views' one. Where
+    half the views show one id the views say one, and one it stays."""
+    centres = np.array([[0.0, 0.0, 0.0], [2 * R, 0.0, 0.0]])
+    semi = np.full((2, 3), R)
+    cloud = cloud_from_fruit(centres, semi, V)
+    cams = orbit(12, centres.mean(0), 0.6)
+    two = sphere_instances(cams, centres, semi[:, 0], np.array([1, 2]))
+    fruit = FruitConfig(radius=R)
+    counts = {}
+    for joined in (4, 6):
+        ids = two.copy()
+        ids[:joined] = np.minimum(two[:joined], 1)
+        # an id over both fruit stays evidence here: the test is about the tie, not the id's area
+        for source, max_id_area in (("masks", 2.5), ("files", None)):
+            for ties_to_shape in (True, False):
+                cfg = CountConfig(instance_mask_ties_to_shape=ties_to_shape)
+                views = InstanceViews(cams, ids, max_id_area=max_id_area)
+                counts[joined, source, ties_to_shape] = count_fruit(cloud, fruit, cfg, views=views).count
+    assert counts == {(4, "masks", True): 2, (4, "masks", False): 1, (4, "files", True): 1, (4, "files", False): 1,
+                      (6, "masks", True): 1, (6, "masks", False): 1, (6, "files", True): 1, (6, "files", False): 1}
+
+
 def test_the_split_follows_the_boundary_the_views_show_where_position_shows_none():
     """A blurred solid with no neck between its two fruit (an ellipsoid 4 R long), whose views show a small fruit
     at one end and a large one at the other: position alone cuts it in the middle, the views' own partition where

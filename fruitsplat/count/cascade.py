@@ -245,7 +245,7 @@ def single_score(points: np.ndarray, template: Template, cfg: CountConfig, fruit
 
 
 def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, fruit: FruitConfig, margin: float,
-                  max_k: int, evidence: tuple[np.ndarray, np.ndarray] | None = None
+                  max_k: int, evidence: tuple[np.ndarray, np.ndarray] | None = None, ties_to_shape: bool = False
                   ) -> tuple[int, np.ndarray, float, list[float], bool]:
     """Best k in 1..max_k: (k, centres (k, 3), score, scores per k with nan for invalid k, whether the views
     chose k). A larger k must lower the score by `margin` (world units). The template's fill says whether the
@@ -256,7 +256,8 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
     groups agree best with the instances, where a larger k must raise that agreement by INSTANCE_TIE and its
     agreement with each half of the views (`halves_agreement`). Each k then has two candidate partitions, the ward
     tree's and the views' own (`instance_tree`, scored on views it was not built from), and the one that agrees
-    better stands for it."""
+    better stands for it. With `ties_to_shape`, a larger k that the shape chooses stands where its agreement is
+    within INSTANCE_TIE of the views' choice: ids that lean to joining fruit cannot break that tie."""
     from scipy.cluster.hierarchy import fcluster, ward
 
     r_lo, r_hi = radius_bounds(template, fruit)
@@ -322,6 +323,7 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
 
     scores, best = [], (1, centre_of(points)[None], math.inf)
     best_agreement, best_halves = -math.inf, (-math.inf, -math.inf)
+    by_shape, agreements = best, {}  # the shape's own choice, and each valid k's agreement, for ties_to_shape
     for k in range(1, max_k + 1):
         labels = np.zeros(len(points), int) if k == 1 else None
         if k > 1 and len(sample) >= k * min_group:
@@ -343,14 +345,19 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
         union = np.concatenate([_cap_template(template.points, c, g) for c, g in zip(centres, groups)])
         score = _hausdorff(points, union, cfg.hausdorff_percentile)
         scores.append(score)
+        if score < by_shape[2] - margin:
+            by_shape = (k, centres, score)
         if use_views:
+            agreements[k] = agree
             # an extra fruit must raise the agreement, and with each half of the views: a split that one half
             # alone supports follows that half's ids at the fruit's edges
             if (agree > best_agreement + (INSTANCE_TIE if k > 1 else 0.0)
                     and all(h > b for h, b in zip(halves, best_halves))):
                 best, best_agreement, best_halves = (k, centres, score), agree, halves
-        elif score < best[2] - margin:
-            best = (k, centres, score)
+    if not use_views:
+        best = by_shape
+    elif ties_to_shape and by_shape[0] > best[0] and agreements[by_shape[0]] >= best_agreement - INSTANCE_TIE:
+        best = by_shape
     return best[0], best[1], best[2], scores, use_views
 
 
@@ -358,18 +365,18 @@ SplitJob = tuple[np.ndarray, int, "tuple[np.ndarray, np.ndarray] | None"]  # poi
 
 
 def _split_job(job: SplitJob, template: Template, cfg: CountConfig, fruit: FruitConfig,
-               margin: float) -> tuple[int, np.ndarray, float, list[float], bool]:
+               margin: float, ties_to_shape: bool = False) -> tuple[int, np.ndarray, float, list[float], bool]:
     points, max_k, evidence = job
-    return split_cluster(points, template, cfg, fruit, margin, max_k, evidence)
+    return split_cluster(points, template, cfg, fruit, margin, max_k, evidence, ties_to_shape)
 
 
-def split_clusters(jobs: list[SplitJob], template: Template, cfg: CountConfig, fruit: FruitConfig,
-                   margin: float) -> list[tuple[int, np.ndarray, float, list[float], bool]]:
+def split_clusters(jobs: list[SplitJob], template: Template, cfg: CountConfig, fruit: FruitConfig, margin: float,
+                   ties_to_shape: bool = False) -> list[tuple[int, np.ndarray, float, list[float], bool]]:
     """split_cluster of each (points (M, 3), max_k, evidence), in order. The splits are independent and pure Python and
     numpy, one core each, so they run in `cfg.workers` processes (with 0: one per CPU, where there is enough work
     to pay for starting them); the results are the same."""
     workers = count_workers(cfg)
-    work = partial(_split_job, template=template, cfg=cfg, fruit=fruit, margin=margin)
+    work = partial(_split_job, template=template, cfg=cfg, fruit=fruit, margin=margin, ties_to_shape=ties_to_shape)
     small = cfg.workers == 0 and sum(len(points) * max_k for points, max_k, _ in jobs) < POOL_MIN_WORK
     if workers <= 1 or len(jobs) < 2 or small:
         return [work(job) for job in jobs]
@@ -609,7 +616,9 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     multi = [(j, idx) for j, idx, _, _, test in groups if test == MULTI]
     evidence = instance_evidence([kept[idx] for _, idx in multi], kept, views, v, template) if views else None
     jobs = [(kept[idx], k_caps[j], evidence[n] if evidence else None) for n, (j, idx) in enumerate(multi)]
-    splits = iter(split_clusters(jobs, template, cfg, fruit, margin))
+    # ids cut from masks lean to fewer fruit: they join fruit whose silhouettes the cut could not tell apart
+    ties_to_shape = views is not None and views.source == "masks" and cfg.instance_mask_ties_to_shape
+    splits = iter(split_clusters(jobs, template, cfg, fruit, margin, ties_to_shape))
     # 6. prune, and the clusters in label order
     centres, clusters = [], []
     out_labels = np.full(len(pts), -1)  # per counted point: index into clusters
