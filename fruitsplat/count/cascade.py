@@ -323,7 +323,7 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
 
     scores, best = [], (1, centre_of(points)[None], math.inf)
     best_agreement, best_halves = -math.inf, (-math.inf, -math.inf)
-    by_shape, agreements = best, {}  # the shape's own choice, and each valid k's agreement, for ties_to_shape
+    by_shape, shape_agreement = best, -math.inf  # the shape's own choice and the views' agreement with it
     for k in range(1, max_k + 1):
         labels = np.zeros(len(points), int) if k == 1 else None
         if k > 1 and len(sample) >= k * min_group:
@@ -346,9 +346,8 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
         score = _hausdorff(points, union, cfg.hausdorff_percentile)
         scores.append(score)
         if score < by_shape[2] - margin:
-            by_shape = (k, centres, score)
+            by_shape, shape_agreement = (k, centres, score), agree
         if use_views:
-            agreements[k] = agree
             # an extra fruit must raise the agreement, and with each half of the views: a split that one half
             # alone supports follows that half's ids at the fruit's edges
             if (agree > best_agreement + (INSTANCE_TIE if k > 1 else 0.0)
@@ -356,7 +355,7 @@ def split_cluster(points: np.ndarray, template: Template, cfg: CountConfig, frui
                 best, best_agreement, best_halves = (k, centres, score), agree, halves
     if not use_views:
         best = by_shape
-    elif ties_to_shape and by_shape[0] > best[0] and agreements[by_shape[0]] >= best_agreement - INSTANCE_TIE:
+    elif ties_to_shape and by_shape[0] > best[0] and shape_agreement >= best_agreement - INSTANCE_TIE:
         best = by_shape
     return best[0], best[1], best[2], scores, use_views
 
@@ -365,13 +364,13 @@ SplitJob = tuple[np.ndarray, int, "tuple[np.ndarray, np.ndarray] | None"]  # poi
 
 
 def _split_job(job: SplitJob, template: Template, cfg: CountConfig, fruit: FruitConfig,
-               margin: float, ties_to_shape: bool = False) -> tuple[int, np.ndarray, float, list[float], bool]:
+               margin: float, ties_to_shape: bool) -> tuple[int, np.ndarray, float, list[float], bool]:
     points, max_k, evidence = job
     return split_cluster(points, template, cfg, fruit, margin, max_k, evidence, ties_to_shape)
 
 
 def split_clusters(jobs: list[SplitJob], template: Template, cfg: CountConfig, fruit: FruitConfig, margin: float,
-                   ties_to_shape: bool = False) -> list[tuple[int, np.ndarray, float, list[float], bool]]:
+                   ties_to_shape: bool) -> list[tuple[int, np.ndarray, float, list[float], bool]]:
     """split_cluster of each (points (M, 3), max_k, evidence), in order. The splits are independent and pure Python and
     numpy, one core each, so they run in `cfg.workers` processes (with 0: one per CPU, where there is enough work
     to pay for starting them); the results are the same."""
