@@ -10,6 +10,7 @@ from scipy.cluster.hierarchy import fcluster
 from fruitsplat.capture import Cameras
 from fruitsplat.cloud import Fill
 from fruitsplat.count import CountConfig, FruitConfig, count_fruit
+import fruitsplat.count.cascade as cascade
 from fruitsplat.count.cascade import split_cluster
 from fruitsplat.count.config import InstanceSource
 from fruitsplat.count.instances import (InstanceViews, agreement, agreement_and_halves, halves_agreement,
@@ -198,6 +199,31 @@ def test_a_tie_between_mask_ids_one_fruit_and_the_shapes_two_goes_to_the_shape()
                 counts[joined, source, ties_to_shape] = count_fruit(cloud, fruit, cfg, views=views).count
     assert counts == {(4, "masks", True): 2, (4, "masks", False): 1, (4, "files", True): 1, (4, "files", False): 1,
                       (6, "masks", True): 1, (6, "masks", False): 1, (6, "files", True): 1, (6, "files", False): 1}
+
+
+@pytest.mark.parametrize("axes, source, ties", [([1.0, 1.0, 1.0], "masks", True), ([0.9, 0.9, 1.0], "masks", True),
+                                               ([0.75, 0.75, 1.0], "masks", False), ([1.0, 1.0, 1.0], "files", False)])
+def test_only_a_round_template_breaks_the_ties_of_mask_ids(monkeypatch, axes, source, ties):
+    """The shape breaks the ties of ids cut from masks only where its upright template is round within the fruit's
+    size spread (0.2): an apple's or a plum's (0.9), not a lemon's (0.75), which splits lemons hanging at a slant.
+    A dataset's exact maps never give their ties to the shape."""
+    centres = np.array([[0.0, 0.0, 0.0], [2 * R, 0.0, 0.0]])
+    semi = np.full((2, 3), R)
+    cams = orbit(12, centres.mean(0), 0.6)
+    views = InstanceViews(cams, sphere_instances(cams, centres, semi[:, 0], np.array([1, 2])),
+                          max_id_area=2.5 if source == "masks" else None)
+    passed = []
+    split_clusters = cascade.split_clusters
+
+    def recording(jobs, template, cfg, fruit, margin, ties_to_shape):
+        passed.append(ties_to_shape)
+        return split_clusters(jobs, template, cfg, fruit, margin, ties_to_shape)
+
+    monkeypatch.setattr(cascade, "split_clusters", recording)
+    count_fruit(cloud_from_fruit(centres, semi, V), FruitConfig(radius=R, axes=axes), CountConfig(), views=views)
+    assert passed == [ties]
+    template = make_template(FruitConfig(radius=R, axes=axes), R, V, Fill.surface)
+    assert cascade.template_is_round(template, FruitConfig(axes=axes)) == (axes[0] >= 0.8)
 
 
 def test_the_split_follows_the_boundary_the_views_show_where_position_shows_none():

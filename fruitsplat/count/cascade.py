@@ -530,6 +530,13 @@ def sphere_fit_radius_ratio(fruit: FruitConfig, fill: Fill) -> float:
     return float(np.median(np.linalg.norm(unit.points - c, axis=1)))
 
 
+def template_is_round(template: Template, fruit: FruitConfig) -> bool:
+    """Whether the template's short semi-axis is within the fruit's size spread of its long one: an upright
+    template then fits a fruit hanging at any slant about as well as it fits fruit of another size. A longer one
+    splits a slanted fruit in two (lemons, pears, mangos)."""
+    return bool(template.semi_axes.min() >= (1 - fruit.size_spread) * template.semi_axes.max())
+
+
 def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius: float | None = None,
                 views: InstanceViews | None = None) -> CountResult:
     """Run the cascade on a fruit cloud. `radius` (world units) overrides fruit.radius; with neither it is estimated.
@@ -615,8 +622,10 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     multi = [(j, idx) for j, idx, _, _, test in groups if test == MULTI]
     evidence = instance_evidence([kept[idx] for _, idx in multi], kept, views, v, template) if views else None
     jobs = [(kept[idx], k_caps[j], evidence[n] if evidence else None) for n, (j, idx) in enumerate(multi)]
-    # ids cut from masks lean to fewer fruit: they join fruit whose silhouettes the cut could not tell apart
-    ties_to_shape = views is not None and views.source == "masks" and cfg.instance_mask_ties_to_shape
+    # ids cut from masks lean to fewer fruit: they join fruit whose silhouettes the cut could not tell apart. The
+    # shape breaks their ties only where its upright template fits a fruit in any orientation
+    ties_to_shape = (views is not None and views.source == "masks" and cfg.instance_mask_ties_to_shape
+                     and template_is_round(template, fruit))
     splits = iter(split_clusters(jobs, template, cfg, fruit, margin, ties_to_shape))
     # 6. prune, and the clusters in label order
     centres, clusters = [], []
