@@ -114,8 +114,9 @@ class CountConfig:
     # ... and they lean to fewer fruit, so where the shape counts more fruit than the views choose and those views
     # agree with the shape's groups within INSTANCE_TIE of their own choice, the shape's count stands (on seed-0
     # clouds of three presets it undid 28-83 % of the merges; the dataset's exact maps gained nothing from it). Only
-    # for a template round within the fruit's size spread (count.cascade.template_is_round): an upright lemon's split
-    # slanted lemons, and 11 of the 14 ties it took on the lemon photos were wrong (experiments/results/photos_sfm.md)
+    # for a template round within the fruit's size spread (count.cascade.template_is_round): an upright lemon
+    # template splits slanted lemons, and 11 of the 14 ties it took on the lemon photos were wrong
+    # (experiments/results/photos_sfm.md)
     instance_mask_ties_to_shape: bool = True
     # processes that split clusters and threads of the outlier search; 0: one per CPU this process may use, the
     # processes only where the splits are enough work to pay for starting them; 1: none
