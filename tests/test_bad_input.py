@@ -117,6 +117,8 @@ CONFIG_CASES = [
     (["backend=nerf", "backend.samples_per_ray=1"], "backend.samples_per_ray"),
     (["backend=nerf", "backend.rays_per_step=0"], "backend.rays_per_step"),
     (["backend=nerf", "backend.lr_grid=0"], "backend.lr_grid"),
+    (["backend=nerf", "backend.sfm_init_alpha=1"], "backend.sfm_init_alpha"),
+    (["backend=nerf", "backend.init_alpha_unseeded=0"], "backend.init_alpha_unseeded"),
     (["backend.lr.means=0"], "backend.lr.means"),
     (["backend.lr.fruit=-0.01"], "backend.lr.fruit"),
     (["backend.densify.max_gaussians=0"], "backend.densify.max_gaussians"),

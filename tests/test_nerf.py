@@ -1,5 +1,6 @@
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -152,6 +153,30 @@ def test_sfm_points_seed_a_solid_start_only_where_they_are():
     alpha_at = lambda p: float(1 - torch.exp(-field.sigma(field.normalise(p)).detach() * step))  # noqa: E731
     assert alpha_at(point) == pytest.approx(0.5, rel=1e-4)
     assert torch.equal(field.sigma(field.normalise(far)), before)
+
+
+def test_a_fog_start_says_how_few_sfm_points_lie_on_the_tree(capture):
+    """Too few SfM points in the ROI start the density as fog, which makes every step dearer: the user is told how
+    many there were. Enough points, or seeding turned off on purpose, say nothing."""
+    ground = np.array([[0.3, -0.2, -0.4], [-0.5, 0.4, -0.4], [0.1, 0.6, -0.4]])  # under the ROI (z 0..1.5)
+    tree = np.array([[0.0, 0.0, 0.75]])
+    cap = dataclasses.replace(capture, points=np.concatenate([ground, tree]))
+
+    def start(cfg):
+        backend = NerfBackend(cfg)
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            backend.build(cap, torch.Generator().manual_seed(0))
+        return backend.cfg.init_alpha, [str(w.message) for w in seen]
+
+    alpha, said = start(dataclasses.replace(TINY, sfm_init_min_points=2))
+    assert alpha == TINY.init_alpha_unseeded
+    assert len(said) == 1 and "1 of the capture's 4 SfM points lie in the ROI" in said[0]
+    assert "sfm_init_min_points=2" in said[0]
+    alpha, said = start(dataclasses.replace(TINY, sfm_init_min_points=1))
+    assert alpha == TINY.init_alpha and not said
+    alpha, said = start(dataclasses.replace(TINY, sfm_init_alpha=0.0))
+    assert alpha == TINY.init_alpha_unseeded and not said
 
 
 def test_fruit_view_vertices_start_solid_with_their_neighbours_within_mask_init_dilate(capture):

@@ -24,7 +24,9 @@ class NerfConfig(FitConfig):
     fruit_hidden: int = 32
     init_alpha: float = 1e-4  # alpha of one sample step at initialisation when SfM points seed the grid: nearly empty
     init_alpha_unseeded: float = 1e-2  # ... and without SfM points: a faint fog that gradients can shape
-    sfm_init_alpha: float = 0.5  # > 0: grid vertices next to the capture's SfM points start at this alpha per step
+    # > 0: grid vertices next to the capture's SfM points start at this alpha per step (0: no solid start at all,
+    # neither from the SfM points nor from the fruit views below)
+    sfm_init_alpha: float = 0.5
     sfm_init_dilate: int = 1  # ... and so do vertices within this many cells of them
     # > 0: grid vertices in the ROI where at least this share of the views that see them show fruit start solid too
     # (at sfm_init_alpha; backends.relevance.fruit_view_share). Fruit far from every SfM point otherwise stay

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -24,6 +25,14 @@ from fruitsplat.backends.relevance import fruit_grid_points, fruit_model_radius,
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
+
+
+def fog_start_reason(capture: Capture) -> str:
+    """Why the NeRF starts from fog, in words: how many of the capture's SfM points lie in its ROI."""
+    if capture.points is None or not len(capture.points):
+        return "the capture has no SfM points"
+    inside = int(capture.roi.contains(capture.points).sum())
+    return f"{inside} of the capture's {len(capture.points)} SfM points lie in the ROI"
 
 
 def capture_rays(cameras: Cameras) -> tuple[torch.Tensor, torch.Tensor]:
@@ -58,13 +67,17 @@ class NerfBackend(Backend):
                   and int(capture.roi.contains(capture.points).sum()) >= cfg.sfm_init_min_points)
         if not seeded:  # nothing marks where matter is: start from fog (the saved config keeps the choice)
             self.cfg = cfg = dataclasses.replace(cfg, init_alpha=cfg.init_alpha_unseeded)
+            if cfg.sfm_init_alpha > 0:
+                warnings.warn(f"nerf: {fog_start_reason(capture)}, fewer than backend.sfm_init_min_points="
+                              f"{cfg.sfm_init_min_points}: the density starts as fog, and each training step costs "
+                              "about twice as much as with points on the tree", stacklevel=2)
         self.to_model = model_frame_of(capture)
         to_model = working_to_model(self.to_model, capture)
         self._new_field(capture.roi.transformed(to_model))
         if seeded:
             pts = torch.from_numpy(to_model.apply_points(capture.points)).float()
             self.nerf.seed_density(pts, cfg.sfm_init_alpha, cfg.sfm_init_dilate)
-        if cfg.mask_init_share > 0 and capture.masks is not None:
+        if cfg.mask_init_share > 0 and cfg.sfm_init_alpha > 0 and capture.masks is not None:
             model_cap = capture.transformed(to_model)
             self.nerf.seed_density(self._fruit_vertices(model_cap), cfg.sfm_init_alpha, cfg.mask_init_dilate,
                                    self._fruit_vertex_count(model_cap) * cfg.mask_init_grow_below)
