@@ -479,8 +479,9 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
         with warnings.catch_warnings(record=True) as seen:
             warnings.simplefilter("always")
             value = fn(*args, **kwargs)
-        for w in seen:  # shown to the user and kept in metrics.json
-            caught.append(f"{name}: {w.message}")
+        for w in seen:  # shown to the user and kept in metrics.json, named by the stage unless it names itself
+            message = str(w.message)
+            caught.append(message if message.startswith(f"{name}:") else f"{name}: {message}")
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
         before = stages[name].seconds if name in stages else 0.0  # a stage may run in two parts
         stages[name] = StageRecord(before + time.perf_counter() - t0, peak_rss_mb())

@@ -103,7 +103,8 @@ def test_empty_fruit_cloud_still_writes_metrics_saying_why(first_run):
     assert out.returncode == 0, out.stderr[-3000:]
     m = json.loads((work / "run3" / "metrics.json").read_text())
     assert m["count"] == 0 and m["f1"] == 0.0
-    assert any("density threshold removed nearly everything" in w for w in m["warnings"])
+    said = [w for w in m["warnings"] if "density threshold removed nearly everything" in w]
+    assert said and all(w.startswith("export: ") and not w.startswith("export: export:") for w in said)
     assert (work / "run3" / "fruit_points.ply").is_file()
 
 
