@@ -12,7 +12,12 @@ from fruitsplat.capture import Cameras
 @dataclass
 class NerfConfig(FitConfig):
     name: str = "nerf"
-    box_scale: float = 1.5  # the modelled box is the ROI grown by this factor sideways (leaves around it) ...
+    # the modelled box is the ROI grown by this factor sideways (leaves around it) ... Its grids' cells span the
+    # box, so a wider margin is coarser fruit: at 1.5 the paper capture's plums (radius 2 cm) sat in 2.4 cm cells
+    # and touching ones merged (seed 0: F1 0.958, merged 45); at 1.2, 2.0 cm cells count 0.980 (merged 22), and
+    # the default apple 0.988 -> 0.996 in the same fit time (experiments/results/recall.md). What lies beyond the
+    # box is the outer grid's
+    box_scale: float = 1.2
     box_below: float = 0.5  # ... and down by this many ROI heights, so the ground under the tree is modelled
     density_res: int = 160  # density grid cells per side
     color_res: int = 128  # colour grid cells per side
