@@ -104,7 +104,7 @@ def main() -> None:
                 depth = backend.nerf.render(o, d, backend.occupancy, randomise=False)["depth"]
             stop = world((o + d * depth[:, None]).numpy())
             cam = world(model_cams.c2w[view, :3, 3])
-            radius = float(truth.radii[k].max())
+            radius = float(truth.radii[k].max()) * capture.to_input.scale  # the truth is in the working frame
             surface = np.linalg.norm(capture.to_input.apply_points(truth.centres[k][None]) - cam, axis=1) - radius
             ahead = (surface - np.linalg.norm(stop - cam, axis=1)) / radius
             closest = raycast.compute_closest_points(o3d.core.Tensor(stop.astype(np.float32)))
