@@ -17,7 +17,6 @@ the gap the fruit is seen through. Needs the dataset's instance maps and the sce
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +30,7 @@ from fruitsplat.deps import open3d as _open3d
 from fruitsplat.io.nerfstudio import read_instance_maps
 from fruitsplat.pipeline import load_stage
 from fruitsplat.synth.scene import FRUIT, GROUND, LEAF, WOOD, build_scene
-from saved_run import run_overrides  # this folder, first on the path of a script
+from saved_run import run_overrides, truth_by_cause  # this folder, first on the path of a script
 
 LABELS = {GROUND: "ground", WOOD: "wood", LEAF: "leaf", FRUIT: "fruit"}
 
@@ -74,12 +73,7 @@ def main() -> None:
     def world(points: np.ndarray) -> np.ndarray:
         return capture.to_input.apply_points(to_model.inverse().apply_points(points.astype(np.float64)))
 
-    diagnosis = json.loads((args.run / "metrics.json").read_text())["diagnosis"]["fruit"]
-    cause = {f["id"]: f["cause"] + (f"/{f['field']['verdict']}" if f.get("field") else "") for f in diagnosis}
-    groups: dict[str, list[int]] = {}
-    for k, fid in enumerate(truth.ids):
-        if truth.on_tree[k] and truth.in_roi[k]:
-            groups.setdefault(cause.get(int(fid), "matched"), []).append(k)
+    groups = truth_by_cause(args.run, truth)
     order, sorted_ids = fruit_pixels(instances)
     n, h, w = instances.shape
     rng = np.random.default_rng(0)

@@ -15,7 +15,6 @@ the share of those whose mask shows fruit (median, and the fraction at or above 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -29,7 +28,7 @@ from fruitsplat.backends.base import working_to_model
 from fruitsplat.backends.relevance import fruit_view_share
 from fruitsplat.config import compose
 from fruitsplat.pipeline import load_stage, segment_stage
-from saved_run import run_overrides
+from saved_run import run_overrides, truth_by_cause
 
 SHARE = 0.25  # the start's default backend.mask_init_share
 FAR_POINTS = 15000
@@ -82,12 +81,7 @@ def main() -> None:
     depth, alpha = depth_maps(backend, cams, args.stride)
     print(f"depth maps {depth.shape} in {time.perf_counter() - t0:.1f} s")
     radius = float(np.median(truth.radii.max(1)))
-    diagnosis = json.loads((args.run / "metrics.json").read_text())["diagnosis"]["fruit"]
-    cause = {f["id"]: f["cause"] + (f"/{f['field']['verdict']}" if f.get("field") else "") for f in diagnosis}
-    groups: dict[str, list[int]] = {}
-    for k, fid in enumerate(truth.ids):
-        if truth.on_tree[k] and truth.in_roi[k]:
-            groups.setdefault(cause.get(int(fid), "matched"), []).append(k)
+    groups = truth_by_cause(args.run, truth)
     lo, hi = np.asarray(model.roi.lo), np.asarray(model.roi.hi)
     rand = lo + (hi - lo) * np.random.default_rng(0).random((4 * FAR_POINTS, 3))
     far = rand[cKDTree(truth.centres).query(rand)[0] > 2 * radius][:FAR_POINTS]
