@@ -29,10 +29,11 @@ from fruitsplat.config import compose
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.io.nerfstudio import read_instance_maps
 from fruitsplat.pipeline import load_stage
+from fruitsplat.synth.render import Renderer
 from fruitsplat.synth.scene import FRUIT, GROUND, LEAF, WOOD, build_scene
 from saved_run import run_overrides, truth_by_cause  # this folder, first on the path of a script
 
-LABELS = {GROUND: "ground", WOOD: "wood", LEAF: "leaf", FRUIT: "fruit"}
+LABELS = {LEAF: "leaf", FRUIT: "fruit", WOOD: "wood", GROUND: "ground"}  # in the order printed
 
 
 def fruit_pixels(instances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -59,12 +60,7 @@ def main() -> None:
     if instances is None:
         raise SystemExit(f"{args.run}: its dataset has no instance maps")
     scene = build_scene(conf.scene)  # what the dataset was rendered from (the reader hands it the same)
-    o3d = _open3d()
-    mesh = o3d.t.geometry.TriangleMesh()
-    mesh.vertex.positions = o3d.core.Tensor(scene.mesh.vertices.astype(np.float32))
-    mesh.triangle.indices = o3d.core.Tensor(scene.mesh.triangles.astype(np.int32))
-    raycast = o3d.t.geometry.RaycastingScene()
-    raycast.add_triangles(mesh)
+    renderer = Renderer(scene, conf.render)  # its ray-casting structure answers the nearest-triangle queries
 
     backend = make_backend(conf.backend, conf.device).load(args.run / "model.pt")
     to_model = working_to_model(backend.to_model, capture)
@@ -79,7 +75,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     print(f"{args.run}: {len(truth.ids)} truth fruit, {n} views at {w}x{h}; per cause, medians over fruit\n")
     print("| cause | fruit | stop in front of the surface, radii (q25 / median / q75) | rays stopping within 1 r "
-          "of it | stop to the nearest true triangle, radii | nearest triangle: leaf / fruit / wood / ground |")
+          f"of it | stop to the nearest true triangle, radii | nearest triangle: {' / '.join(LABELS.values())} |")
     print("| --- | --- | --- | --- | --- | --- |")
     for name, members in sorted(groups.items(), key=lambda g: -len(g[1])):
         front, reach, gap, labels = [], [], [], []
@@ -88,10 +84,10 @@ def main() -> None:
             lo, hi = np.searchsorted(sorted_ids, [fid + 1, fid + 2])
             if hi == lo:
                 continue
-            pix = rng.choice(order[lo:hi], min(args.rays, hi - lo), replace=False)
+            pix = np.sort(rng.choice(order[lo:hi], min(args.rays, hi - lo), replace=False))  # grouped by view
             view, rest = np.divmod(pix, h * w)
             v, u = np.divmod(rest, w)
-            rays = [model_cams.rays_at(int(i), [uu + 0.5], [vv + 0.5]) for i, uu, vv in zip(view, u, v)]
+            rays = [model_cams.rays_at(int(i), u[view == i] + 0.5, v[view == i] + 0.5) for i in np.unique(view)]
             o = torch.from_numpy(np.concatenate([r[0] for r in rays])).float()
             d = torch.from_numpy(np.concatenate([r[1] for r in rays])).float()
             with torch.no_grad():
@@ -101,7 +97,7 @@ def main() -> None:
             radius = float(truth.radii[k].max()) * capture.to_input.scale  # the truth is in the working frame
             surface = np.linalg.norm(capture.to_input.apply_points(truth.centres[k][None]) - cam, axis=1) - radius
             ahead = (surface - np.linalg.norm(stop - cam, axis=1)) / radius
-            closest = raycast.compute_closest_points(o3d.core.Tensor(stop.astype(np.float32)))
+            closest = renderer.rc.compute_closest_points(_open3d().core.Tensor(stop.astype(np.float32)))
             nearest = closest["points"].numpy()
             front.append(np.median(ahead))
             reach.append(np.mean(np.abs(ahead) <= 1))
@@ -112,7 +108,7 @@ def main() -> None:
         share = np.mean(labels, 0)
         print(f"| {name} | {len(front)} | {np.quantile(front, 0.25):.1f} / {np.median(front):.1f} / "
               f"{np.quantile(front, 0.75):.1f} | {np.median(reach):.2f} | {np.median(gap):.2f} | "
-              + " / ".join(f"{share[i]:.2f}" for i in (LEAF, FRUIT, WOOD, GROUND)) + " |")
+              + " / ".join(f"{share[i]:.2f}" for i in LABELS) + " |")
 
 
 if __name__ == "__main__":
