@@ -70,7 +70,7 @@ class NerfBackend(Backend):
             if cfg.sfm_init_alpha > 0:
                 warnings.warn(f"nerf: {fog_start_reason(capture)}, fewer than backend.sfm_init_min_points="
                               f"{cfg.sfm_init_min_points}: the density starts as fog, and each training step costs "
-                              "about twice as much as with points on the tree", stacklevel=2)
+                              "two to three times as much as with points on the tree", stacklevel=2)
         self.to_model = model_frame_of(capture)
         to_model = working_to_model(self.to_model, capture)
         self._new_field(capture.roi.transformed(to_model))
