@@ -344,28 +344,3 @@ def test_compiled_grid_lookup_matches_the_gather(res, channels):
     assert float(results[0][1].abs().max()) > 0
     torch.testing.assert_close(results[1][0], results[0][0], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(results[1][1], results[0][1], atol=1e-4, rtol=1e-5)
-
-
-@pytest.mark.skipif(kernels.compiler() is None, reason="no C compiler")
-def test_compiled_grid_gradient_is_the_same_on_one_thread_and_on_several():
-    """The compiled backward adds on every thread, cell slabs of one parity at a time: its table gradient must be
-    bit for bit the same whatever the thread count, with points crowded into a few slabs as a crown crowds them (a
-    kernel whose threads shared a slab reorders or loses adds there, and fails this)."""
-    gen = torch.Generator().manual_seed(3)
-    grid = DenseGrid(12, 3, kernel="c")
-    with torch.no_grad():
-        grid.table.normal_(generator=gen)
-    points = torch.cat([torch.rand(200000, 3, generator=gen) * 0.3 - 0.1, torch.rand(3000, 3, generator=gen) * 2 - 1])
-    weights = torch.rand(len(points), 3, generator=gen)
-    threads = torch.get_num_threads()
-    grads = []
-    try:
-        for n in (1, 2, 3):
-            torch.set_num_threads(n)
-            grid.table.grad = None
-            (grid(points) * weights).sum().backward()
-            grads.append(grid.table.grad.clone())
-    finally:
-        torch.set_num_threads(threads)
-    assert float(grads[0].abs().max()) > 0
-    assert torch.equal(grads[0], grads[1]) and torch.equal(grads[0], grads[2])

@@ -3,30 +3,24 @@
  *
  * table (res^3, C): vertex (i, j, k) at row (i * res + j) * res + k; points (M, 3) in [-1, 1]^3, the grid's corner
  * vertices at ±1; out (M, C). The backward adds each point's gradient into g_table (res^3, C), which the caller
- * zeroes. Neighbouring points share vertices, so threads cannot add in point order without atomics that cost more
- * than the add; instead the points are bucketed by their cell's first index i, and a cell at i writes only the
- * vertex slabs i and i + 1: all cells with even i are added in parallel (no two touch one slab), then all with odd i.
- * Within a bucket the points keep their order, so every vertex sums its terms in one order whatever the threads.
+ * zeroes; it runs on one thread, since neighbouring points share vertices and a float add cannot be split
+ * between threads without atomics that cost more than the add.
  */
 #include <math.h>
 #include <stdint.h>
-#include <stdlib.h>
-
-/* a coordinate in [-1, 1] (clamped) -> its cell's index in [0, r - 2] and the offset in the cell */
-static inline int64_t cell(float p, int64_t r, float *f) {
-    float x = p < -1.0f ? -1.0f : (p > 1.0f ? 1.0f : p);
-    x = (x + 1.0f) * 0.5f * (float)(r - 1);
-    float base = floorf(x);
-    if (base > (float)(r - 2)) base = (float)(r - 2);
-    if (base < 0.0f) base = 0.0f;
-    *f = x - base;
-    return (int64_t)base;
-}
 
 static inline void corners(const float *p, int64_t r, int64_t idx[8], float w[8]) {
     int64_t b[3];
     float f[3];
-    for (int a = 0; a < 3; a++) b[a] = cell(p[a], r, &f[a]);
+    for (int a = 0; a < 3; a++) {
+        float x = p[a] < -1.0f ? -1.0f : (p[a] > 1.0f ? 1.0f : p[a]);
+        x = (x + 1.0f) * 0.5f * (float)(r - 1);
+        float base = floorf(x);
+        if (base > (float)(r - 2)) base = (float)(r - 2);
+        if (base < 0.0f) base = 0.0f;
+        f[a] = x - base;
+        b[a] = (int64_t)base;
+    }
     int n = 0;
     for (int dx = 0; dx < 2; dx++)
         for (int dy = 0; dy < 2; dy++)
@@ -52,41 +46,15 @@ void fs_grid_forward(int64_t M, int64_t res, int64_t C, const float *points, con
     }
 }
 
-static void add_point(int64_t m, int64_t res, int64_t C, const float *points, const float *g_out, float *g_table) {
-    int64_t idx[8];
-    float w[8];
-    corners(points + 3 * m, res, idx, w);
-    const float *g = g_out + C * m;
-    for (int n = 0; n < 8; n++) {
-        float *t = g_table + C * idx[n];
-        for (int64_t c = 0; c < C; c++) t[c] += w[n] * g[c];
-    }
-}
-
-void fs_grid_backward(int64_t M, int64_t res, int64_t C, const float *points, const float *g_out, float *g_table,
-                      int n_threads) {
-    int64_t cells = res - 1;
-    int64_t *start = calloc((size_t)cells + 1, sizeof(int64_t));
-    int64_t *order = malloc((size_t)(M > 0 ? M : 1) * sizeof(int64_t));
-    int32_t *slab = malloc((size_t)(M > 0 ? M : 1) * sizeof(int32_t));
-    if (!start || !order || !slab) { /* no memory for the buckets: one thread, in point order */
-        free(start), free(order), free(slab);
-        for (int64_t m = 0; m < M; m++) add_point(m, res, C, points, g_out, g_table);
-        return;
-    }
-    float f;
+void fs_grid_backward(int64_t M, int64_t res, int64_t C, const float *points, const float *g_out, float *g_table) {
     for (int64_t m = 0; m < M; m++) {
-        slab[m] = (int32_t)cell(points[3 * m], res, &f);
-        start[slab[m] + 1]++;
+        int64_t idx[8];
+        float w[8];
+        corners(points + 3 * m, res, idx, w);
+        const float *g = g_out + C * m;
+        for (int n = 0; n < 8; n++) {
+            float *t = g_table + C * idx[n];
+            for (int64_t c = 0; c < C; c++) t[c] += w[n] * g[c];
+        }
     }
-    for (int64_t i = 0; i < cells; i++) start[i + 1] += start[i];
-    for (int64_t m = 0; m < M; m++) order[start[slab[m]]++] = m;  /* start[i] now ends bucket i */
-    for (int64_t i = cells; i > 0; i--) start[i] = start[i - 1];
-    start[0] = 0;
-    for (int parity = 0; parity < 2; parity++) {
-#pragma omp parallel for schedule(dynamic, 1) num_threads(n_threads)
-        for (int64_t i = parity; i < cells; i += 2)
-            for (int64_t k = start[i]; k < start[i + 1]; k++) add_point(order[k], res, C, points, g_out, g_table);
-    }
-    free(start), free(order), free(slab);
 }

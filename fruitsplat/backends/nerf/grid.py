@@ -3,8 +3,7 @@
 `index_select` on a flattened (cells, C) table and a weighted sum is faster on CPU than 3D
 `grid_sample` (0.65 vs 1.0 s per step when measured) and its backward is a plain index_add. On float32 CPU
 tensors the same lookup runs in a compiled kernel (kernels/grid.c) where a C compiler builds it: the weights, the
-gather and the sum in one pass, and a backward that adds into the table without (M, 8) temporaries, on every thread
-and in an order that does not depend on how many there are.
+gather and the sum in one pass, and a backward that adds into the table without (M, 8) temporaries.
 """
 
 from __future__ import annotations
@@ -17,7 +16,7 @@ from fruitsplat.backends.kernels import c_int, i64, ptr
 
 GRID_SIGNATURES = (  # grid.c's functions, as ctypes declares them
     ("fs_grid_forward", (i64, i64, i64, ptr, ptr, ptr, c_int), None),
-    ("fs_grid_backward", (i64, i64, i64, ptr, ptr, ptr, c_int), None),
+    ("fs_grid_backward", (i64, i64, i64, ptr, ptr, ptr), None),
 )
 
 
@@ -39,8 +38,7 @@ class _KernelLookup(torch.autograd.Function):
         res, lib, shape = ctx.args
         g_out = g_out.contiguous()  # bound to a name: a temporary's memory would be freed before the call reads it
         g_table = torch.zeros(shape, dtype=g_out.dtype)
-        lib.fs_grid_backward(len(points), res, shape[1], points.data_ptr(), g_out.data_ptr(), g_table.data_ptr(),
-                             torch.get_num_threads())
+        lib.fs_grid_backward(len(points), res, shape[1], points.data_ptr(), g_out.data_ptr(), g_table.data_ptr())
         return g_table, None, None, None
 
 
