@@ -173,6 +173,8 @@ RULES = (
     Rule("backend.init_alpha", open_fraction, "an alpha in (0, 1)"),
     Rule("backend.init_alpha_unseeded", open_fraction, "an alpha in (0, 1)"),
     Rule("backend.sfm_init_alpha", lambda v: fraction(v) and v < 1, "an alpha in [0, 1) (0: no solid start)"),
+    Rule("backend.fog_condense_at", lambda v: fraction(v) and v < 1, "a share of the fit in [0, 1) (0: never)"),
+    Rule("backend.fog_condense_ratio", positive, "a multiple of the fog's start alpha > 0"),
     Rule("backend.mask_init_share", fraction, "a share of the views in [0, 1] (0: off)"),
     Rule("backend.mask_init_dilate", at_least(0), "an integer >= 0 (grid cells)"),
     Rule("backend.mask_init_grow_below", non_negative, "a number of whole fruit >= 0 (0: every part grows)"),

@@ -119,6 +119,8 @@ CONFIG_CASES = [
     (["backend=nerf", "backend.lr_grid=0"], "backend.lr_grid"),
     (["backend=nerf", "backend.sfm_init_alpha=1"], "backend.sfm_init_alpha"),
     (["backend=nerf", "backend.init_alpha_unseeded=0"], "backend.init_alpha_unseeded"),
+    (["backend=nerf", "backend.fog_condense_at=1"], "backend.fog_condense_at"),
+    (["backend=nerf", "backend.fog_condense_ratio=0"], "backend.fog_condense_ratio"),
     (["backend.lr.means=0"], "backend.lr.means"),
     (["backend.lr.fruit=-0.01"], "backend.lr.fruit"),
     (["backend.densify.max_gaussians=0"], "backend.densify.max_gaussians"),

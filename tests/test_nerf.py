@@ -118,8 +118,9 @@ def test_fixed_seed_reproduces_a_short_run(capture):
 
 def test_an_interrupted_and_resumed_fit_equals_an_uninterrupted_one(capture, tmp_path):
     """Ctrl-C at step 37 leaves a checkpoint; resuming from it gives the very parameters, optimizer moments and
-    occupancy of a fit never interrupted (the ray batches and sample jitter continue where they stopped)."""
-    cfg = dataclasses.replace(TINY, steps=80, occupancy_warmup=30, occupancy_every=10)
+    occupancy of a fit never interrupted (the ray batches and sample jitter continue where they stopped). The
+    capture has no SfM points, so the density starts as fog and condenses at step 48, after the interruption."""
+    cfg = dataclasses.replace(TINY, steps=80, occupancy_warmup=30, occupancy_every=10, fog_condense_at=0.6)
     whole, resumed, rec = interrupted_and_resumed(lambda: NerfBackend(cfg), capture, 37, tmp_path / "partial.pt")
     assert len(rec.values["train/loss"]) == 80 - 38 and resumed.step == 80
     a, b = whole.state_dict(training=True), resumed.state_dict(training=True)
@@ -177,6 +178,49 @@ def test_a_fog_start_says_how_few_sfm_points_lie_on_the_tree(capture):
     assert alpha == TINY.init_alpha and not said
     alpha, said = start(dataclasses.replace(TINY, sfm_init_alpha=0.0))
     assert alpha == TINY.init_alpha_unseeded and not said
+
+
+def test_condensing_the_fog_empties_what_is_still_fog_and_keeps_what_grew():
+    """Vertices under the kept alpha (a sample step's) go to the empty alpha; denser ones keep their value."""
+    cfg = dataclasses.replace(TINY, init_alpha=1e-2)  # a fog start: raw 0 is the fog's alpha
+    field = NerfField(cfg, torch.full((3,), -1.0), torch.full((3,), 1.0))
+    table = field.density.table.view(32, 32, 32)
+    with torch.no_grad():
+        table[:4] = 3.0  # grown out of the fog
+        table[4:8] = -1.0  # thinned below it
+    before = field.density.table.detach().clone()
+
+    def alpha() -> torch.Tensor:
+        return -torch.expm1(-F.softplus(field.density.table[:, 0] + field.density_shift) / field.cell
+                            * field.sample_step)
+
+    assert float(alpha().view(32, 32, 32)[10:].mean()) == pytest.approx(1e-2, rel=1e-3)
+    assert field.condense_fog(2e-2, 1e-4) == 4 * 32 * 32
+    after = alpha().detach().view(32, 32, 32)
+    assert torch.equal(field.density.table.view(32, 32, 32)[:4], before.view(32, 32, 32)[:4])
+    torch.testing.assert_close(after[4:], torch.full_like(after[4:], 1e-4), rtol=1e-3, atol=0)
+
+
+def test_a_fog_start_condenses_once_at_fog_condense_at_and_a_seeded_start_never(capture, monkeypatch):
+    """The fog is condensed at step fog_condense_at × steps, to the seeded start's near-empty alpha, once; a start
+    from SfM points is never condensed."""
+    calls = []
+    original = NerfField.condense_fog
+
+    def spy(self, keep_alpha, empty_alpha):
+        calls.append((backend.step, keep_alpha, empty_alpha))
+        return original(self, keep_alpha, empty_alpha)
+
+    monkeypatch.setattr(NerfField, "condense_fog", spy)
+    cfg = dataclasses.replace(TINY, steps=40, fog_condense_at=0.5)
+    backend = NerfBackend(cfg)
+    fit(backend, capture, progress=False)  # no SfM points: fog
+    assert calls == [(20, 2 * TINY.init_alpha_unseeded, TINY.init_alpha)]
+    calls.clear()
+    tree = np.random.default_rng(0).uniform(capture.roi.lo, capture.roi.hi, (50, 3))
+    backend = NerfBackend(dataclasses.replace(cfg, sfm_init_min_points=10))
+    fit(backend, dataclasses.replace(capture, points=tree), progress=False)
+    assert backend.cfg.init_alpha == TINY.init_alpha and calls == []
 
 
 def test_fruit_view_vertices_start_solid_with_their_neighbours_within_mask_init_dilate(capture):

@@ -50,6 +50,15 @@ class NerfConfig(FitConfig):
     # growing the small ones left them at 0.991 and 0.949
     mask_init_grow_below: float = 1.0
     sfm_init_min_points: int = 1000  # fewer SfM points inside the ROI (all on the ground, say): start from fog instead
+    # A fog start condenses once, after this share of the fit (0: never): vertices whose alpha per sample step is
+    # still under fog_condense_ratio times the fog's start are emptied to init_alpha, the seeded start's near-empty.
+    # Left alone the fog stays where it began (median vertex 0.92 of its start on the lemon photos) and every ray
+    # shades it, so a step costs 2-3x a seeded one; by a quarter of the fit what the photos need has grown out of
+    # it (15-18 % of the vertices), and the rest of the fit runs as from a seeded start: the photo lemon, plum and
+    # apple count 0.992, 0.980, 0.989 (0.989, 0.981, 0.984 without) in 0.75x, 0.71x, 0.94x the fit
+    # (experiments/results/photos_sfm.md, "The fog start condensed")
+    fog_condense_at: float = 0.25
+    fog_condense_ratio: float = 2.0
     samples_per_ray: int = 96  # stratified samples between the ray's box entry and exit
     rays_per_step: int = 2048  # at least, and steps too: larger views get more of both (ray_passes)
     steps: int = 1200

@@ -112,6 +112,16 @@ class NerfField(nn.Module, Field):
         self.density.table[hit.reshape(-1) > 0, 0] = raw
         return int(hit.sum())
 
+    @torch.no_grad()
+    def condense_fog(self, keep_alpha: float, empty_alpha: float) -> int:
+        """Set every density vertex whose alpha per sample step is below `keep_alpha` to `empty_alpha`; returns the
+        number of vertices kept."""
+        raw = self.density.table[:, 0]
+        alpha = -torch.expm1(-F.softplus(raw + self.density_shift) / self.cell * self.sample_step)
+        fog = alpha < keep_alpha
+        raw[fog] = math.log(math.expm1(-math.log(1 - empty_alpha) / self.sample_step * self.cell)) - self.density_shift
+        return int((~fog).sum())
+
     # --- point queries -------------------------------------------------------------------------
     def normalise(self, points: torch.Tensor) -> torch.Tensor:
         return (points - self.box_lo) / (self.box_hi - self.box_lo) * 2 - 1

@@ -7,6 +7,7 @@ The model frame puts the ROI's centre at the origin and its largest half-extent 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 import warnings
@@ -25,6 +26,8 @@ from fruitsplat.backends.relevance import fruit_grid_points, fruit_model_radius,
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
+
+log = logging.getLogger(__name__)
 
 
 def fog_start_reason(capture: Capture) -> str:
@@ -53,6 +56,7 @@ class NerfBackend(Backend):
         self.nerf: NerfField | None = None
         self.occupancy: torch.Tensor | None = None
         self.optimizer: torch.optim.Optimizer | None = None
+        self.fog_empty_alpha: float | None = None  # set where the density starts as fog: see cfg.fog_condense_at
 
     # --- set-up --------------------------------------------------------------------------------
     def plan(self, cameras: Cameras) -> NerfConfig:
@@ -65,7 +69,9 @@ class NerfBackend(Backend):
                               "keep one stage with downscale 1 and crop 0")
         seeded = (cfg.sfm_init_alpha > 0 and capture.points is not None
                   and int(capture.roi.contains(capture.points).sum()) >= cfg.sfm_init_min_points)
+        self.fog_empty_alpha = None
         if not seeded:  # nothing marks where matter is: start from fog (the saved config keeps the choice)
+            self.fog_empty_alpha = cfg.init_alpha  # what the fog left at fog_condense_at becomes
             self.cfg = cfg = dataclasses.replace(cfg, init_alpha=cfg.init_alpha_unseeded)
             if cfg.sfm_init_alpha > 0:
                 warnings.warn(f"nerf: {fog_start_reason(capture)}, fewer than backend.sfm_init_min_points="
@@ -131,6 +137,11 @@ class NerfBackend(Backend):
     # --- training ------------------------------------------------------------------------------
     def train_step(self, step: int, stage: ScheduleStage, generator: torch.Generator) -> dict[str, float]:
         cfg, f = self.cfg, self.nerf
+        fog = self.fog_empty_alpha is not None and cfg.fog_condense_at > 0
+        if fog and step == int(cfg.fog_condense_at * cfg.steps):
+            kept = f.condense_fog(cfg.fog_condense_ratio * cfg.init_alpha, self.fog_empty_alpha)
+            log.info("nerf: the fog start condensed at step %d: %.1f %% of the density vertices kept", step,
+                     100 * kept / len(f.density.table))
         if step >= cfg.occupancy_warmup and (step - cfg.occupancy_warmup) % cfg.occupancy_every == 0:
             with record_function("fs/occupancy"):
                 self.occupancy = f.occupancy_grid()
@@ -198,7 +209,7 @@ class NerfBackend(Backend):
 
     # --- checkpoints ---------------------------------------------------------------------------
     def state_dict(self, training: bool) -> dict:
-        state = {"field": self.nerf.state_dict(), "occupancy": self.occupancy}
+        state = {"field": self.nerf.state_dict(), "occupancy": self.occupancy, "fog_empty_alpha": self.fog_empty_alpha}
         if training:
             state["optimizer"] = self.optimizer.state_dict()
         return state
@@ -208,6 +219,7 @@ class NerfBackend(Backend):
         self.nerf = NerfField(self.cfg, fields["box_lo"].cpu(), fields["box_hi"].cpu()).to(self.device)
         self.nerf.load_state_dict(fields)
         self.occupancy = state["occupancy"]
+        self.fog_empty_alpha = state.get("fog_empty_alpha")
         if training:
             self.optimizer = self._optimizer()
             self.optimizer.load_state_dict(state["optimizer"])
