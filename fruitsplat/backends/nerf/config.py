@@ -53,11 +53,12 @@ class NerfConfig(FitConfig):
     # A fog start condenses once, after this share of the fit (0: never): vertices whose alpha per sample step is
     # still under fog_condense_ratio times the fog's start are emptied to init_alpha, the seeded start's near-empty.
     # Left alone the fog stays where it began (median vertex 0.92 of its start on the lemon photos) and every ray
-    # shades it, so a step costs 2-3x a seeded one; by a quarter of the fit what the photos need has grown out of
-    # it (15-18 % of the vertices), and the rest of the fit runs as from a seeded start: the photo lemon, plum and
-    # apple count 0.992, 0.980, 0.989 (0.989, 0.981, 0.984 without) in 0.75x, 0.71x, 0.94x the fit
-    # (experiments/results/photos_sfm.md, "The fog start condensed")
-    fog_condense_at: float = 0.25
+    # shades it, so a step costs 2-3x a seeded one; by an eighth of the fit what the photos need has grown out of
+    # it (14-17 % of the vertices), and the rest of the fit runs as from a seeded start: the photo lemon, plum and
+    # apple count 0.994, 0.979, 0.993 (0.989, 0.981, 0.984 without) in 0.68x, 0.61x, 0.91x the fit; a quarter
+    # counted 0.992, 0.980, 0.989 in 0.75x, 0.71x, 0.94x (experiments/results/photos_sfm.md, "The fog start
+    # condensed" and "Condensing at an eighth of the fit")
+    fog_condense_at: float = 0.125
     fog_condense_ratio: float = 2.0
     samples_per_ray: int = 96  # stratified samples between the ray's box entry and exit
     rays_per_step: int = 2048  # at least, and steps too: larger views get more of both (ray_passes)
