@@ -108,8 +108,7 @@ class NerfField(nn.Module, Field):
         if dilate > 0:
             grow = hit if grow_below <= 0 else small_parts(hit > 0, grow_below).to(hit)
             hit = torch.maximum(hit, F.max_pool3d(grow[None, None], 2 * dilate + 1, stride=1, padding=dilate)[0, 0])
-        raw = math.log(math.expm1(-math.log(1 - alpha) / self.sample_step * self.cell)) - self.density_shift
-        self.density.table[hit.reshape(-1) > 0, 0] = raw
+        self.density.table[hit.reshape(-1) > 0, 0] = self.raw_density(alpha)
         return int(hit.sum())
 
     @torch.no_grad()
@@ -119,8 +118,12 @@ class NerfField(nn.Module, Field):
         raw = self.density.table[:, 0]
         alpha = -torch.expm1(-F.softplus(raw + self.density_shift) / self.cell * self.sample_step)
         fog = alpha < keep_alpha
-        raw[fog] = math.log(math.expm1(-math.log(1 - empty_alpha) / self.sample_step * self.cell)) - self.density_shift
+        raw[fog] = self.raw_density(empty_alpha)
         return int((~fog).sum())
+
+    def raw_density(self, alpha: float) -> float:
+        """The density grid's raw value at which one training sample step has this alpha."""
+        return math.log(math.expm1(-math.log(1 - alpha) / self.sample_step * self.cell)) - self.density_shift
 
     # --- point queries -------------------------------------------------------------------------
     def normalise(self, points: torch.Tensor) -> torch.Tensor:

@@ -69,9 +69,8 @@ class NerfBackend(Backend):
                               "keep one stage with downscale 1 and crop 0")
         seeded = (cfg.sfm_init_alpha > 0 and capture.points is not None
                   and int(capture.roi.contains(capture.points).sum()) >= cfg.sfm_init_min_points)
-        self.fog_empty_alpha = None
+        self.fog_empty_alpha = None if seeded else cfg.init_alpha  # what the fog left at fog_condense_at becomes
         if not seeded:  # nothing marks where matter is: start from fog (the saved config keeps the choice)
-            self.fog_empty_alpha = cfg.init_alpha  # what the fog left at fog_condense_at becomes
             self.cfg = cfg = dataclasses.replace(cfg, init_alpha=cfg.init_alpha_unseeded)
             if cfg.sfm_init_alpha > 0:
                 warnings.warn(f"nerf: {fog_start_reason(capture)}, fewer than backend.sfm_init_min_points="
