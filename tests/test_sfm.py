@@ -56,9 +56,19 @@ def test_sfm_fails_loudly_when_too_few_images_register(tmp_path):
     rng = np.random.default_rng(0)
     for i in range(4):  # unrelated noise images share no geometry
         write_image(tmp_path / "images" / f"noise_{i}.png", rng.random((120, 160, 3)))
-    with pytest.raises(SfMError, match=r"registered \d+ of 4 images"):
+    with pytest.raises(SfMError, match=r"registered \d+ of 4 images") as failed:
         run_sfm(tmp_path, SfMOptions(max_num_features=500))
     assert not (tmp_path / "transforms.json").exists()
+    # the advice names what was not tried: exhaustive matching was, more features were not
+    assert "max_num_features=8192" in str(failed.value) and "matcher=exhaustive" not in str(failed.value)
+
+
+def test_the_registration_advice_names_only_settings_not_yet_tried():
+    from fruitsplat.io.sfm import Matcher, registration_advice
+
+    assert "matcher=exhaustive" in registration_advice(SfMOptions(matcher=Matcher.sequential))
+    assert "max_num_features" not in registration_advice(SfMOptions(max_num_features=8192))
+    assert registration_advice(SfMOptions(max_num_features=8192)) == "Try more overlap between photos."
 
 
 def test_a_failed_sfm_keeps_its_matches_for_a_rerun_but_not_for_changed_photos(tmp_path, caplog):

@@ -35,6 +35,9 @@ MATCHED = "matched.json"  # in .sfm_work: written once features and matches are 
 EXTRACT_BATCH = 10  # images
 MATCH_BATCH = 300  # image pairs
 PROGRESS_MIN_IMAGES = 20  # fewer images take seconds: no progress bars
+# the feature count the error advises when too few photos register: on the seed-2 pear photos, where 4,096 registered
+# 13 of 100, it registered 100 at twice the SfM time (experiments/results/photos_sfm.md)
+MANY_FEATURES = 8192
 
 
 class Matcher(str, Enum):
@@ -52,7 +55,9 @@ class SfMOptions:
     single_camera: bool = True  # one camera for all photos (one device, fixed zoom)
     intrinsics: Optional[List[float]] = None  # known [fx, fy, cx, cy] in pixels: PINHOLE, kept fixed
     max_image_size: int = 1600  # pixels; larger images are downscaled for feature extraction
-    max_num_features: int = 4096  # per image: 98-100 of 100 photo-like shots registered, 6.5 min in all
+    # per image: 99-100 of 100 photo-like shots of four trees registered, 6.5-8.5 min in all; the seed-2 pear's
+    # crown needed MANY_FEATURES
+    max_num_features: int = 4096
     min_registered_fraction: float = 0.8  # fail below this fraction of registered images
     # COLMAP registers a new image when its pose has this many 2D-3D inliers at this share of its matches
     # (COLMAP: 30 and 0.25). Foliage repeats itself, so true matches are a small share: on 100 photo-like lemon
@@ -247,6 +252,17 @@ def mapping_options(opts: SfMOptions):
     return mapping
 
 
+def registration_advice(opts: SfMOptions) -> str:
+    """What to try when too few photos register, for the settings that were used."""
+    tries = ["more overlap between photos"]
+    if Matcher(opts.matcher) is not Matcher.exhaustive:
+        tries.append("data.sfm.matcher=exhaustive")
+    if opts.max_num_features < MANY_FEATURES:
+        tries.append(f"data.sfm.max_num_features={MANY_FEATURES} (foliage repeats itself: more features keep more "
+                     "true matches)")
+    return "Try " + ", ".join(tries[:-1]) + (" or " if len(tries) > 1 else "") + tries[-1] + "."
+
+
 def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     """Reconstruct camera poses for `folder/images/` and write the dataset files next to them."""
     import pycolmap
@@ -283,8 +299,7 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
         raise SfMError(
             f"{root}: SfM registered {n_registered} of {len(names)} images in its largest model "
             f"({len(models)} models), below data.sfm.min_registered_fraction={opts.min_registered_fraction} "
-            f"(needs {int(np.ceil(needed))}). More overlap between photos, more texture, or "
-            "data.sfm.matcher=exhaustive usually help."
+            f"(needs {int(np.ceil(needed))}). {registration_advice(opts)}"
         )
     rec = max(models.values(), key=lambda m: m.num_reg_images())
     full = {rec.image(i).camera_id: copies.full_sizes[rec.image(i).name] for i in rec.reg_image_ids()}
