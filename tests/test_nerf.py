@@ -191,8 +191,7 @@ def test_condensing_the_fog_empties_what_is_still_fog_and_keeps_what_grew():
     before = field.density.table.detach().clone()
 
     def alpha() -> torch.Tensor:
-        return -torch.expm1(-F.softplus(field.density.table[:, 0] + field.density_shift) / field.cell
-                            * field.sample_step)
+        return -torch.expm1(-field.sigma_of_raw(field.density.table[:, 0]) * field.sample_step)
 
     assert float(alpha().view(32, 32, 32)[10:].mean()) == pytest.approx(1e-2, rel=1e-3)
     assert field.condense_fog(2e-2, 1e-4) == 4 * 32 * 32

@@ -116,13 +116,17 @@ class NerfField(nn.Module, Field):
         """Set every density vertex whose alpha per sample step is below `keep_alpha` to `empty_alpha`; returns the
         number of vertices kept."""
         raw = self.density.table[:, 0]
-        alpha = -torch.expm1(-F.softplus(raw + self.density_shift) / self.cell * self.sample_step)
+        alpha = -torch.expm1(-self.sigma_of_raw(raw) * self.sample_step)
         fog = alpha < keep_alpha
         raw[fog] = self.raw_density(empty_alpha)
         return int((~fog).sum())
 
+    def sigma_of_raw(self, raw: torch.Tensor) -> torch.Tensor:
+        """Raw density grid values (any shape) -> density per model-frame length unit."""
+        return F.softplus(raw + self.density_shift) / self.cell
+
     def raw_density(self, alpha: float) -> float:
-        """The density grid's raw value at which one training sample step has this alpha."""
+        """The density grid's raw value at which one training sample step has this alpha (sigma_of_raw's inverse)."""
         return math.log(math.expm1(-math.log(1 - alpha) / self.sample_step * self.cell)) - self.density_shift
 
     # --- point queries -------------------------------------------------------------------------
@@ -140,7 +144,7 @@ class NerfField(nn.Module, Field):
 
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         """x: normalised points (M, 3) -> density (M,) per model-frame length unit."""
-        return F.softplus(self.density(x)[:, 0] + self.density_shift) / self.cell
+        return self.sigma_of_raw(self.density(x)[:, 0])
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised points (M, 3) -> colour features (M, 3 [+ C]): base colour logits [+ feature grid]."""
@@ -163,7 +167,7 @@ class NerfField(nn.Module, Field):
         key = (self.density.table._version, min_density)
         if self._support[0] != key:
             raw_max = F.max_pool3d(self.density.as_volume()[None], 2, stride=1)[0, 0]
-            sigma_max = F.softplus(raw_max + self.density_shift) / self.cell
+            sigma_max = self.sigma_of_raw(raw_max)
             self._support = (key, sigma_max * (1 + BOUND_SLACK) >= min_density)
         return self._support[1]
 
@@ -349,7 +353,7 @@ class NerfField(nn.Module, Field):
         """(R, R, R) bool: cells where one cell-long step through the densest point has alpha above
         cfg.occupancy_threshold, dilated one cell so surfaces can still grow outwards."""
         cfg = self.cfg
-        sigma = F.softplus(self.density.as_volume() + self.density_shift) / self.cell  # (1, D, D, D)
+        sigma = self.sigma_of_raw(self.density.as_volume())  # (1, D, D, D)
         pooled = F.adaptive_max_pool3d(sigma[None], cfg.occupancy_res)[0, 0]
         occ = 1 - torch.exp(-pooled * self.cell) > cfg.occupancy_threshold
         return F.max_pool3d(occ[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
