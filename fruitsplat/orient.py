@@ -12,7 +12,9 @@ one from the data alone and keeps it as a `Similarity`, so outputs still go back
 - Origin: the point the optical axes converge on. Unit: the median camera distance to it. x: toward
   the first camera, so the frame of a rotated, scaled and shifted copy of a dataset is the same frame.
 - ROI: the space that (nearly) every view sees, cut at the ground. A photographer frames the tree, so
-  the tree is inside every view while neighbours and the ground's far parts are not.
+  the tree is inside every view while neighbours and the ground's far parts are not. A crown taller or wider
+  than that space is cut where fewer views see it; once the fruit are counted, each face that counted fruit
+  press against moves out to the box the fit modelled (`grow_to_fruit`).
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ class FrameOptions:
     roi_ground_clearance: float = 0.04  # the ROI starts this far above the ground (fraction of the camera distance):
     # fallen fruit lie on the ground
     roi_cut_density: float = 0.5  # warn when the sparse points just outside an ROI face are this dense relative to inside
+    roi_follows_fruit: bool = True  # the faces of the ROI found here that counted fruit press against move out
     seed: int = 0
 
 
@@ -170,6 +173,42 @@ def visible_fraction(cameras: Cameras, points: np.ndarray) -> np.ndarray:
     return seen / max(len(cameras), 1)
 
 
+def roi_floor(cameras: Cameras, ground_height: float | None, opts: FrameOptions | None = None) -> float | None:
+    """The canonical z below which no ROI reaches: `roi_ground_clearance` above the ground (fallen fruit lie
+    on it), or None without a ground plane."""
+    opts = opts or FrameOptions()
+    if ground_height is None:
+        return None
+    return ground_height + opts.roi_ground_clearance * float(np.median(np.linalg.norm(cameras.centres, axis=1)))
+
+
+FACES = ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")  # ROI.to_list() order
+
+
+def pressed_faces(roi: ROI, centres: np.ndarray, radius: float) -> dict[str, int]:
+    """Face name -> how many fruit centres (M, 3) lie within `radius` of it or past it: fruit that cross the face."""
+    c = np.asarray(centres, float).reshape(-1, 3)
+    lo, hi = np.asarray(roi.lo), np.asarray(roi.hi)
+    near = np.concatenate([c - lo < radius, hi - c < radius], axis=1)  # (M, 6) in FACES order
+    return {face: int(n) for face, n in zip(FACES, near.sum(0)) if n}
+
+
+def grow_to_fruit(roi: ROI, centres: np.ndarray, radius: float, room: ROI) -> tuple[ROI, dict[str, int]]:
+    """An ROI found from the views, moved out to `room`'s face (the box the fit modelled, in the same frame) at
+    each face that counted fruit (centres (M, 3)) press against, since the crown goes on past a face that fruit
+    cross; with the faces that moved and how many fruit pressed on each."""
+    pressed = pressed_faces(roi, centres, radius)
+    bounds = np.array(roi.to_list())
+    room_bounds = np.array(room.to_list())
+    moved = {}
+    for i, face in enumerate(FACES):
+        further = room_bounds[i] < bounds[i] if i < 3 else room_bounds[i] > bounds[i]
+        if face in pressed and further:
+            bounds[i] = room_bounds[i]
+            moved[face] = pressed[face]
+    return ROI.from_list(bounds.tolist()), moved
+
+
 def crown_roi(cameras: Cameras, ground_height: float | None, opts: FrameOptions | None = None) -> ROI:
     """The ROI in the canonical frame: the box of the space inside the images of `roi_visible_fraction`
     of the views, from `roi_ground_clearance` above the ground (when one was found) upward."""
@@ -184,8 +223,9 @@ def crown_roi(cameras: Cameras, ground_height: float | None, opts: FrameOptions 
                          "the cameras do not look at one common region (set data.roi)")
     cell = axis[1] - axis[0]
     lo, hi = inside.min(0) - cell / 2, inside.max(0) + cell / 2
-    if ground_height is not None:
-        lo[2] = max(lo[2], ground_height + opts.roi_ground_clearance * reach)
+    floor = roi_floor(cameras, ground_height, opts)
+    if floor is not None:
+        lo[2] = max(lo[2], floor)
     if not np.all(hi > lo):
         raise ValueError("the region every view sees lies below the ground; set data.roi")
     return ROI(tuple(lo), tuple(hi))

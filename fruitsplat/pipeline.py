@@ -14,13 +14,13 @@ import platform
 import resource
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fruitsplat.capture import Capture
+from fruitsplat.capture import ROI, Capture
 from fruitsplat.count import CountResult, count_fruit
 from fruitsplat.errors import ConfigError
 from fruitsplat.count.colours import cluster_colours
@@ -172,8 +172,6 @@ def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, pro
     an interrupted fit resumes from its last checkpoint. Held-out views are judged against `eval_masks`
     (N, H, W) when given (the dataset's own masks, while training uses a segmenter's).
     Returns (backend, held-out metrics, reused)."""
-    from dataclasses import replace
-
     from fruitsplat.backends import make_backend
 
     backend = make_backend(conf.backend, conf.device)
@@ -253,8 +251,6 @@ def size_stage(backend, capture: Capture, conf) -> FruitSize:
 
 def working_lengths(cfg, names: tuple[str, ...], to_input) -> object:
     """A config whose absolute lengths `names` (input-frame units, 0: derived) are converted to working units."""
-    from dataclasses import replace
-
     return replace(cfg, **{k: getattr(cfg, k) / to_input.scale for k in names if getattr(cfg, k)})
 
 
@@ -272,6 +268,44 @@ def export_stage(backend, capture: Capture, conf, size: FruitSize) -> tuple[Frui
 def count_stage(cloud: FruitCloud, capture: Capture, conf, size: FruitSize) -> CountResult:
     count = working_lengths(conf.count, ("outlier_radius", "dbscan_eps", "merge_distance"), capture.to_input)
     return count_fruit(cloud, conf.fruit, count, radius=size.radius, views=instance_views(capture, conf.count))
+
+
+def roi_to_fruit(capture: Capture, conf, backend, count: CountResult, size: FruitSize) -> Capture:
+    """The capture with its ROI moved out to the box the fit modelled at each face that counted fruit press
+    against (orient.grow_to_fruit), where the ROI was found from the views (no data.roi, no scene.json) and
+    data.frame.roi_follows_fruit; the capture itself where no face moved. Faces go no lower than the ground's
+    clearance, and not down at all without a ground plane."""
+    from fruitsplat.orient import grow_to_fruit
+
+    frame = getattr(conf.data, "frame", None)
+    if "roi" in capture.source or frame is None or not frame.roi_follows_fruit or not len(count.centres):
+        return capture
+    room = backend.modelled_roi(capture.roi)
+    floor = (capture.source.get("frame") or {}).get("roi_floor")
+    bottom = capture.roi.lo[2] if floor is None else min(capture.roi.lo[2], max(room.lo[2], floor))
+    room = ROI((room.lo[0], room.lo[1], bottom), room.hi)
+    roi, moved = grow_to_fruit(capture.roi, count.centres, size.radius, room)
+    if not moved:
+        return capture
+    faces = ", ".join(f"{face} ({n})" for face, n in moved.items())
+    warnings.warn(f"roi: counted fruit press against faces of the ROI found from the views, so the crown goes on "
+                  f"past them; moved them out to the box the fit modelled: {faces} (fruit pressing on each). "
+                  "data.frame.roi_follows_fruit=false keeps the ROI as found", stacklevel=2)
+    return replace(capture, roi=roi, source={**capture.source, "roi_moved": moved})
+
+
+def warn_fruit_at_moved_faces(capture: Capture, count: CountResult, size: FruitSize) -> None:
+    """A warning where fruit still press against a face moved out by roi_to_fruit: the crown reaches past the box
+    the fit modelled, which only a larger data.roi brings in."""
+    from fruitsplat.orient import pressed_faces
+
+    still = {f: n for f, n in pressed_faces(capture.roi, count.centres, size.radius).items()
+             if f in capture.source.get("roi_moved", {})}
+    if still:
+        faces = ", ".join(f"{face} ({n})" for face, n in still.items())
+        warnings.warn(f"roi: counted fruit press against the faces of the box the fit modelled too: {faces}; the "
+                      "crown reaches past what was fitted: set data.roi (input frame) around the whole tree",
+                      stacklevel=2)
 
 
 def instance_views(capture: Capture, count) -> InstanceViews | None:
@@ -502,6 +536,12 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
     size = timed("size", size_stage, backend, capture, conf)
     cloud, stats = timed("export", export_stage, backend, capture, conf, size)
     count = timed("count", count_stage, cloud, capture, conf, size)
+    grown = timed("count", roi_to_fruit, capture, conf, backend, count, size)
+    if grown is not capture:  # the fruit the ROI cut are in the field: export and count them too
+        capture = grown
+        cloud, stats = timed("export", export_stage, backend, capture, conf, size)
+        count = timed("count", count_stage, cloud, capture, conf, size)
+        timed("count", warn_fruit_at_moved_faces, capture, count, size)
     if size.source == "masks+depth":
         timed("size", cross_check_size, cloud, conf, size)
     metrics = timed("evaluate", evaluate_stage, count, capture, conf)

@@ -8,7 +8,9 @@ from scipy.spatial.transform import Rotation
 
 from fruitsplat.capture import Cameras
 from fruitsplat.frames import Similarity, look_at_c2w
-from fruitsplat.orient import FrameOptions, crown_roi, orient, place, roi_cut_report, visible_fraction
+from fruitsplat.capture import ROI
+from fruitsplat.orient import (FrameOptions, crown_roi, grow_to_fruit, orient, place, pressed_faces, roi_cut_report,
+                               visible_fraction)
 from scenes import ring_cameras
 
 TREE = np.array([0.0, 0.0, 1.0])  # crown centre, 1.2 m above the ground at z = 0
@@ -102,3 +104,20 @@ def test_visible_fraction_counts_the_views_whose_image_holds_a_point():
     far_behind = -10 * cams.forward[0] + cams.centres[0]
     frac = visible_fraction(cams, np.stack([TREE, far_behind]))
     assert frac[0] == 1.0 and frac[1] < 1.0
+
+
+def test_only_the_faces_fruit_press_against_move_out_and_only_as_far_as_the_modelled_box():
+    roi, room = ROI((-1, -1, 0), (1, 1, 2)), ROI((-1.5, -1.5, -0.5), (1.5, 1.5, 2.5))
+    r = 0.1
+    centres = np.array([[0.0, 0.0, 1.95],  # crosses zmax
+                        [0.0, 0.0, 2.05],  # its centre already past zmax (a sphere fit of a cut fruit)
+                        [-0.95, 0.0, 1.0],  # crosses xmin
+                        [0.0, 0.85, 1.0],  # 1.5 radii inside ymax: whole inside
+                        [0.0, 0.0, 1.0]])
+    assert pressed_faces(roi, centres, r) == {"zmax": 2, "xmin": 1}
+    grown, moved = grow_to_fruit(roi, centres, r, room)
+    assert moved == {"zmax": 2, "xmin": 1}
+    assert grown.to_list() == [-1.5, -1, 0, 1, 1, 2.5]
+    # a face the room does not reach past stays, and says so by not being listed
+    same, moved = grow_to_fruit(roi, centres, r, ROI((-1, -1.5, -0.5), (1.5, 1.5, 2.0)))
+    assert same == roi and moved == {}

@@ -268,3 +268,37 @@ def test_count_does_not_depend_on_the_frame_the_dataset_comes_in(first_run):
     # read back from the run's files in the original frame, the causes are the run's own
     assert scored["diagnosis"]["missed"] == large["diagnosis"]["missed"]
     assert scored["diagnosis"]["false"] == large["diagnosis"]["false"]
+
+
+def test_an_roi_found_from_the_views_grows_where_fruit_press_on_it_but_a_given_one_never():
+    """roi_to_fruit: a face that counted fruit cross moves out to the NeRF's modelled box (1.2x sideways and up,
+    half an ROI height down), never below the ground's clearance, and not down at all without a ground plane."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from fruitsplat.backends.nerf import NerfBackend
+    from fruitsplat.orient import FrameOptions
+    from fruitsplat.pipeline import roi_to_fruit, warn_fruit_at_moved_faces
+    from fruitsplat.size import FruitSize
+    from scenes import small_capture
+
+    found = replace(small_capture(), source={"frame": {"roi_floor": -0.2}})  # ROI (-1, -1, 0) .. (1, 1, 1.5)
+    conf = SimpleNamespace(data=SimpleNamespace(frame=FrameOptions()))
+    backend = NerfBackend()
+    count = SimpleNamespace(centres=np.array([[0.0, 0.0, 1.45], [0.2, 0.0, 0.05], [0.0, 0.0, 0.7]]))
+    size = FruitSize(0.1, "fruit.radius")
+    with pytest.warns(UserWarning, match=r"zmin \(1\), zmax \(1\)"):
+        grown = roi_to_fruit(found, conf, backend, count, size)
+    assert grown.roi.to_list() == pytest.approx([-1, -1, -0.2, 1, 1, 1.65])
+    assert grown.source["roi_moved"] == {"zmin": 1, "zmax": 1}
+    with pytest.warns(UserWarning, match=r"zmax \(1\).*set data.roi"):  # fruit at the modelled box's face too
+        warn_fruit_at_moved_faces(grown, SimpleNamespace(centres=np.array([[0.0, 0.0, 1.6]])), size)
+    with pytest.warns(UserWarning):
+        no_ground = roi_to_fruit(replace(found, source={"frame": {"roi_floor": None}}), conf, backend, count, size)
+    assert no_ground.roi.to_list() == pytest.approx([-1, -1, 0, 1, 1, 1.65])
+    given = replace(found, source={"roi": "scene.json"})
+    assert roi_to_fruit(given, conf, backend, count, size) is given
+    off = SimpleNamespace(data=SimpleNamespace(frame=FrameOptions(roi_follows_fruit=False)))
+    assert roi_to_fruit(found, off, backend, count, size) is found
+    inside = SimpleNamespace(centres=np.array([[0.0, 0.0, 0.7]]))
+    assert roi_to_fruit(found, conf, backend, inside, size) is found

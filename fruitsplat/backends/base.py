@@ -226,6 +226,11 @@ class Backend(ABC):
         return []
 
     # --- shared ------------------------------------------------------------------------------------
+    def modelled_roi(self, roi: ROI) -> ROI:
+        """The box this backend models around `roi`, the ROI it was fitted on (in roi's frame): past the ROI's
+        faces its field still holds what the views showed. The ROI itself unless a backend says more."""
+        return roi
+
     def evaluate(self, capture: Capture, limit: int | None = None) -> dict[str, float]:
         """Mean PSNR and fruit-mask IoU over (up to `limit`) views of a capture in the input world frame."""
         return evaluate_views(self.render, capture, limit)

@@ -23,7 +23,7 @@ from fruitsplat.capture import (ROI, Cameras, Capture, FruitSpec, Truth, estimat
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.errors import DatasetError
 from fruitsplat.frames import Similarity, check_rigid, opencv_to_opengl_c2w, opengl_to_opencv_c2w
-from fruitsplat.orient import FrameMode, FrameOptions, place
+from fruitsplat.orient import FrameMode, FrameOptions, place, roi_floor
 from fruitsplat.io.resolution import AUTO, ResolutionOptions, fitted_size, parse_resolution, working_long_side
 from fruitsplat.io.images import (
     MASK_SUFFIXES,
@@ -382,7 +382,8 @@ def place_capture(capture: Capture, frame: FrameOptions, roi_camera_fraction: fl
         roi = capture.roi.transformed(orientation.to_canonical)
     placed = capture.transformed(orientation.to_canonical)
     placed.roi = roi
-    placed.source = {**capture.source, "frame": orientation.summary()}
+    floor = roi_floor(placed.cameras, orientation.ground_height, frame)  # how far down the ROI may grow to fruit
+    placed.source = {**capture.source, "frame": {**orientation.summary(), "roi_floor": floor}}
     return placed
 
 

@@ -202,6 +202,10 @@ class NerfBackend(Backend):
                 "depth": z.reshape(h, w) / self.to_model.scale, "alpha": out["alpha"].reshape(h, w)}
 
     # --- the Field the exporter samples --------------------------------------------------------
+    def modelled_roi(self, roi: ROI) -> ROI:
+        """The density grid's box: the ROI grown by box_scale sideways and box_below down."""
+        return ROI(*modelled_box(roi, self.cfg.box_scale, self.cfg.box_below))
+
     def field(self, capture: Capture) -> tuple[NerfField, ROI, Similarity]:
         to_model = working_to_model(self.to_model, capture)
         return self.nerf, capture.roi.transformed(to_model), to_model.inverse()

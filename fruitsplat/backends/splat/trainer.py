@@ -251,6 +251,10 @@ class SplatBackend(Backend):
         return SplatField(g.means.detach(), g.params["quats"].detach(), g.scales.detach(), g.opacities.detach(),
                           g.fruit_prob.detach(), rgb, bounds, settings)
 
+    def modelled_roi(self, roi: ROI) -> ROI:
+        """The box the Gaussians start in (init.box_scale, init.box_below), which densification fills in."""
+        return ROI(*modelled_box(roi, self.cfg.init.box_scale, self.cfg.init.box_below))
+
     def field(self, capture: Capture) -> tuple[SplatField, ROI, Similarity]:
         to_model = working_to_model(self.to_model, capture)
         roi = capture.roi.transformed(to_model)
