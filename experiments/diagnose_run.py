@@ -15,8 +15,8 @@ from pathlib import Path
 
 from fruitsplat.backends import make_backend
 from fruitsplat.config import compose
-from fruitsplat.pipeline import (RunResult, StageRecord, count_stage, diagnose_stage, evaluate_stage, export_stage,
-                                 load_stage, roi_to_fruit, segment_stage, size_stage)
+from fruitsplat.pipeline import (RunResult, StageRecord, diagnose_stage, evaluate_stage, export_and_count, load_stage,
+                                 segment_stage, size_stage)
 from saved_run import run_overrides  # this folder, first on the path of a script
 
 
@@ -28,13 +28,7 @@ def rediagnose(run: Path, overrides: list[str]) -> RunResult:
     stages = {}
     t0 = time.perf_counter()
     size = size_stage(backend, capture, conf)
-    cloud, stats = export_stage(backend, capture, conf, size)
-    count = count_stage(cloud, capture, conf, size)
-    grown = roi_to_fruit(capture, conf, backend, count, size)
-    if grown is not capture:
-        capture = grown
-        cloud, stats = export_stage(backend, capture, conf, size)
-        count = count_stage(cloud, capture, conf, size)
+    capture, cloud, stats, count = export_and_count(backend, capture, conf, size)
     stages["export+count"] = StageRecord(time.perf_counter() - t0, 0.0)
     metrics = evaluate_stage(count, capture, conf)
     diagnosis = diagnose_stage(count, cloud, capture, backend, conf, size, metrics)

@@ -308,6 +308,25 @@ def warn_fruit_at_moved_faces(capture: Capture, count: CountResult, size: FruitS
                       stacklevel=2)
 
 
+def _untimed(name: str, fn, *args):
+    return fn(*args)
+
+
+def export_and_count(backend, capture: Capture, conf, size: FruitSize, timed=_untimed
+                     ) -> tuple[Capture, FruitCloud, ExportStats, CountResult]:
+    """The export and count stages, made again over the grown ROI where roi_to_fruit moves a face; the capture
+    comes back with the ROI they used. `timed(stage name, fn, *args)` runs each part (run_pipeline times them)."""
+    cloud, stats = timed("export", export_stage, backend, capture, conf, size)
+    count = timed("count", count_stage, cloud, capture, conf, size)
+    grown = timed("count", roi_to_fruit, capture, conf, backend, count, size)
+    if grown is not capture:  # the fruit the ROI cut are in the field: export and count them too
+        capture = grown
+        cloud, stats = timed("export", export_stage, backend, capture, conf, size)
+        count = timed("count", count_stage, cloud, capture, conf, size)
+        timed("count", warn_fruit_at_moved_faces, capture, count, size)
+    return capture, cloud, stats, count
+
+
 def instance_views(capture: Capture, count) -> InstanceViews | None:
     """The views' fruit instances the count reads (count.instances), in the capture's working frame like the cloud:
     the dataset's instance maps, or ids cut from the capture's fruit masks where it has none."""
@@ -534,14 +553,7 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
     backend.save(out_dir / "model.pt")
     backend.write_extras(out_dir)  # e.g. the splat's Gaussians for any 3DGS viewer
     size = timed("size", size_stage, backend, capture, conf)
-    cloud, stats = timed("export", export_stage, backend, capture, conf, size)
-    count = timed("count", count_stage, cloud, capture, conf, size)
-    grown = timed("count", roi_to_fruit, capture, conf, backend, count, size)
-    if grown is not capture:  # the fruit the ROI cut are in the field: export and count them too
-        capture = grown
-        cloud, stats = timed("export", export_stage, backend, capture, conf, size)
-        count = timed("count", count_stage, cloud, capture, conf, size)
-        timed("count", warn_fruit_at_moved_faces, capture, count, size)
+    capture, cloud, stats, count = export_and_count(backend, capture, conf, size, timed)
     if size.source == "masks+depth":
         timed("size", cross_check_size, cloud, conf, size)
     metrics = timed("evaluate", evaluate_stage, count, capture, conf)

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fruitsplat.capture import Cameras
+from fruitsplat.capture import ROI, Cameras
 from fruitsplat.frames import Similarity, look_at_c2w
-from fruitsplat.capture import ROI
 from fruitsplat.orient import (FrameOptions, crown_roi, grow_to_fruit, orient, place, pressed_faces, roi_cut_report,
                                visible_fraction)
 from scenes import ring_cameras
