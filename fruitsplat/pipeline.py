@@ -11,6 +11,7 @@ import io
 import json
 import math
 import platform
+import re
 import resource
 import time
 import warnings
@@ -308,6 +309,15 @@ def warn_fruit_at_moved_faces(capture: Capture, count: CountResult, size: FruitS
                       stacklevel=2)
 
 
+SOURCE_LABEL = re.compile(r"[a-z][a-z0-9_]*( [a-z0-9_]+)?: ")  # "roi: ", "fruit size: ": one or two words
+
+
+def stage_warning(stage: str, message: str) -> str:
+    """A warning as metrics.json keeps it: named by the stage that raised it, unless it already names its source
+    (the count stage's ROI warnings read "roi: ...", not "count: roi: ...")."""
+    return message if SOURCE_LABEL.match(message) else f"{stage}: {message}"
+
+
 def _untimed(name: str, fn, *args):
     return fn(*args)
 
@@ -532,9 +542,8 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
         with warnings.catch_warnings(record=True) as seen:
             warnings.simplefilter("always")
             value = fn(*args, **kwargs)
-        for w in seen:  # shown to the user and kept in metrics.json, named by the stage unless it names itself
-            message = str(w.message)
-            caught.append(message if message.startswith(f"{name}:") else f"{name}: {message}")
+        for w in seen:  # shown to the user and kept in metrics.json
+            caught.append(stage_warning(name, str(w.message)))
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
         before = stages[name].seconds if name in stages else 0.0  # a stage may run in two parts
         stages[name] = StageRecord(before + time.perf_counter() - t0, peak_rss_mb())

@@ -270,6 +270,18 @@ def test_count_does_not_depend_on_the_frame_the_dataset_comes_in(first_run):
     assert scored["diagnosis"]["false"] == large["diagnosis"]["false"]
 
 
+def test_a_warning_is_named_by_its_stage_once_and_one_that_names_its_source_keeps_it():
+    """metrics.json keeps "count: roi: ..." as "roi: ...", and names an unlabelled warning by its stage."""
+    from fruitsplat.pipeline import stage_warning
+
+    assert stage_warning("count", "roi: moved zmax (2)") == "roi: moved zmax (2)"
+    assert stage_warning("size", "fruit size: the masks and depths give 0.01") == "fruit size: the masks and depths give 0.01"
+    assert stage_warning("export", "export: only 3 points") == "export: only 3 points"
+    assert stage_warning("fit", "the masks hold no fruit") == "fit: the masks hold no fruit"
+    assert stage_warning("data", "only 3 views: using all") == "data: only 3 views: using all"  # a phrase, no label
+    assert stage_warning("data", "data.views.n=5 but the dataset has 3") == "data: data.views.n=5 but the dataset has 3"
+
+
 def test_an_roi_found_from_the_views_grows_where_fruit_press_on_it_but_a_given_one_never():
     """roi_to_fruit: a face that counted fruit cross moves out to the NeRF's modelled box (1.2x sideways and up,
     half an ROI height down), never below the ground's clearance, and not down at all without a ground plane."""
