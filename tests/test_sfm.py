@@ -56,11 +56,30 @@ def test_sfm_fails_loudly_when_too_few_images_register(tmp_path):
     rng = np.random.default_rng(0)
     for i in range(4):  # unrelated noise images share no geometry
         write_image(tmp_path / "images" / f"noise_{i}.png", rng.random((120, 160, 3)))
-    with pytest.raises(SfMError, match=r"registered \d+ of 4 images") as failed:
-        run_sfm(tmp_path, SfMOptions(max_num_features=500))
+    with pytest.raises(SfMError, match=r"registered \d+ \(500 features\) of 4 images") as failed:
+        run_sfm(tmp_path, SfMOptions(max_num_features=500, retry_max_num_features=None))
     assert not (tmp_path / "transforms.json").exists()
     # the advice names what was not tried: exhaustive matching was, more features were not
     assert "max_num_features=8192" in str(failed.value) and "matcher=exhaustive" not in str(failed.value)
+
+
+def test_sfm_tries_again_with_more_features_and_records_both_tries(unposed, tmp_path):
+    """32 SIFT features per image register none of these 20 views and 4,000 register them all (measured on this
+    scene): the second try's model is written, with a warning and both tries in transforms.json."""
+    import json
+    import shutil
+
+    root, _ = unposed
+    copy = tmp_path / "retry"
+    shutil.copytree(root / "images", copy / "images")
+    with pytest.warns(UserWarning, match=r"registered \d+ of 20 images with data.sfm.max_num_features=32; "
+                                         r"trying again with 4000"):
+        report = run_sfm(copy, SfMOptions(max_num_features=32, retry_max_num_features=4000))
+    assert report.n_registered >= 0.9 * report.n_images
+    sfm = json.loads((copy / "transforms.json").read_text())["sfm"]
+    assert sfm["max_num_features"] == 4000 and [t["max_num_features"] for t in sfm["tries"]] == [32, 4000]
+    assert sfm["tries"][0]["n_registered"] < 0.8 * 20 <= sfm["tries"][1]["n_registered"]
+    assert not (copy / ".sfm_work").exists()  # the tries' features go once SfM has succeeded
 
 
 def test_the_registration_advice_names_only_settings_not_yet_tried():
@@ -69,28 +88,34 @@ def test_the_registration_advice_names_only_settings_not_yet_tried():
     assert "matcher=exhaustive" in registration_advice(SfMOptions(matcher=Matcher.sequential))
     assert "max_num_features" not in registration_advice(SfMOptions(max_num_features=8192))
     assert registration_advice(SfMOptions(max_num_features=8192)) == "Try more overlap between photos."
+    # the second try already used them
+    assert "max_num_features" not in registration_advice(SfMOptions(max_num_features=4096))
+    assert "max_num_features=8192" in registration_advice(SfMOptions(retry_max_num_features=None))
 
 
-def test_a_failed_sfm_keeps_its_matches_for_a_rerun_but_not_for_changed_photos(tmp_path, caplog):
+def test_a_failed_sfm_keeps_every_tries_matches_for_a_rerun_but_not_for_changed_photos(tmp_path, caplog):
     """Features and matches are the slow part (12 min for 100 photos of 2048 px): a rerun with other mapping
-    settings starts at the mapper, unless a photo changed."""
+    settings starts at the mapper for the first try and the second, unless a photo changed."""
     import logging
 
     rng = np.random.default_rng(1)
     for i in range(4):
         write_image(tmp_path / "images" / f"noise_{i}.png", rng.random((120, 160, 3)))
-    opts = SfMOptions(max_num_features=500)
-    with pytest.raises(SfMError):
+    opts = SfMOptions(max_num_features=500, retry_max_num_features=1000)
+    with pytest.warns(UserWarning, match="trying again with 1000"), pytest.raises(SfMError, match=r"\(1000 features\)"):
         run_sfm(tmp_path, opts)
-    assert (tmp_path / ".sfm_work" / "matched.json").is_file()
-    with caplog.at_level(logging.INFO, logger="fruitsplat.io.sfm"), pytest.raises(SfMError):
-        run_sfm(tmp_path, SfMOptions(max_num_features=500, min_registered_fraction=0.9))
-    assert "reused" in caplog.text
+    for features in (500, 1000):
+        assert (tmp_path / ".sfm_work" / f"features_{features}" / "matched.json").is_file()
+    with (caplog.at_level(logging.INFO, logger="fruitsplat.io.sfm"), pytest.warns(UserWarning),
+          pytest.raises(SfMError)):
+        run_sfm(tmp_path, SfMOptions(max_num_features=500, retry_max_num_features=1000, min_registered_fraction=0.9))
+    assert caplog.text.count("reused") == 2 and "extracting SIFT features" not in caplog.text
     caplog.clear()
     write_image(tmp_path / "images" / "noise_0.png", rng.random((120, 160, 3)))  # new content, new mtime
-    with caplog.at_level(logging.INFO, logger="fruitsplat.io.sfm"), pytest.raises(SfMError):
+    with (caplog.at_level(logging.INFO, logger="fruitsplat.io.sfm"), pytest.warns(UserWarning),
+          pytest.raises(SfMError)):
         run_sfm(tmp_path, opts)
-    assert "reused" not in caplog.text and "extracting SIFT features" in caplog.text
+    assert "reused" not in caplog.text and caplog.text.count("extracting SIFT features") == 2
 
 
 def test_batched_extraction_and_matching_cover_every_image_and_pair_with_one_camera(unposed, tmp_path, monkeypatch):

@@ -12,7 +12,8 @@ import logging
 import os
 import shutil
 import time
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import List, Optional
@@ -35,8 +36,8 @@ MATCHED = "matched.json"  # in .sfm_work: written once features and matches are 
 EXTRACT_BATCH = 10  # images
 MATCH_BATCH = 300  # image pairs
 PROGRESS_MIN_IMAGES = 20  # fewer images take seconds: no progress bars
-# the feature count the error advises when too few photos register: on the seed-2 pear photos, where 4,096 registered
-# 13 of 100, it registered 100 at twice the SfM time (experiments/results/photos_sfm.md)
+# the feature count SfM tries again with when too few photos register: on the seed-2 pear photos, where 4,096
+# registered 13 of 100, it registered 100 at twice the SfM time (experiments/results/photos_sfm.md)
 MANY_FEATURES = 8192
 
 
@@ -59,6 +60,9 @@ class SfMOptions:
     # crown needed MANY_FEATURES
     max_num_features: int = 4096
     min_registered_fraction: float = 0.8  # fail below this fraction of registered images
+    # below it, SfM runs once more with this many features (null, or not above max_num_features: no second try);
+    # each try keeps its features and matches until SfM succeeds, so a rerun maps again without extracting
+    retry_max_num_features: Optional[int] = MANY_FEATURES
     # COLMAP registers a new image when its pose has this many 2D-3D inliers at this share of its matches
     # (COLMAP: 30 and 0.25). Foliage repeats itself, so true matches are a small share: on 100 photo-like lemon
     # shots 15 and 0.1 registered 100 views against 98, with the same pose error (experiments/results/sfm_*.md)
@@ -257,50 +261,81 @@ def registration_advice(opts: SfMOptions) -> str:
     tries = ["more overlap between photos"]
     if Matcher(opts.matcher) is not Matcher.exhaustive:
         tries.append("data.sfm.matcher=exhaustive")
-    if opts.max_num_features < MANY_FEATURES:
+    if max(opts.max_num_features, opts.retry_max_num_features or 0) < MANY_FEATURES:
         tries.append(f"data.sfm.max_num_features={MANY_FEATURES} (foliage repeats itself: more features keep more "
                      "true matches)")
     return "Try " + ", ".join(tries[:-1]) + (" or " if len(tries) > 1 else "") + tries[-1] + "."
 
 
-def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
-    """Reconstruct camera poses for `folder/images/` and write the dataset files next to them."""
+def sfm_tries(opts: SfMOptions) -> list[SfMOptions]:
+    """The settings SfM tries in turn until enough photos register: the given ones, then more features."""
+    more = opts.retry_max_num_features
+    return [opts] + ([replace(opts, max_num_features=more)] if more and more > opts.max_num_features else [])
+
+
+def _reconstruct(image_dir: Path, names: list[str], opts: SfMOptions, work: Path) -> tuple[dict, SfMImages]:
+    """Features and matches for these settings in `work` (reused where an earlier run completed them), then
+    incremental mapping -> (pycolmap's models by index, the copies they were matched on)."""
     import pycolmap
 
-    opts = opts or SfMOptions()
-    root = Path(folder)
-    image_dir = root / "images"
-    names = list_images(image_dir)
-    matcher = Matcher(opts.matcher)
-    work = root / ".sfm_work"
-    database = work / "database.db"
-    start = time.perf_counter()
     key = matching_key(image_dir, names, opts)
     copies = matched_before(work, key)
     if copies is None:
         shutil.rmtree(work, ignore_errors=True)  # a previous, interrupted or other run left a half-filled database
         work.mkdir(parents=True)
         copies = prepare_images(image_dir, names, work / "images", opts.max_image_size)
-        _extract_and_match(database, copies, names, opts)
+        _extract_and_match(work / "database.db", copies, names, opts)
         write_json(work / MATCHED, {"key": key, "full_sizes": copies.full_sizes, "focal_px": copies.focal_px})
     else:
         log.info("SfM: features and matches of an earlier run of these photos and settings reused")
     shutil.rmtree(work / "sparse", ignore_errors=True)
-    log.info("SfM: incremental mapping")
+    log.info("SfM: incremental mapping (%d features per image)", opts.max_num_features)
     with tqdm(total=len(names), desc="SfM: registering", unit="image", disable=len(names) < PROGRESS_MIN_IMAGES) as bar:
         # the mapper may start over from another pair, so the bar counts registrations and can pass the total
-        models = pycolmap.incremental_mapping(database, copies.folder, work / "sparse", options=mapping_options(opts),
+        models = pycolmap.incremental_mapping(work / "database.db", copies.folder, work / "sparse",
+                                              options=mapping_options(opts),
                                               initial_image_pair_callback=lambda: bar.update(2),
                                               next_image_callback=lambda: bar.update(1))
-    n_registered = max((m.num_reg_images() for m in models.values()), default=0)
-    seconds = time.perf_counter() - start
+    return models, copies
+
+
+def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
+    """Reconstruct camera poses for `folder/images/` and write the dataset files next to them."""
+    opts = opts or SfMOptions()
+    root = Path(folder)
+    image_dir = root / "images"
+    names = list_images(image_dir)
+    matcher = Matcher(opts.matcher)
+    start = time.perf_counter()
+    tries = sfm_tries(opts)
+    # one work folder per try, so that a rerun after a failure finds every try's features and matches
+    works = [root / ".sfm_work" / f"features_{t.max_num_features}" for t in tries]
+    if (root / ".sfm_work").is_dir():
+        for old in set((root / ".sfm_work").iterdir()) - set(works):  # other settings' tries, older layouts
+            if old.is_dir():
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                old.unlink()
     needed = opts.min_registered_fraction * len(names)
-    if n_registered < needed or not models:
+    registered = []
+    for n, (used, work) in enumerate(zip(tries, works)):
+        models, copies = _reconstruct(image_dir, names, used, work)
+        registered.append(max((m.num_reg_images() for m in models.values()), default=0))
+        if models and registered[-1] >= needed:
+            break
+        if n + 1 < len(tries):
+            warnings.warn(f"SfM registered {registered[-1]} of {len(names)} images with data.sfm.max_num_features="
+                          f"{used.max_num_features}; trying again with {tries[n + 1].max_num_features} "
+                          "(data.sfm.retry_max_num_features)", stacklevel=2)
+    else:
+        counts = ", then ".join(f"{r} ({t.max_num_features} features)" for r, t in zip(registered, tries))
         raise SfMError(
-            f"{root}: SfM registered {n_registered} of {len(names)} images in its largest model "
-            f"({len(models)} models), below data.sfm.min_registered_fraction={opts.min_registered_fraction} "
-            f"(needs {int(np.ceil(needed))}). {registration_advice(opts)}"
+            f"{root}: SfM registered {counts} of {len(names)} images in its largest model, below "
+            f"data.sfm.min_registered_fraction={opts.min_registered_fraction} (needs {int(np.ceil(needed))}). "
+            f"{registration_advice(tries[-1])}"
         )
+    n_registered = registered[-1]
+    seconds = time.perf_counter() - start
     rec = max(models.values(), key=lambda m: m.num_reg_images())
     full = {rec.image(i).camera_id: copies.full_sizes[rec.image(i).name] for i in rec.reg_image_ids()}
     for camera_id, size in full.items():  # intrinsics of the copies -> of the photos the loader reads
@@ -326,8 +361,9 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     meta["colmap_model"] = str(model_dir.relative_to(root))
     meta["ply_file_path"] = SPARSE_PLY
     meta["sfm"] = {"n_images": len(names), "n_registered": n_registered, "seconds": round(seconds, 2),
-                   "matcher": matcher.value}
+                   "matcher": matcher.value, "max_num_features": used.max_num_features,
+                   "tries": [{"max_num_features": t.max_num_features, "n_registered": r} for t, r in zip(tries, registered)]}
     write_json(root / TRANSFORMS, meta)
-    shutil.rmtree(work, ignore_errors=True)
+    shutil.rmtree(root / ".sfm_work", ignore_errors=True)
     log.info("SfM: registered %d/%d images, %d points, %.1f s", n_registered, len(names), len(points), seconds)
     return SfMReport(len(names), n_registered, len(points), seconds, model_dir)
