@@ -275,7 +275,7 @@ def test_a_warning_is_named_by_its_stage_once_and_one_that_names_its_source_keep
     from fruitsplat.pipeline import stage_warning
 
     assert stage_warning("count", "roi: moved zmax (2)") == "roi: moved zmax (2)"
-    assert stage_warning("size", "fruit size: the masks and depths give 0.01") == "fruit size: the masks and depths give 0.01"
+    assert stage_warning("size", "fruit size: the masks give 0.01") == "fruit size: the masks give 0.01"
     assert stage_warning("export", "export: only 3 points") == "export: only 3 points"
     assert stage_warning("fit", "the masks hold no fruit") == "fit: the masks hold no fruit"
     assert stage_warning("data", "only 3 views: using all") == "data: only 3 views: using all"  # a phrase, no label

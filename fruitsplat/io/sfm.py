@@ -30,7 +30,8 @@ from fruitsplat.io.nerfstudio import TRANSFORMS
 
 log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
-MATCHED = "matched.json"  # in .sfm_work: written once features and matches are complete, with what they depend on
+# in a try's folder of .sfm_work: written once features and matches are complete, with what they depend on
+MATCHED = "matched.json"
 # Extraction and matching run in batches: one progress step each, and a point where Ctrl-C stops. A batch must
 # be large enough that COLMAP's per-call start (threads, descriptor loading) stays small beside its work.
 EXTRACT_BATCH = 10  # images
@@ -362,7 +363,8 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     meta["ply_file_path"] = SPARSE_PLY
     meta["sfm"] = {"n_images": len(names), "n_registered": n_registered, "seconds": round(seconds, 2),
                    "matcher": matcher.value, "max_num_features": used.max_num_features,
-                   "tries": [{"max_num_features": t.max_num_features, "n_registered": r} for t, r in zip(tries, registered)]}
+                   "tries": [{"max_num_features": t.max_num_features, "n_registered": r}
+                             for t, r in zip(tries, registered)]}
     write_json(root / TRANSFORMS, meta)
     shutil.rmtree(root / ".sfm_work", ignore_errors=True)
     log.info("SfM: registered %d/%d images, %d points, %.1f s", n_registered, len(names), len(points), seconds)
