@@ -106,6 +106,7 @@ def test_a_failed_sfm_keeps_every_tries_matches_for_a_rerun_but_not_for_changed_
         run_sfm(tmp_path, opts)
     for features in (500, 1000):
         assert (tmp_path / ".sfm_work" / f"features_{features}" / "matched.json").is_file()
+    caplog.clear()  # the first run's lines, where an earlier test left INFO on
     with (caplog.at_level(logging.INFO, logger="fruitsplat.io.sfm"), pytest.warns(UserWarning),
           pytest.raises(SfMError)):
         run_sfm(tmp_path, SfMOptions(max_num_features=500, retry_max_num_features=1000, min_registered_fraction=0.9))
