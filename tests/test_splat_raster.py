@@ -1,11 +1,13 @@
 """The splatting rasterizer against a dense, obviously-correct autograd reference (every Gaussian × every pixel)."""
 
 import math
+import os
 
 import pytest
 import torch
 
 from fruitsplat.backends import kernels
+from fruitsplat.errors import ConfigError
 from fruitsplat.backends.splat.rasterize import (Camera, RasterSettings, bin_gaussians, composite_kernel, project,
                                                   quat_to_rotmat, rasterize)
 
@@ -250,7 +252,7 @@ def test_without_a_compiler_auto_renders_with_torch_and_c_says_why(monkeypatch, 
         torch_img, _ = fast_render(means, quats, scales, opacities, feats, cam, RasterSettings(kernel="torch"), 3, None)
         assert torch.equal(auto, torch_img)
         assert "no C compiler found" in capfd.readouterr().err
-        with pytest.raises(RuntimeError, match="backend.raster.kernel=c"):
+        with pytest.raises(ConfigError, match="backend.raster.kernel=c"):
             fast_render(means, quats, scales, opacities, feats, cam, RasterSettings(kernel="c"), 3, None)
         assert not list(tmp_path.rglob("*.so"))
     finally:
@@ -264,7 +266,7 @@ def test_an_edited_kernel_source_is_rebuilt_not_reused(monkeypatch, tmp_path):
     source.write_text((kernels.SOURCES / "composite.c").read_text())
     monkeypatch.setattr(kernels, "SOURCES", tmp_path)
     monkeypatch.setenv("FRUITSPLAT_CACHE", str(tmp_path / "cache"))
-    built = tmp_path / "cache" / "kernels"
+    built = tmp_path / "cache" / "kernels" / str(os.getuid())
     kernels.load.cache_clear()
     try:
         assert composite_kernel() is not None

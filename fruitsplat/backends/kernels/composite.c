@@ -32,17 +32,26 @@ static inline Term term(const double *m, const double *q, double log_o, double p
     return t;
 }
 
-void fs_composite_forward(int64_t nbx, int64_t nby, int64_t B, int64_t C, const double *means2d,
-                          const double *conics, const double *opacities, const double *feats, const int64_t *gauss,
-                          const int64_t *start, const double *background, double alpha_min, double alpha_max,
-                          double t_min, double *out, double *t_final, int64_t *end, int n_threads) {
+/* Returns 0, or -1 where a thread's block buffers could not be had. The buffers are on the heap: their size
+ * follows the block side and channel count a user configures, and the stack of an OpenMP thread is small. */
+int fs_composite_forward(int64_t nbx, int64_t nby, int64_t B, int64_t C, const double *means2d,
+                         const double *conics, const double *opacities, const double *feats, const int64_t *gauss,
+                         const int64_t *start, const double *background, double alpha_min, double alpha_max,
+                         double t_min, double *out, double *t_final, int64_t *end, int n_threads) {
     const int64_t nb = nbx * nby, P = B * B;
     const double log_alpha_min = log(alpha_min);
-#pragma omp parallel for schedule(dynamic, 16) num_threads(n_threads)
+    int failed = 0;
+    if (n_threads < 1) n_threads = 1;
+#pragma omp parallel num_threads(n_threads) reduction(|| : failed)
+    {
+    double *T = malloc((size_t)P * sizeof(double)), *acc = malloc((size_t)(C * P) * sizeof(double));
+    int64_t *last = malloc((size_t)P * sizeof(int64_t));
+    const int ok = T && acc && last;
+    if (!ok) failed = 1;
+#pragma omp for schedule(dynamic, 16)
     for (int64_t b = 0; b < nb; b++) {
+        if (!ok) continue;
         const double x0 = (double)((b % nbx) * B) + 0.5, y0 = (double)((b / nbx) * B) + 0.5;
-        double T[P], acc[C * P];
-        int64_t last[P];
         for (int64_t p = 0; p < P; p++) {
             T[p] = 1.0;
             last[p] = start[b];
@@ -72,6 +81,11 @@ void fs_composite_forward(int64_t nbx, int64_t nby, int64_t B, int64_t C, const 
             end[p * nb + b] = last[p];
         }
     }
+    free(T);
+    free(acc);
+    free(last);
+    }
+    return failed ? -1 : 0;
 }
 
 /* Gradients of the forward's outputs, walking each pixel's live rows back to front (the transmittance in front
@@ -90,17 +104,22 @@ int fs_composite_backward(int64_t nbx, int64_t nby, int64_t B, int64_t C, int64_
     if (n_threads < 1) n_threads = 1;
     double *scratch = calloc((size_t)(n_threads * V * K), sizeof(double));
     if (!scratch) return -1;
-#pragma omp parallel num_threads(n_threads)
+    int failed = 0;
+#pragma omp parallel num_threads(n_threads) reduction(|| : failed)
     {
 #ifdef _OPENMP
         double *mine = scratch + (int64_t)omp_get_thread_num() * V * K;
 #else
         double *mine = scratch;
 #endif
-        double T[P], behind[P], g_pix[C * P], g_row[K];
-        int64_t stop[P];
+        double *T = malloc((size_t)P * sizeof(double)), *behind = malloc((size_t)P * sizeof(double));
+        double *g_pix = malloc((size_t)(C * P) * sizeof(double)), *g_row = malloc((size_t)K * sizeof(double));
+        int64_t *stop = malloc((size_t)P * sizeof(int64_t));
+        const int ok = T && behind && g_pix && g_row && stop;
+        if (!ok) failed = 1;
 #pragma omp for schedule(dynamic, 16)
         for (int64_t b = 0; b < nb; b++) {
+            if (!ok) continue;
             const double x0 = (double)((b % nbx) * B) + 0.5, y0 = (double)((b / nbx) * B) + 0.5;
             int64_t last = start[b];
             for (int64_t p = 0; p < P; p++) {
@@ -152,9 +171,15 @@ int fs_composite_backward(int64_t nbx, int64_t nby, int64_t B, int64_t C, int64_
                 }
             }
         }
+        free(T);
+        free(behind);
+        free(g_pix);
+        free(stop);
+#pragma omp barrier
+        double *sum = g_row;  /* K doubles, reused */
 #pragma omp for schedule(static)
         for (int64_t g = 0; g < V; g++) {
-            double sum[K];
+            if (!sum) continue;
             for (int64_t k = 0; k < K; k++) sum[k] = 0.0;
             for (int i = 0; i < n_threads; i++)
                 for (int64_t k = 0; k < K; k++) sum[k] += scratch[((int64_t)i * V + g) * K + k];
@@ -164,9 +189,10 @@ int fs_composite_backward(int64_t nbx, int64_t nby, int64_t B, int64_t C, int64_
             g_opacities[g] = sum[5];
             for (int64_t c = 0; c < C; c++) g_feats[C * g + c] = sum[6 + c];
         }
+        free(g_row);
     }
     free(scratch);
-    return 0;
+    return failed ? -1 : 0;
 }
 
 /* Binning: V Gaussians in depth order (order[v] is the v-th nearest), each with its block rectangle

@@ -382,9 +382,10 @@ class _KernelComposite(torch.autograd.Function):
         out = torch.empty(C, B * B, n_blocks, dtype=torch.float64)
         t_final = torch.empty(B * B, n_blocks, dtype=torch.float64)
         end = torch.empty(B * B, n_blocks, dtype=torch.int64)
-        lib.fs_composite_forward(nbx, n_blocks // nbx, B, C, _ptr(means2d), _ptr(conics), _ptr(opacities), _ptr(feats),
-                                 _ptr(gauss), _ptr(start), _ptr(background), s.alpha_min, s.alpha_max, s.t_min,
-                                 _ptr(out), _ptr(t_final), _ptr(end), torch.get_num_threads())
+        if lib.fs_composite_forward(nbx, n_blocks // nbx, B, C, _ptr(means2d), _ptr(conics), _ptr(opacities),
+                                    _ptr(feats), _ptr(gauss), _ptr(start), _ptr(background), s.alpha_min, s.alpha_max,
+                                    s.t_min, _ptr(out), _ptr(t_final), _ptr(end), torch.get_num_threads()):
+            raise MemoryError("the compositing kernel could not allocate its block buffers")
         ctx.save_for_backward(means2d, conics, opacities, feats, gauss, start, background, t_final, end)
         ctx.args = (nbx, B, n_geom, s, lib)
         return out, t_final
@@ -408,7 +409,7 @@ class _KernelComposite(torch.autograd.Function):
 
 
 COMPOSITE_SIGNATURES = (  # composite.c's functions, as ctypes declares them
-    ("fs_composite_forward", (i64, i64, i64, i64, *[ptr] * 7, f64, f64, f64, ptr, ptr, ptr, c_int), None),
+    ("fs_composite_forward", (i64, i64, i64, i64, *[ptr] * 7, f64, f64, f64, ptr, ptr, ptr, c_int), c_int),
     ("fs_composite_backward", (i64, i64, i64, i64, i64, i64, *[ptr] * 7, f64, f64, *[ptr] * 8, c_int), c_int),
     ("fs_bin", (i64, i64, i64, *[ptr] * 5), c_int),
 )
