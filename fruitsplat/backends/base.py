@@ -66,11 +66,30 @@ class NullRecorder:
         return None
 
 
-def resolve_device(name: str) -> torch.device:
-    """'auto' -> cuda when available, else cpu; anything else is passed to torch."""
+def resolve_device(name: str, key: str = "device") -> torch.device:
+    """'auto' -> cuda when available, else cpu; anything else is passed to torch once this torch and machine have
+    it (a ConfigError naming `key` and what to install or set where they do not)."""
+    from fruitsplat.errors import ConfigError
+
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"{key}={name!r}: expected auto, cpu, cuda, cuda:N or mps") from None
+    if device.type == "cuda":
+        if not torch.backends.cuda.is_built():
+            raise ConfigError(f"{key}={name}: this torch ({torch.__version__}) is built without CUDA; install a CUDA "
+                              f"build of torch, or set {key}=cpu (or auto)")
+        if not torch.cuda.is_available():
+            raise ConfigError(f"{key}={name}: no CUDA GPU is usable on this machine (driver missing or "
+                              f"CUDA_VISIBLE_DEVICES empty); set {key}=cpu (or auto)")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ConfigError(f"{key}={name}: this machine has {torch.cuda.device_count()} CUDA GPU(s), numbered "
+                              f"from 0")
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"{key}={name}: Apple's MPS is not available on this machine; set {key}=cpu (or auto)")
+    return device
 
 
 @dataclass
@@ -101,6 +120,12 @@ class FitConfig:
     # keys that only the field the exporter samples reads, never the fit: they are left out of the fit cache key,
     # and a loaded model keeps the loading backend's values of them, not the saved ones (Backend.load)
     export_only: ClassVar[tuple[str, ...]] = ()
+    # keys (dotted below the backend) that change how a fit runs but not the model it makes, also left out of the
+    # fit key. The very same model: eval_every and eval_views (held-out renders draw no random numbers) and
+    # checkpoint_every (a resumed fit equals the uninterrupted one). The same up to float rounding: threads (sums
+    # split another way) and each backend's kernel switch (the compiled paths sum in float64); the test of each
+    # is in tests/test_review_holes.py
+    fit_neutral: ClassVar[tuple[str, ...]] = ("eval_every", "eval_views", "checkpoint_every", "threads")
 
     name: str = ""  # the registered backend that reads this config
     preset: str = ""  # which conf/backend file it came from (a label for results: splat, splat_tiny, ...)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import ClassVar
 
 from fruitsplat.backends.base import FitConfig
 from fruitsplat.capture import Cameras
@@ -11,6 +12,8 @@ from fruitsplat.capture import Cameras
 
 @dataclass
 class NerfConfig(FitConfig):
+    fit_neutral: ClassVar[tuple[str, ...]] = (*FitConfig.fit_neutral, "grid_kernel")
+
     name: str = "nerf"
     # the modelled box is the ROI grown by this factor sideways (leaves around it) ... Its grids' cells span the
     # box, so a wider margin is coarser fruit: at 1.5 the paper capture's plums (radius 2 cm) sat in 2.4 cm cells

@@ -89,6 +89,7 @@ class DensifyConfig:
 class SplatConfig(FitConfig):
     export_only: ClassVar[tuple[str, ...]] = ("query_cutoff", "query_chunk", "query_cell_scale", "query_max_cells",
                                               "query_level_factor", "query_kernel")
+    fit_neutral: ClassVar[tuple[str, ...]] = (*FitConfig.fit_neutral, "raster.kernel")
 
     name: str = "splat"
     steps: int = 1500  # at least: views larger than the default 256² get more (full_res_passes)
