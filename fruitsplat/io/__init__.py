@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -30,6 +31,9 @@ def register_reader(kind: str):
     return add
 
 
+MIN_VIEWS = 2  # a point in 3D needs two views; fewer leave a fit nothing to triangulate or place a ROI by
+
+
 def load_capture(data, scene=None, cameras=None, render=None, mask_dir: Path | None = None) -> Capture:
     """Load the dataset a `data` config (conf/data/*.yaml, `fruitsplat.io.config`) points at, with the reader its
     `kind` names, and keep the configured views. `mask_dir`: masks kept outside the dataset, for
@@ -40,6 +44,10 @@ def load_capture(data, scene=None, cameras=None, render=None, mask_dir: Path | N
     capture = read(data, scene, cameras, render, mask_dir)
     views = data.views
     idx = select_views(len(capture), views.mode, views.n, views.every, views.seed)
+    if len(idx) < MIN_VIEWS:
+        chosen = "" if len(idx) == len(capture) else f" of its {len(capture)} (data.views keeps {len(idx)})"
+        raise DatasetError(f"{getattr(data, 'path', None) or data.kind}: {len(idx)} view{'s' * (len(idx) != 1)}"
+                           f"{chosen}; a fit needs at least {MIN_VIEWS} photos of the tree from different places")
     return capture if len(idx) == len(capture) else capture.subset(idx)
 
 
@@ -56,21 +64,39 @@ def _read_folder(data, scene, cameras, render, mask_dir) -> Capture:
     return read_nerfstudio(_root(data), data, mask_dir=mask_dir)
 
 
+def _sfm_outdated(root: Path, sfm, say: bool = True) -> bool:
+    """Whether the transforms.json that SfM wrote in `root` was made from other photos or settings than these
+    (a warning says which file SfM then replaces; a transforms.json not written by SfM is the user's, and kept)."""
+    from fruitsplat.io.nerfstudio import load_json
+    from fruitsplat.io.sfm import sfm_fingerprint
+
+    recorded = (load_json(root / TRANSFORMS).get("sfm") or {}).get("fingerprint")
+    if recorded is None or not (root / "images").is_dir() or not sfm.run:
+        return False
+    if recorded == sfm_fingerprint(root / "images", sfm):
+        return False
+    if say:
+        warnings.warn(f"{root / TRANSFORMS}: SfM made it from other photos or data.sfm settings than these; running SfM "
+                      "again (the earlier model is kept in sfm_previous/)", stacklevel=3)
+    return True
+
+
 @register_reader("colmap")
 def _read_colmap_folder(data, scene, cameras, render, mask_dir) -> Capture:
     """A COLMAP model, or unposed photos for which SfM runs first (and writes transforms.json for the next run)."""
     root = _root(data)
-    if (root / TRANSFORMS).is_file():
+    outdated = (root / TRANSFORMS).is_file() and _sfm_outdated(root, data.sfm)  # then sparse/0 is as old
+    if (root / TRANSFORMS).is_file() and not outdated:
         log.info("%s: using %s (SfM or a previous run wrote it)", root, TRANSFORMS)
         return read_nerfstudio(root, data, mask_dir=mask_dir)
-    if find_model_dir(root) is not None:
+    if not outdated and find_model_dir(root) is not None:
         return read_colmap(root, data, mask_dir=mask_dir)
     if not data.sfm.run:
         raise DatasetError(f"{root}: no transforms.json and no COLMAP model, and data.sfm.run is false")
     from fruitsplat.cache import entry_lock
 
     with entry_lock(root / TRANSFORMS, "SfM"):  # two jobs on one photo folder run SfM once
-        if not (root / TRANSFORMS).is_file():
+        if not (root / TRANSFORMS).is_file() or _sfm_outdated(root, data.sfm, say=False):
             report = run_sfm(root, data.sfm)
             print(f"SfM: registered {report.n_registered}/{report.n_images} images, {report.n_points} points, "
                   f"{report.seconds:.1f} s -> {report.model_dir}")

@@ -2,7 +2,9 @@
 
 Mask rules (FruitNeRF layout): PNG masks may be 0/1 or full-range (8-bit /255, 16-bit /65535); JPG masks are
 binarised at half their range (> 125, or > 0.5 for 0/1 masks, whose compression noise stays within a few levels)
-because compression smears their edges; RGB masks use the first channel. JPEG (and TIFF, WebP) images and masks
+because compression smears their edges; RGB masks use the first channel, or the one colour they hold where that
+channel is empty. A label map (a palette PNG, class indices such as {0, 1, 2}) with one class besides 0 reads that
+class as fruit; one with several is refused. JPEG (and TIFF, WebP) images and masks
 are turned upright by their EXIF orientation. Images with alpha are composited over white (the convention of
 nerfstudio's RGBA datasets) rather than losing what alpha says.
 """
@@ -28,6 +30,10 @@ MASK_SUFFIXES = (".png", ".jpg", ".jpeg")  # mask files a folder of masks may ho
 JPEG_MASK_THRESHOLD = 125
 # A 0/1 mask saved as JPEG reads back as 0..~3 (compression noise); a 0/255 one never peaks this low.
 JPEG_BINARY_PEAK = 8
+# A mask whose values are few small integers (at most this many classes, each at most this number) is a label map
+# (a segmenter's class indices, VOC's 20 classes), not grey levels: no fruit mask is that dark at full range.
+MAX_LABEL_CLASSES = 20
+VOID_INDEX = 255  # a palette label map's "unlabelled" index (VOC's object borders): not fruit
 ALPHA_BACKGROUND = 1.0  # white, what an image with alpha is composited over
 EXIF_SUFFIXES = JPEG_SUFFIXES | {".tif", ".tiff", ".webp"}  # formats that carry an EXIF orientation
 EXIF_ORIENTATION = 0x0112
@@ -101,9 +107,57 @@ def read_image_u8(path: Path) -> np.ndarray:
     return ((image.astype(np.uint32) + 128) // 257).astype(np.uint8) if image.dtype == np.uint16 else image
 
 
+def _palette_indices(path: Path) -> np.ndarray | None:
+    """The class indices of a palette (indexed-colour) PNG, upright; None for any other file."""
+    if path.suffix.lower() != ".png":
+        return None
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im) if im.mode == "P" else None
+    except OSError:
+        return None
+
+
+def _one_class(mask: np.ndarray, path: Path, palette: bool = False) -> np.ndarray | None:
+    """A label map (a palette PNG's indices, small class numbers such as {0, 1, 2}, or an RGB mask in colours)
+    -> fruit = 1 where it has exactly one class besides background 0; a DatasetError where it has several, since
+    which of them is fruit cannot be told; None for a fruit mask (grey levels, 0/1 or a probability)."""
+    if mask.ndim == 3:
+        mask = mask[:, :, :3]
+        if mask[:, :, 2].any():  # cv2's BGR: the file's first (red) channel holds the fruit
+            return None
+        colours = np.unique(mask.reshape(-1, 3), axis=0)
+        if len(colours) > MAX_LABEL_CLASSES + 1:
+            return None
+        classes = [c for c in colours.tolist() if any(c)]
+        if len(classes) == 1:
+            return (mask == np.asarray(classes[0])).all(2).astype(np.float32)
+        shown = ", ".join(str(tuple(c[::-1][:3])) for c in classes[:4])  # cv2's BGR -> RGB
+        raise DatasetError(f"{path}: a colour label map with {len(classes)} classes ({shown}{', ...' if len(classes) > 4 else ''}); "
+                           "expected a fruit mask (fruit in the first channel, or one colour on black)")
+    if palette:
+        mask = np.where(mask == VOID_INDEX, 0, mask)
+    values = np.unique(mask)
+    if not palette and (len(values) > MAX_LABEL_CLASSES + 1 or values.max() <= 1 or values.max() > MAX_LABEL_CLASSES):
+        return None
+    if values.max() == 0:
+        return mask.astype(np.float32)
+    classes = [int(v) for v in values if v != 0]
+    if len(classes) == 1:
+        return (mask == classes[0]).astype(np.float32)
+    raise DatasetError(f"{path}: a label map of class indices {[int(v) for v in values]}; expected a fruit mask "
+                       "(fruit 255 or 1 on 0): save the fruit class alone")
+
+
 def read_mask(path: Path) -> np.ndarray:
     """Mask file -> float32 (H, W) in [0, 1] following the module's mask rules."""
-    mask = _imread(path, cv2.IMREAD_UNCHANGED)
+    indices = _palette_indices(path)
+    mask = _imread(path, cv2.IMREAD_UNCHANGED) if indices is None else indices
+    labels = _one_class(mask, path, palette=indices is not None) if path.suffix.lower() not in JPEG_SUFFIXES else None
+    if labels is not None:
+        return labels
     if mask.ndim == 3:
         # cv2 loads BGR(A); "first channel" of an RGB mask is R.
         mask = mask[:, :, 2] if mask.shape[2] >= 3 else mask[:, :, 0]
@@ -151,12 +205,35 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
     return image if image.dtype == np.uint8 else np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
 
 
+def umask() -> int:
+    """The process's umask, read without changing it where /proc has it (os.umask can only swap)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def share_as_umask(path: str | Path, directory: bool = False) -> None:
+    """Give a file made by mkstemp (0600) or a folder made by mkdtemp (0700) the mode any tool's output has, so
+    colleagues can read a run folder and share a cache: 0666 / 0777 less the umask."""
+    os.chmod(path, (0o777 if directory else 0o666) & ~umask())
+
+
 def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """`data` into `path` through a temporary sibling and one rename: a crash never leaves half a file, and a
+    symlink at `path` is replaced, never written through."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        share_as_umask(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -9,6 +9,7 @@ that original frame. transforms.json is written last, so a folder without it is 
 from __future__ import annotations
 
 import json
+import os
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -112,14 +113,23 @@ def check_intrinsics(where: str, w: float, h: float, fx: float, fy: float, cx: f
         raise DatasetError(f"{where}: principal point cx={cx}, cy={cy} lies outside the {w:g}x{h:g} image")
 
 
-def check_distinct_views(where, files: list[str], c2w: np.ndarray) -> None:
+def check_distinct_views(where, files: list[str], c2w: np.ndarray, names: list[str] | None = None,
+                         mask_files: list[str] | None = None) -> None:
     """Each image once and each pose once: a frame listed twice would sit in training and in the held-out views
-    at the same time, and cameras that all share one pose leave nothing to triangulate or to place the ROI by."""
-    seen: dict[str, int] = {}
-    for i, name in enumerate(files):
-        if name in seen:
-            raise DatasetError(f"{where}: frames {seen[name]} and {i} both use {name}; expected each image once")
-        seen[name] = i
+    at the same time, and cameras that all share one pose leave nothing to triangulate or to place the ROI by.
+    Each image's name (what masks, mask caches and instance maps are looked up by) and each mask file once too:
+    left/0001.jpg and right/0001.jpg would otherwise share one mask."""
+    advice = "expected one per image (give the images distinct names in one folder, or each frame a semantic_path)"
+    for what, values, expected in (("image", files, "expected each image once"), ("image name", names, advice),
+                                   ("mask file", mask_files, advice)):
+        seen: dict[str, int] = {}
+        for i, value in enumerate(values or []):
+            key = os.path.normpath(value) if value else value
+            if key and key in seen:
+                j = seen[key]
+                raise DatasetError(f"{where}: frames {j} ({files[j]}) and {i} ({files[i]}) both use the {what} "
+                                   f"{value}; {expected}")
+            seen[key] = i
     flat = np.round(c2w[:, :3, :].reshape(len(c2w), -1), 9)
     _, first, counts = np.unique(flat, axis=0, return_index=True, return_counts=True)
     if (counts > 1).any():
@@ -151,25 +161,44 @@ def read_instance_maps(capture: Capture) -> np.ndarray | None:
     root, _, frames = dataset_frames(capture)
     if any("instance_path" not in frames.get(name, {}) for name in capture.names):
         return None
+    geometries = capture.source.get("image_geometry") or {}
     out = np.empty((len(capture), capture.height, capture.width), np.int32)
     for k, name in enumerate(capture.names):
-        ids = _imread(root / frames[name]["instance_path"], cv2.IMREAD_UNCHANGED)
+        ids = _imread(dataset_file(root, frames[name]["instance_path"], f"{root / TRANSFORMS} ({name})",
+                                   "instance_path"), cv2.IMREAD_UNCHANGED)
         if ids.ndim != 2:
             raise DatasetError(f"{root / frames[name]['instance_path']}: expected a one-channel instance map, "
                                f"got shape {ids.shape}")
+        geometry = geometries.get(name)
+        if (geometry is not None and list(ids.shape[::-1]) == list(geometry["size"])
+                and any(v != 0.0 for v in geometry["dist"].values())):  # made on the photo as taken: its lens too
+            ids, _ = undistort(ids, np.asarray(geometry["K"]), geometry["dist"], geometry["model"], cv2.INTER_NEAREST)
         out[k] = cv2.resize(ids, (capture.width, capture.height), interpolation=cv2.INTER_NEAREST)
     return out
 
 
 def frame_name(file_path: str) -> str:
-    """A frame's `file_path` -> the image's name in `Capture.names` (relative to its image folder)."""
-    parts = Path(file_path).parts
+    """A frame's `file_path` -> the image's name in `Capture.names` (relative to its image folder; `..` resolved,
+    so that no name leads out of a folder that masks are written into)."""
+    parts = Path(os.path.normpath(file_path)).parts
     return str(Path(*parts[1:])) if len(parts) > 1 else file_path
 
 
 def _default_semantic_path(file_path: str) -> str:
     parts = Path(file_path).parts
     return str(Path("semantics", *parts[1:]).with_suffix(".png")) if len(parts) > 1 else ""
+
+
+def dataset_file(root: Path, rel, where: str, key: str) -> Path:
+    """A path that a dataset file names (relative to the dataset folder) -> that file. An absolute path, or one
+    that leads out of the folder through `..` or a symlink, is a DatasetError: outputs (masks, caches) are named
+    after these paths, so one outside the folder could be written over."""
+    text = str(rel)
+    path = root / text
+    if Path(text).is_absolute() or not path.resolve().is_relative_to(root.resolve()):
+        raise DatasetError(f"{where}: '{key}' is {text!r}, which leads out of the dataset folder {root}; expected a "
+                           "path inside it")
+    return path
 
 
 def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta: dict | None = None,
@@ -213,8 +242,14 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
             raise DatasetError(f"{where} ({frame['file_path']}): missing 'transform_matrix'")
         where = f"{tf_path} frame {idx} ({frame['file_path']})"
         rel = str(frame["file_path"])
+        dataset_file(root, rel, where, "file_path")
         try:
-            c2w_gl = check_rigid(np.asarray(frame["transform_matrix"], dtype=np.float64), f"{where} transform_matrix")
+            matrix = np.asarray(frame["transform_matrix"], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise DatasetError(f"{where}: 'transform_matrix' is {frame['transform_matrix']!r}; expected a 4x4 list "
+                               "of numbers") from None
+        try:
+            c2w_gl = check_rigid(matrix, f"{where} transform_matrix")
         except ValueError as e:
             raise DatasetError(str(e)) from None
         image_path = _downscaled_folder(root, rel, opts.downscale)
@@ -248,6 +283,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         mask = None
         if use_masks:
             sem_rel = frame.get("semantic_path") or _default_semantic_path(rel)
+            dataset_file(root, sem_rel, where, "semantic_path")
             sem_path = _downscaled_folder(root, sem_rel, opts.downscale) if loaded_downscaled else root / sem_rel
             if not sem_path.is_file():
                 missing_masks.append(str(sem_path))
@@ -300,7 +336,8 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
     if len(notes) > 3:
         warnings.warn(f"... {len(notes) - 3} more masks were resized", stacklevel=2)
 
-    check_distinct_views(tf_path, [str(f["file_path"]) for f in frames], np.stack(c2ws))
+    check_distinct_views(tf_path, [str(f["file_path"]) for f in frames], np.stack(c2ws), names,
+                         [str(f.get("semantic_path") or _default_semantic_path(str(f["file_path"]))) for f in frames])
     intr_arr = np.asarray(intr)
     cams = Cameras(np.stack(c2ws), *intr_arr.T, width=images.shape[2], height=images.shape[1])
     capture = Capture(
@@ -345,13 +382,20 @@ def _working_long_side(root: Path, frames: list, meta: dict, opts: LoadOptions, 
                        mask_dir: Path | None, where: Path) -> int | None:
     """data.resolution -> the long side each image is resized to as it is read (None: keep the size)."""
     setting = parse_resolution(opts.resolution)
+    first = f"{where} frame 0"
+    full_long_side = int(max(_intrinsic(frames[0], meta, "w", first), _intrinsic(frames[0], meta, "h", first)))
+    cap = opts.resolution_auto.max_long_side
+    if setting is None and opts.downscale == 1 and full_long_side > cap:
+        # full-size photos would plan a fit of 10^5 steps or exhaust memory: the photos' own rule applies
+        warnings.warn(f"{where}: the images are {full_long_side} px on the long side, above "
+                      f"data.resolution_auto.max_long_side={cap}; working at data.resolution=auto (set "
+                      "data.resolution to a long side in pixels to choose another)", stacklevel=3)
+        setting = AUTO
     if setting is None or (setting == AUTO and opts.downscale > 1):  # an explicit downscale beats auto
         return None
     if opts.downscale > 1:
         raise DatasetError(f"data.resolution={opts.resolution} and data.downscale={opts.downscale} are both set; "
                            "set one of them")
-    first = f"{where} frame 0"
-    full_long_side = int(max(_intrinsic(frames[0], meta, "w", first), _intrinsic(frames[0], meta, "h", first)))
     if use_masks:
         mask_files = [root / (f.get("semantic_path") or _default_semantic_path(str(f["file_path"]))) for f in frames]
         mask_files = [p for p in mask_files if p.is_file()]
@@ -392,7 +436,7 @@ def _read_points(root: Path, meta: dict) -> np.ndarray | None:
     rel = meta.get("ply_file_path")
     if not rel:
         return None
-    path = root / rel
+    path = dataset_file(root, rel, str(root / TRANSFORMS), "ply_file_path")
     if not path.is_file():
         warnings.warn(f"{path}: ply_file_path given in transforms.json but the file is missing; ignoring it", stacklevel=3)
         return None

@@ -13,7 +13,7 @@ import os
 import shutil
 import time
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from enum import Enum
 from pathlib import Path
 from typing import List, Optional
@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from fruitsplat.errors import DatasetError, SfMError
 from fruitsplat.io.colmap import SPARSE_PLY, sparse_points, transforms_from_reconstruction
-from fruitsplat.io.images import EXIF_FOCAL_35MM, EXIF_IFD, FULL_FRAME_WIDTH_MM, write_json
+from fruitsplat.io.images import EXIF_FOCAL_35MM, EXIF_IFD, FULL_FRAME_WIDTH_MM, plain, write_json
 from fruitsplat.io.resolution import fitted_size
 from fruitsplat.io.nerfstudio import TRANSFORMS
 
@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg"}
 # in a try's folder of .sfm_work: written once features and matches are complete, with what they depend on
 MATCHED = "matched.json"
+PREVIOUS = "sfm_previous"  # where a model, cloud and transforms.json that SfM would replace are kept
 # Extraction and matching run in batches: one progress step each, and a point where Ctrl-C stops. A batch must
 # be large enough that COLMAP's per-call start (threads, descriptor loading) stays small beside its work.
 EXTRACT_BATCH = 10  # images
@@ -227,6 +228,16 @@ def matching_key(image_dir: Path, names: list[str], opts: SfMOptions) -> str:
     return hashlib.sha256(blob).hexdigest()
 
 
+def sfm_fingerprint(image_dir: Path, opts: SfMOptions) -> str:
+    """What a reconstruction depends on: the photos (name, size, mtime) and every SfM setting but the retry's,
+    which only decides whether a second try runs. Kept in transforms.json, so that changed photos or settings
+    are noticed instead of read through an old model."""
+    settings = plain({f.name: getattr(opts, f.name) for f in fields(SfMOptions) if f.name != "retry_max_num_features"})
+    blob = json.dumps({"photos": matching_key(image_dir, list_images(image_dir), opts), "settings": settings},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
 def matched_before(work: Path, key: str) -> SfMImages | None:
     """The copies of a run whose features and matches are complete for this key, else None."""
     marker = work / MATCHED
@@ -300,6 +311,26 @@ def _reconstruct(image_dir: Path, names: list[str], opts: SfMOptions, work: Path
     return models, copies
 
 
+def keep_earlier_outputs(root: Path, paths: list[Path]) -> Path | None:
+    """Move the model, cloud and transforms.json an earlier SfM run (or the user) left in `root` into a new
+    `root/sfm_previous/<n>/`, with a warning naming it: SfM never deletes or overwrites what it did not write.
+    Each move is one rename, so a kill at any point leaves every file whole in one place or the other."""
+    present = [p for p in paths if p.exists()]
+    if not present:
+        return None
+    base = root / PREVIOUS
+    base.mkdir(exist_ok=True)
+    n = 1 + max((int(d.name) for d in base.iterdir() if d.name.isdigit()), default=0)
+    keep = base / str(n)
+    for path in present:
+        target = keep / path.relative_to(root)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(path, target)
+    warnings.warn(f"SfM: kept the earlier {', '.join(str(p.relative_to(root)) for p in present)} in {keep}",
+                  stacklevel=3)
+    return keep
+
+
 def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     """Reconstruct camera poses for `folder/images/` and write the dataset files next to them."""
     opts = opts or SfMOptions()
@@ -347,11 +378,11 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
 
     model_dir = root / "sparse" / "0"
     staging = work / "best"
+    shutil.rmtree(staging, ignore_errors=True)  # a run killed while writing it
     staging.mkdir()
     rec.write(str(staging))
+    keep_earlier_outputs(root, [model_dir, root / SPARSE_PLY, root / TRANSFORMS])
     model_dir.parent.mkdir(parents=True, exist_ok=True)
-    if model_dir.exists():  # aside, not deleted, until the new model is in place
-        os.replace(model_dir, work / "previous")
     os.replace(staging, model_dir)
 
     from fruitsplat.cloud import save_points  # cloud imports io: here, not at the top
@@ -363,6 +394,7 @@ def run_sfm(folder: str | Path, opts: SfMOptions | None = None) -> SfMReport:
     meta["ply_file_path"] = SPARSE_PLY
     meta["sfm"] = {"n_images": len(names), "n_registered": n_registered, "seconds": round(seconds, 2),
                    "matcher": matcher.value, "max_num_features": used.max_num_features,
+                   "fingerprint": sfm_fingerprint(image_dir, opts),
                    "tries": [{"max_num_features": t.max_num_features, "n_registered": r}
                              for t, r in zip(tries, registered)]}
     write_json(root / TRANSFORMS, meta)

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from fruitsplat.capture import Capture
 from fruitsplat.errors import ConfigError, DatasetError
-from fruitsplat.io.images import MASK_SUFFIXES, conform_mask, plain, read_mask, write_json, write_mask
+from fruitsplat.io.images import MASK_SUFFIXES, conform_mask, plain, read_mask, share_as_umask, write_json, write_mask
 from fruitsplat.segment.config import SEGMENTERS, SegmentConfig
 
 
@@ -152,7 +152,7 @@ def cache_folder(capture: Capture, cfg: SegmentConfig, fruit) -> Path | None:
     if cfg.name == "grounded_sam":
         parts["prompt"] = cfg.prompt or getattr(fruit, "prompt", "")
     # the pixels themselves: an image edited, flipped or re-rendered in place gives another key
-    key = digest(parts, capture.images, code_version())[:10]
+    key = digest(parts, capture.images, code_version("fruitsplat.segment"))[:10]
     return Path(root) / f"semantics_{cfg.name}_{key}"
 
 
@@ -161,8 +161,13 @@ def write_mask_folder(folder: Path, capture: Capture, masks: np.ndarray, cfg: Se
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
     try:
+        share_as_umask(tmp, directory=True)
         for name, mask in zip(capture.names, masks):
-            write_mask(tmp / (mask_stem(name) + ".png"), mask)
+            target = tmp / (mask_stem(name) + ".png")
+            if not target.resolve().is_relative_to(tmp.resolve()):  # names come from dataset files
+                raise DatasetError(f"{name}: an image name that leads out of the mask folder {folder}; expected a "
+                                   "path inside the dataset's image folder")
+            write_mask(target, mask)
         write_json(tmp / "segmenter.json", {"segment": plain(cfg), "images": list(capture.names)})
         os.replace(tmp, folder)
     except BaseException:
