@@ -22,3 +22,4 @@ fit_cache_dir: ${oc.env:FRUITSPLAT_CACHE,'~/.cache/fruitsplat'}/fits
 record: true
 record_images: 4
 stop_after: null
+lock_wait_s: 10800  # seconds a job waits for another job's lock on the same cache entry (0: forever)

@@ -10,6 +10,7 @@ defaults:
 
 out: ???
 overwrite: false
+lock_wait_s: 10800  # seconds to wait for another job making the same dataset (0: forever)
 
 # A generator writes only its dataset: no Hydra run folder, no log file.
 hydra:

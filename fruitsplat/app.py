@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -11,6 +12,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import MissingMandatoryValue
 
+from fruitsplat.cache import configure_locks
 from fruitsplat.capture import Capture
 from fruitsplat.config import conf_dir, register_configs
 from fruitsplat.errors import FruitsplatError
@@ -57,6 +59,18 @@ def run(cfg: DictConfig, out_dir: Path | None = None) -> dict:
         torch.set_num_threads(cfg.threads)
     conf = OmegaConf.to_object(cfg)
     validate_config(conf)
+    from fruitsplat.backends.base import resolve_device
+    configure_locks(conf.lock_wait_s)
+    resolve_device(conf.device)  # a device this torch lacks: one line now, not a traceback in the fit
+    if out_dir is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        out_dir = Path(HydraConfig.get().runtime.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    clear_run_folder(out_dir)  # before the recorder opens run.rrd; also for stop_after, whose folder holds no result
+    from fruitsplat.io.images import write_bytes_atomic
+
+    write_bytes_atomic(out_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
     if conf.stop_after is not None and conf.stop_after.value == "data":
         capture = load_stage(conf)
         print(summarize(capture))
@@ -69,15 +83,6 @@ def run(cfg: DictConfig, out_dir: Path | None = None) -> dict:
         if scores:
             print("mask IoU     " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + " (vs the dataset's masks)")
         return {"capture": capture}
-    if out_dir is None:
-        from hydra.core.hydra_config import HydraConfig
-
-        out_dir = Path(HydraConfig.get().runtime.output_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    clear_run_folder(out_dir)  # before the recorder opens run.rrd
-    from fruitsplat.io.images import write_bytes_atomic
-
-    write_bytes_atomic(out_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True).encode())
     recorder = None
     if conf.record:
         from fruitsplat.record import RunRecorder  # rerun is imported only here
@@ -118,9 +123,27 @@ def one_line_errors():
     except KeyboardInterrupt:
         _fail("interrupted; run the same command again to resume the fit from its last checkpoint", status=130)
     except Exception as e:  # noqa: BLE001  (the last resort: never a traceback on the terminal)
-        logging.getLogger("fruitsplat").exception("internal error")
-        _fail(f"internal error ({type(e).__name__}: {e}); the traceback is in the run's log file, please report it",
+        _fail(f"internal error ({type(e).__name__}: {e}); the traceback is in {_log_traceback()}, please report it",
               status=1)
+
+
+def _log_traceback() -> str:
+    """The exception being handled, with its traceback, into the log files only (Hydra's console handler writes to
+    stdout, the terminal): the run's log where it has one, else a file of its own. Returns where it went."""
+    record = logging.LogRecord("fruitsplat", logging.ERROR, __file__, 0, "internal error", None, sys.exc_info())
+    handlers = [*logging.getLogger().handlers, *logging.getLogger("fruitsplat").handlers]
+    files = [h for h in handlers if isinstance(h, logging.FileHandler) and h.baseFilename != os.devnull]
+    for handler in files:
+        handler.handle(record)
+    if files:
+        return files[0].baseFilename
+    import tempfile
+    import traceback
+
+    fd, path = tempfile.mkstemp(prefix="fruitsplat-traceback-", suffix=".log")
+    with os.fdopen(fd, "w") as f:
+        f.write(traceback.format_exc())
+    return path
 
 
 def _fail(message: str, status: int = 2) -> None:
@@ -141,6 +164,7 @@ def _hydra_synth(cfg: DictConfig) -> None:
     with one_line_errors():
         conf = OmegaConf.to_object(cfg)
         validate_config(conf)
+        configure_locks(conf.lock_wait_s)
         report = generate(conf.scene, conf.cameras, conf.render, Path(conf.out), overwrite=conf.overwrite)
     print(
         f"wrote {report.path}: {report.n_fruit_truth} fruit on the tree in the ROI, {report.n_distractors} distractors; "

@@ -42,20 +42,77 @@ def digest(*parts) -> str:
 
 @functools.lru_cache(maxsize=None)
 def code_version(package: str = "fruitsplat") -> str:
-    """The package version and a digest of its sources, Python and the C kernels it compiles (`package` may be a
-    subpackage): an edit to the code that made a cached result makes another key."""
-    import importlib
-
+    """The package version and a digest of the sources that `package` (a module or subpackage) runs: its own
+    Python and C files and those of every fruitsplat module it imports, directly or not (found by reading the
+    import statements, function-level ones included). An edit to the code that made a cached result makes another
+    key; an edit elsewhere (the counter, the exporter, for a fit) does not."""
     import fruitsplat
 
-    module = importlib.import_module(package)
-    root = Path(module.__file__).resolve().parent
     h = _hasher()
     h.update(fruitsplat.__version__.encode())
-    for path in sorted([*root.rglob("*.py"), *root.rglob("*.c")]):
-        h.update(str(path.relative_to(root)).encode())
+    root = Path(fruitsplat.__file__).resolve().parent
+    for path in sorted(_sources_run_by(package)):
+        h.update(str(path.relative_to(root) if path.is_relative_to(root) else path.name).encode())
         h.update(path.read_bytes())
     return h.hexdigest()
+
+
+def _module_files(name: str, whole: bool) -> list[tuple[Path, str]]:
+    """(source file, the package its relative imports start from) of a module (a package's __init__.py), or
+    with `whole` of every file of the package (with its C kernels)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec(name)
+    if spec is None or spec.origin is None:
+        return []
+    origin = Path(spec.origin).resolve()
+    if origin.name != "__init__.py":
+        return [(origin, name.rpartition(".")[0])]
+    if not whole:
+        return [(origin, name)]
+    folder = origin.parent
+    return [(path, ".".join((name, *path.relative_to(folder).parts[:-1])))
+            for path in [*folder.rglob("*.py"), *folder.rglob("*.c")]]
+
+
+def _sources_run_by(package: str) -> set[Path]:
+    """`package`'s files and those of the fruitsplat modules they import, transitively."""
+    import ast
+
+    top = package.split(".")[0]
+    todo, seen = [package], set()
+    files: set[Path] = set()
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        todo += [".".join(name.split(".")[:k]) for k in range(1, name.count(".") + 1)]  # parents run first
+        for path, here in _module_files(name, whole=name == package):
+            files.add(path)
+            if path.suffix != ".py":
+                continue
+            for node in ast.walk(ast.parse(path.read_bytes())):
+                if isinstance(node, ast.Import):
+                    todo += [a.name for a in node.names if a.name.split(".")[0] in (top, "fruitsplat")]
+                elif isinstance(node, ast.ImportFrom):
+                    base = node.module or ""
+                    if node.level:
+                        anchor = here.split(".")[: len(here.split(".")) - node.level + 1]
+                        base = ".".join([*anchor, *filter(None, [base])])
+                    if base.split(".")[0] in (top, "fruitsplat"):
+                        todo.append(base)
+                        todo += [f"{base}.{a.name}" for a in node.names if _is_module(f"{base}.{a.name}")]
+    return files
+
+
+def _is_module(name: str) -> bool:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
 
 
 def folder_fingerprint(root: str | Path, skip_prefixes: tuple[str, ...] = (".",)) -> str:
@@ -77,34 +134,106 @@ def folder_fingerprint(root: str | Path, skip_prefixes: tuple[str, ...] = (".",)
 
 
 def capture_fingerprint(capture, masks: np.ndarray | None = None) -> str:
-    """Digest of everything a fit reads from a Capture: pixels, masks, cameras, names, ROI, frame, fruit spec
-    (and `masks`, e.g. the dataset's own ones that judge held-out views while training uses a segmenter's)."""
+    """Digest of everything a fit reads from a Capture: pixels, masks, cameras, names, ROI, frame, fruit spec,
+    the sparse points both backends start from (and `masks`, e.g. the dataset's own ones that judge held-out
+    views while training uses a segmenter's)."""
     cams = capture.cameras
     return digest(capture.images, np.zeros(0) if capture.masks is None else capture.masks,
+                  np.zeros(0) if capture.points is None else np.asarray(capture.points),
                   cams.c2w, np.stack([cams.fx, cams.fy, cams.cx, cams.cy]), list(capture.names),
                   capture.roi.to_list(), capture.to_input.matrix(),
                   None if capture.fruit is None else repr(capture.fruit),
                   np.zeros(0) if masks is None else masks)
 
 
+# How long a job waits for another job's lock on the same cache entry before it gives up (seconds; 0: forever).
+# Root config key `lock_wait_s`, set by the entry points through `configure_locks`.
+LOCK_WAIT_S = 3 * 3600.0
+LOCK_POLL_S = 1.0
+_unlocked_warned: set[str] = set()
+
+
+def configure_locks(wait_s: float) -> None:
+    global LOCK_WAIT_S
+    LOCK_WAIT_S = float(wait_s)
+
+
+def _holder(f) -> str:
+    """Who holds a lock, as its holder wrote it into the lock file: 'pid N on HOST since TIME (COMMAND)'."""
+    try:
+        f.seek(0)
+        text = f.read().decode(errors="replace").strip()
+    except OSError:
+        text = ""
+    return text or "another process"
+
+
 @contextlib.contextmanager
-def entry_lock(entry: str | Path, what: str = "cache entry"):
+def entry_lock(entry: str | Path, what: str = "cache entry", wait_s: float | None = None):
     """Hold an exclusive lock on the cache entry `entry` (a file or folder path) for the block.
 
     The lock is the file `.<name>.lock` beside the entry, an advisory flock: the kernel drops it when its holder
-    dies (kill -9 included), so a crashed job never leaves a lock behind."""
+    dies (kill -9 included), so a crashed job never leaves a lock behind. The holder writes who it is into the
+    file, so a job that waits can say whom for; it gives up after `wait_s` (default LOCK_WAIT_S; 0: never) with a
+    LockTimeout naming the holder (a job stopped with Ctrl-Z holds its locks). On a file system without working
+    locks (NFS mounted nolock, some CIFS) it says so once and goes on unlocked."""
+    import errno
+    import os
+    import socket
+    import sys
+    import time
+
+    from fruitsplat.errors import LockTimeout
+
     entry = Path(entry)
     entry.parent.mkdir(parents=True, exist_ok=True)
-    with open(entry.parent / f".{entry.name}.lock", "a+b") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            print(f"fruitsplat: waiting for another job on the same {what} ({entry})", flush=True)
-            fcntl.flock(f, fcntl.LOCK_EX)
+    wait_s = LOCK_WAIT_S if wait_s is None else wait_s
+    lock_path = entry.parent / f".{entry.name}.lock"
+    try:
+        f = open(lock_path, "a+b")
+    except PermissionError:  # another user's lock file in a shared cache: flock needs only a read-only open
+        f = open(lock_path, "rb")
+    with f:
+        start, said = time.monotonic(), False
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                locked = True
+                break
+            except BlockingIOError:
+                waited = time.monotonic() - start
+                if wait_s and waited >= wait_s:
+                    raise LockTimeout(f"{entry}: gave up after {waited:.0f} s waiting for the {what}, held by "
+                                      f"{_holder(f)}; if that job is stopped (Ctrl-Z), resume or end it, or set "
+                                      "lock_wait_s=0 to wait without end") from None
+                if not said:
+                    print(f"fruitsplat: waiting for another job on the same {what} ({entry}), held by {_holder(f)}",
+                          flush=True)
+                    said = True
+                time.sleep(LOCK_POLL_S)
+            except OSError as e:
+                if e.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+                    raise
+                if str(entry.parent) not in _unlocked_warned:
+                    _unlocked_warned.add(str(entry.parent))
+                    print(f"fruitsplat: file locks do not work in {entry.parent} ({os.strerror(e.errno)}); going on "
+                          "without them: jobs that meet on one cache entry there may both compute it", file=sys.stderr)
+                locked = False
+                break
+        writable = f.mode != "rb"
+        if locked and writable:
+            f.seek(0)
+            f.truncate()
+            f.write(f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%Y-%m-%d %H:%M:%S')} "
+                    f"({' '.join(sys.argv)[:200]})".encode())
+            f.flush()
         try:
             yield entry
         finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+            if locked:
+                if writable:
+                    f.truncate(0)
+                fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def load_tensors(path: Path, device, what: str) -> dict:

@@ -12,7 +12,7 @@ import numpy as np
 
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.frames import Similarity
-from fruitsplat.io.images import write_bytes_atomic
+from fruitsplat.io.images import share_as_umask, write_bytes_atomic
 
 
 class Fill(str, Enum):
@@ -68,6 +68,7 @@ def save_points(path: str | Path, points: np.ndarray, colors: np.ndarray, **attr
     try:
         if not o3d.t.io.write_point_cloud(tmp, pc):
             raise OSError(f"{path}: could not write PLY")
+        share_as_umask(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

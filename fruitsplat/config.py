@@ -43,6 +43,7 @@ class FruitsplatConfig:
     stop_after: Optional[StopAfter] = None  # data | segment: stop after that stage, printing its summary
     threads: int = 0  # torch CPU threads; 0 keeps torch's default
     seed: int = 0
+    lock_wait_s: float = 3 * 3600.0  # how long to wait for another job's lock on a cache entry (0: forever)
 
 
 @dataclass
@@ -54,6 +55,7 @@ class SynthConfig:
     render: RenderParams = MISSING
     out: str = MISSING
     overwrite: bool = False
+    lock_wait_s: float = 3 * 3600.0  # how long to wait for another job making the same dataset (0: forever)
 
 
 def conf_dir() -> Path:

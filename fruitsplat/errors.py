@@ -15,3 +15,7 @@ class SfMError(FruitsplatError, RuntimeError):
 
 class ConfigError(FruitsplatError, ValueError):
     """A config value is out of range or inconsistent with another."""
+
+
+class LockTimeout(FruitsplatError, TimeoutError):
+    """Another job held a cache entry's lock for longer than lock_wait_s."""

@@ -43,7 +43,7 @@ METRICS = "metrics.json"
 # before the rest) and writes metrics.json last, so a folder with a metrics.json holds one complete run and
 # a folder without one holds no result of a run that failed or was killed.
 RUN_FILES = (METRICS, "model.pt", "gaussians.ply", "fruit_points.ply", "clusters.ply", "fruits.csv", CAMERAS,
-             "run.rrd")
+             "run.rrd", "evaluation.json")
 
 
 @dataclass
@@ -76,15 +76,20 @@ def peak_rss_mb() -> float:
 
 def fit_key(conf, capture: Capture, eval_masks: np.ndarray | None = None) -> str:
     """The fit cache key: a digest of what the fit reads (the capture's content, and the masks that judge its
-    held-out views), how it fits (backend config but its export-only keys, seed, held-out split) and the code that
-    does it. Paths and dataset configs are not in it: the same data gives the same key from anywhere, changed data
+    held-out views), how it fits (backend config but its export-only and fit-neutral keys, seed, held-out split)
+    and the code that does it (fruitsplat.backends and what it imports). Paths and dataset configs are not in it: the same data gives the same key from anywhere, changed data
     another one."""
     from fruitsplat.cache import capture_fingerprint, code_version, digest
 
     how = {k: plain(getattr(conf, k)) for k in ("backend", "seed", "holdout_every")}
-    for key in conf.backend.export_only:  # what only the export reads cannot change the fit
-        how["backend"].pop(key, None)
-    return digest(how, capture_fingerprint(capture, eval_masks), code_version())[:16]
+    # what only the export reads, and what changes how a fit runs but not the model it makes, stay out
+    for key in (*conf.backend.export_only, *conf.backend.fit_neutral):
+        *parents, leaf = key.split(".")
+        node = how["backend"]
+        for part in parents:
+            node = node.get(part, {})
+        node.pop(leaf, None)
+    return digest(how, capture_fingerprint(capture, eval_masks), code_version("fruitsplat.backends"))[:16]
 
 
 # --- stages ------------------------------------------------------------------------------------
@@ -123,7 +128,7 @@ def segment_stage(capture: Capture, conf, progress: bool = True) -> Capture:
             raise ConfigError(f"segment.train.source={seg.train.source!r}; expected synthetic or folder")
         weights_cache = Path(conf.fit_cache_dir).expanduser().parent / "segmenters" if conf.fit_cache_dir else None
     own = getattr(seg, "device", "auto")  # a segmenter may run elsewhere than the backend
-    device = str(resolve_device(conf.device if own == "auto" else own))
+    device = str(resolve_device(conf.device, "device") if own == "auto" else resolve_device(own, "segment.device"))
     return segment_capture(capture, seg, conf.fruit, device, training, weights_cache, progress)
 
 
@@ -581,6 +586,7 @@ def run_pipeline(conf, out_dir: Path, recorder=None, progress: bool = True) -> R
     record = metrics_record(result, conf)
     if recorder is not None:
         recorder.result(result, record)
+        recorder.close()  # run.rrd whole before metrics.json says the run is
     write_json(out_dir / METRICS, {"status": "complete", **record})  # last: see RUN_FILES
     return result
 

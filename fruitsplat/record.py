@@ -127,8 +127,12 @@ class RunRecorder:
         rec.flush()
 
     def close(self) -> None:
+        """Flush and close run.rrd; a second call does nothing."""
+        if self.rec is None:
+            return
         self.rec.flush()
         self.rec.disconnect()
+        self.rec = None
 
 
 def metrics_markdown(record: dict) -> str:

@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -140,3 +141,78 @@ def test_batched_extraction_and_matching_cover_every_image_and_pair_with_one_cam
         assert db.num_cameras() == 1 and db.num_images() == len(names)
         assert db.num_matched_image_pairs() == len(names) * (len(names) - 1) // 2
     assert not (tmp_path / "pairs.txt").exists()
+
+
+SFM_KILL_AT = {  # where `kill -9` strikes in run_sfm: in extraction, in matching, in mapping, while writing
+    "extraction": ("import pycolmap\nreal = pycolmap.extract_features\n"
+                   "def extract_and_die(*a, **k):\n    real(*a, **k)\n    os.kill(os.getpid(), signal.SIGKILL)\n"
+                   "pycolmap.extract_features = extract_and_die\n"),
+    "matching": ("import fruitsplat.io.sfm as s\n"
+                 "s._match_all_pairs = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)\n"),
+    "mapping": ("import pycolmap\n"
+                "pycolmap.incremental_mapping = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)\n"),
+    "writing": ("import fruitsplat.io.sfm as s\n"  # the new model written to its staging folder, nothing moved yet
+                "s.keep_earlier_outputs = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)\n"),
+}
+
+
+def test_sfm_keeps_an_earlier_model_and_recovers_from_a_kill_at_each_of_its_steps(unposed, tmp_path):
+    """A folder with a model SfM did not write in this run (a user's, an earlier run's): SfM is killed in
+    extraction, matching, mapping and writing in turn, and then runs through. The earlier model, cloud and
+    transforms.json are never lost (kept whole in sfm_previous/), and no kill leaves anything that stops the next
+    run (a stale staging folder made every rerun fail with 'File exists')."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    root, _ = unposed
+    copy = tmp_path / "kept"
+    shutil.copytree(root / "images", copy / "images")
+    earlier = {"sparse/0/cameras.txt": b"# the user's cameras\n", "sparse/0/images.txt": b"# the user's images\n",
+               "sparse_pc.ply": b"ply the user's cloud", "transforms.json": b'{"frames": []}'}
+    for rel, data in earlier.items():
+        (copy / rel).parent.mkdir(parents=True, exist_ok=True)
+        (copy / rel).write_bytes(data)
+
+    def earlier_files_whole():
+        for rel, data in earlier.items():
+            where = [p for p in [copy / rel, *(copy / "sfm_previous").glob(f"*/{rel}")] if p.is_file()]
+            assert [p.read_bytes() for p in where] == [data], (rel, where)
+
+    options = "SfMOptions(matcher='exhaustive', max_num_features=4000)"
+    for step, patch in SFM_KILL_AT.items():
+        code = ("import numpy, os, signal, sys\n" + patch + "from fruitsplat.io import SfMOptions, run_sfm\n"
+                f"run_sfm(sys.argv[1], {options})\n")
+        killed = subprocess.run([sys.executable, "-c", code, str(copy)], capture_output=True, text=True, timeout=300)
+        assert killed.returncode == -9, (step, killed.stderr[-2000:])
+        earlier_files_whole()
+    with pytest.warns(UserWarning, match="SfM: kept the earlier sparse/0, sparse_pc.ply, transforms.json in"):
+        report = run_sfm(copy, SfMOptions(matcher="exhaustive", max_num_features=4000))
+    assert report.n_registered >= 0.9 * report.n_images
+    for rel, data in earlier.items():
+        assert (copy / "sfm_previous" / "1" / rel).read_bytes() == data, rel
+    assert len(json.loads((copy / "transforms.json").read_text())["frames"]) == report.n_registered
+    assert not (copy / ".sfm_work").exists()
+
+
+def test_changed_photos_or_sfm_settings_run_sfm_again_instead_of_reading_the_old_model(unposed, tmp_path):
+    """transforms.json hid changed photos and data.sfm settings behind an INFO line; it records what it was made
+    from, and a photo edited since (or other settings) makes the next load run SfM again."""
+    import shutil
+
+    from fruitsplat.config import compose
+    from fruitsplat.pipeline import load_stage
+
+    root, _ = unposed
+    copy = tmp_path / "changed"
+    shutil.copytree(root / "images", copy / "images")
+    args = ["data=colmap", f"data.path={copy}", "data.sfm.max_num_features=4000", "data.sfm.matcher=exhaustive"]
+    first = load_stage(compose("config", args))
+    again = load_stage(compose("config", args))  # nothing changed: the model is read, not made again
+    assert not (copy / "sfm_previous").exists() and len(first) == len(again)
+    photo = sorted((copy / "images").iterdir())[0]
+    write_image(photo, cv2.flip(cv2.imread(str(photo))[:, :, ::-1], 1) / 255.0)
+    with pytest.warns(UserWarning, match="SfM made it from other photos or data.sfm settings"):
+        load_stage(compose("config", args))
+    assert (copy / "sfm_previous" / "1" / "transforms.json").is_file()

@@ -101,12 +101,19 @@ def fit(backend: Backend, capture: Capture, recorder: Recorder | None = None, ev
     return report
 
 
+# masks whose brightest pixel is below this say "probably not fruit" everywhere: no fruit would be exported
+FAINT_MASK_PEAK = 0.5
+
+
 def warn_about_masks(backend: Backend, capture: Capture) -> None:
     if capture.masks is None:
         warnings.warn(f"{backend.name}: the capture has no fruit masks; training colour only, nothing will read as "
                       "fruit and the count will be 0", stacklevel=3)
     elif capture.masks.max() <= 0:
         warnings.warn(f"{backend.name}: the fruit masks contain no fruit pixels at all; the count will be 0", stacklevel=3)
+    elif capture.masks.max() < FAINT_MASK_PEAK:
+        warnings.warn(f"{backend.name}: the fruit masks peak at {capture.masks.max():.3f}, where fruit reads as 1; are "
+                      "they a label map or a probability scaled down? the count will be near 0", stacklevel=3)
 
 
 @contextmanager
