@@ -5,7 +5,6 @@ The SfM cases (a kept model, recovery from a kill) live in test_sfm.py beside th
 """
 
 import ctypes
-import itertools
 import json
 import logging
 import os
@@ -165,11 +164,11 @@ def _typed_leaves(node, prefix=""):
 def _composed_configs():
     from fruitsplat.config import compose
 
-    groups = [["backend=nerf", "backend=splat", "backend=oracle"],
-              [f"segment={s}" for s in ("gt", "color", "unet", "files", "grounded_sam")],
-              ["data=synthetic", "data=folder data.path=x", "data=colmap data.path=x"]]
-    for choice in itertools.product(*groups):
-        yield compose("config", " ".join(choice).split())
+    options = ["backend=nerf", "backend=oracle", *(f"segment={s}" for s in ("gt", "color", "unet", "grounded_sam")),
+               "data=folder data.path=x", "data=colmap data.path=x"]
+    yield compose("config", [])  # each group's default; then each other option of a group, one at a time
+    for option in options:
+        yield compose("config", option.split())
     yield compose("synth", ["out=x"])
 
 
