@@ -43,7 +43,7 @@ def main() -> None:
 
     def recording(jobs, *args, **kwargs):
         out = split_clusters(jobs, *args, **kwargs)
-        splits.extend((k, by_views) for k, _, _, _, by_views in out)
+        splits.extend((split.k, split.by_views) for split in out)
         return out
 
     cascade.split_clusters = recording

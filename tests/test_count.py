@@ -344,12 +344,12 @@ def test_splits_in_worker_processes_count_the_same_as_in_one():
 def test_a_small_count_starts_no_worker_processes(monkeypatch):
     """With count.workers=0 the pool is started only for splits worth more than its start-up (~1 s): a tree of a
     few dozen touching fruit is split in the calling process."""
-    import fruitsplat.count.cascade as cascade
+    import fruitsplat.count.split as split
 
     def no_pool(*args, **kwargs):
         raise AssertionError("a worker pool was started for a small count")
 
-    monkeypatch.setattr(cascade, "ProcessPoolExecutor", no_pool)
+    monkeypatch.setattr(split, "ProcessPoolExecutor", no_pool)
     centres, semi = layout([2, 3, 2, 3], R, 0.0, np.random.default_rng(4))
     result = count_fruit(cloud_from_fruit(centres, semi, V), FruitConfig(radius=R), CountConfig(workers=0))
     assert sum(c.kind == "multi" for c in result.clusters) >= 2  # there were splits to farm out

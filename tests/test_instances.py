@@ -11,7 +11,7 @@ from fruitsplat.capture import Cameras
 from fruitsplat.cloud import Fill
 from fruitsplat.count import CountConfig, FruitConfig, count_fruit
 import fruitsplat.count.cascade as cascade
-from fruitsplat.count.cascade import split_cluster
+from fruitsplat.count.split import split_cluster
 from fruitsplat.count.config import InstanceSource
 from fruitsplat.count.instances import (InstanceViews, agreement, agreement_and_halves, halves_agreement,
                                         instance_tree, point_labels, views_halves, visible_points)
@@ -238,7 +238,8 @@ def test_the_split_follows_the_boundary_the_views_show_where_position_shows_none
     labels = np.where(small[evidence], 1, 2)[:, None] * np.ones(6, np.int32)  # six views that agree
     fruit, cfg = FruitConfig(radius=R), CountConfig()
     template = make_template(fruit, R, V, Fill.solid)
-    k, centres, *_, by_views = split_cluster(points, template, cfg, fruit, 0.0, 3, (evidence, labels))
+    split = split_cluster(points, template, cfg, fruit, 0.0, 3, (evidence, labels))
+    k, centres, by_views = split.k, split.centres, split.by_views
     assert by_views and k == 2
     expected = np.stack([points[small].mean(0), points[~small].mean(0)])
     np.testing.assert_allclose(np.sort(centres[:, 0]), expected[:, 0], atol=V)
@@ -262,10 +263,12 @@ def test_a_split_that_only_one_half_of_the_views_supports_is_refused():
     template = make_template(fruit, R, V, Fill.solid)
     halves = left.astype(int)
     assert agreement(halves, labels)[0] > agreement(np.zeros_like(halves), labels)[0] + 0.1
-    k, *_, by_views = split_cluster(points, template, cfg, fruit, 0.0, 3, (evidence, labels))
+    split = split_cluster(points, template, cfg, fruit, 0.0, 3, (evidence, labels))
+    k, by_views = split.k, split.by_views
     assert by_views and k == 1
     labels[sparse_odd, 1::2] = np.where(left[sparse_odd], 1, 2)[:, None]
-    k, *_, by_views = split_cluster(points, template, cfg, fruit, 0.0, 3, (evidence, labels))
+    split = split_cluster(points, template, cfg, fruit, 0.0, 3, (evidence, labels))
+    k, by_views = split.k, split.by_views
     assert by_views and k == 2
 
 
