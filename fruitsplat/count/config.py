@@ -69,57 +69,31 @@ class CountConfig:
     volume_voxel_radii: float = 0.34  # edge of the volume voxels, in radii
     multi_volume_ratio: float = 1.11  # volume above 1/0.9 of the template's: may be several fruit (paper)
     multi_extent_radii: float = 2.7  # principal extent above this: may be several fruit
-    # below this share of the template's volume: noise or a barely seen fruit, pruned (the paper's ~0.3). The false
-    # singles of a dense tree are fruit-labelled density between fruit, 0.2-0.35 of the template's volume, the
-    # matched ones ~1.3 (experiments/results/recall.md)
-    prune_volume_ratio: float = 0.3
+    prune_volume_ratio: float = 0.3  # below this share of the template's volume: noise, pruned (paper ~0.3; recall.md)
     min_points: int = 8  # clusters with fewer points are pruned
-    # ... but with the views' fruit instances, a cluster of at least keep_seen_volume_ratio of the template's volume is
-    # counted as one fruit where the views show fruit at its points at least keep_seen_share_* times as often as at
-    # the cloud's single fruit (0: off). A solid's small cluster is what a few views saw of a fruit hidden in the
-    # rest: on the seed-0 paper mango 48 of the 55 it keeps at 0.75 are fruit (NeRF F1 0.778 -> 0.799). A shell's
-    # small clusters are Gaussians beside fruit, which the views see over fruit pixels as often: 8 of 59 (splat
-    # 0.842 -> 0.824), so it is off there (experiments/results/recall.md)
+    # a pruned cluster of at least this share of the template's volume is one fruit where its views see fruit...
     keep_seen_volume_ratio: float = 0.1
+    # ... this many times as often as at the cloud's single fruit (0: off; off for shells, recall.md "keep seen")
     keep_seen_share_solid: float = 0.75
     keep_seen_share_surface: float = 0.0
     # 5. split by agglomerative clustering, k chosen by symmetric Hausdorff to k templates
     max_k: int = 6
     min_separation_radii: float = 1.5  # two fruit centres are at least this far apart (non-overlap), in r_lo
-    # ... for solids: two centroids of one blurred fruit's halves lie 0.7-1.35 r apart, touching fruit's ~2 r
-    min_separation_radii_solid: float = 1.7
+    min_separation_radii_solid: float = 1.7  # for solids: a blurred fruit's halves lie 0.7-1.35 r apart (recall.md)
     hausdorff_percentile: float = 95.0  # robust Hausdorff: this percentile of the distances, not the max
     tie_voxels: float = 0.5  # a larger k must beat a smaller one by this many voxels
-    # ... and by this share of one fruit's own score (the median over clusters that hold one fruit). A solid's
-    # residual is its blurred boundary, which more templates always shave, so an extra fruit must explain more
-    # than that; a shell's residual is the part of the fruit nobody saw, which extra templates do not explain,
-    # and a gain there only stops real splits (experiments/results/recall.md)
+    # ... and by this share of one fruit's own score (a solid's blurred edge, which more templates always shave;
+    # none for shells, whose residual no template explains: recall.md)
     split_gain_solid: float = 0.5
     split_gain_surface: float = 0.0
-    # the views' fruit instances (count.instances) choose a cluster's fruit count where a cluster's sampled points
-    # make at least instance_min_pairs pairs that show one fruit in some view; elsewhere the shape alone decides
-    instances: InstanceSource = InstanceSource.auto
-    instance_min_pairs: int = 200
-    # views' worth of the position prior in the views' partition tree (count.instances.instance_tree): a pair
-    # that fewer views show together is grouped by its distance more than by its ids
-    instance_prior_views: float = 2.0
-    # ids cut from masks (segment.instances): a peak of the distance to the mask's edge is a fruit of its own where
-    # the pixels at instance_core of its height around it reach no higher peak, so two silhouettes of radius r are
-    # told apart where their centres lie more than 2 r sqrt(1 - c²) apart (1.05 r at 0.85; 0.7 joined more touching
-    # fruit and lost plums and apples, experiments/results/photos_sfm.md). Such an id is evidence only where it
-    # covers at most instance_max_id_area of one fruit's whole silhouette at the point's depth: an id over more is
-    # fruit the cut could not tell apart, which would join them
+    instances: InstanceSource = InstanceSource.auto  # where the views' fruit instances come from
+    instance_min_pairs: int = 200  # point pairs one fruit in some view must show before the views choose k
+    instance_prior_views: float = 2.0  # views' worth of the position prior in the views' partition tree
+    # ids cut from masks: silhouettes whose centres lie over 2 r sqrt(1 - c²) apart are two fruit (photos_sfm.md)
     instance_core: float = 0.85
-    instance_max_id_area: float = 1.0
-    # ... and they lean to fewer fruit, so where the shape counts more fruit than the views choose and those views
-    # agree with the shape's groups within INSTANCE_TIE of their own choice, the shape's count stands (on seed-0
-    # clouds of three presets it undid 28-83 % of the merges; the dataset's exact maps gained nothing from it). Only
-    # for a template round within the fruit's size spread (count.cascade.template_is_round): an upright lemon
-    # template splits slanted lemons, and 11 of the 14 ties it took on the lemon photos were wrong
-    # (experiments/results/photos_sfm.md)
+    instance_max_id_area: float = 1.0  # an id over more than this many fruit silhouettes is no evidence
+    # cut ids lean to fewer fruit: a tie with the shape's larger k goes to the shape, for round fruit (photos_sfm.md)
     instance_mask_ties_to_shape: bool = True
-    # processes that split clusters and threads of the outlier search; 0: one per CPU this process may use, the
-    # processes only where the splits are enough work to pay for starting them; 1: none
-    workers: int = 0
+    workers: int = 0  # processes that split clusters (0: one per CPU where the work pays for them; 1: none)
     # size estimation when the fruit radius is unknown
     estimate_min_points: int = 30  # clusters used for the estimate need this many points

@@ -201,6 +201,133 @@ def dataset_file(root: Path, rel, where: str, key: str) -> Path:
     return path
 
 
+@dataclass
+class _View:
+    """One frame of transforms.json, read: its image and mask at the working size, and its camera."""
+
+    image: np.ndarray | None  # (H, W, 3) uint8, until it is copied into the capture's images
+    mask: np.ndarray | None  # (H, W) float32 fruit share; None where masks are not read, or the file is missing
+    K: np.ndarray  # (3, 3) pinhole intrinsics of `image` (pixels)
+    c2w: np.ndarray  # (4, 4) camera-to-world, OpenCV axes
+    name: str  # the image's name in Capture.names
+    geometry: dict  # how the file became `image` (size, K, distortion, model), for masks from elsewhere
+    image_path: Path
+    note: str | None = None  # a resized mask's warning
+    missing_mask: str | None = None  # the mask file this frame names but the folder lacks
+
+
+def _read_view(root: Path, frame: dict, idx: int, tf_path: Path, meta: dict, opts: LoadOptions, use_masks: bool,
+               long_side: int | None) -> _View:
+    """Frame `idx` of transforms.json -> its image (undistorted, at the working size), mask and camera; every
+    problem a DatasetError naming the file and frame."""
+    where = f"{tf_path} frame {idx}"
+    if "file_path" not in frame:
+        raise DatasetError(f"{where}: missing 'file_path'")
+    if "transform_matrix" not in frame:
+        raise DatasetError(f"{where} ({frame['file_path']}): missing 'transform_matrix'")
+    where = f"{tf_path} frame {idx} ({frame['file_path']})"
+    rel = str(frame["file_path"])
+    dataset_file(root, rel, where, "file_path")
+    try:
+        matrix = np.asarray(frame["transform_matrix"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: 'transform_matrix' is {frame['transform_matrix']!r}; expected a 4x4 list "
+                           "of numbers") from None
+    try:
+        c2w_gl = check_rigid(matrix, f"{where} transform_matrix")
+    except ValueError as e:
+        raise DatasetError(str(e)) from None
+    image_path = _downscaled_folder(root, rel, opts.downscale)
+    loaded_downscaled = image_path.is_file() and opts.downscale > 1
+    if not loaded_downscaled:
+        image_path = root / rel
+    image = read_image_u8(image_path)
+    model, K, dist = _camera(frame, meta, where, image, image_path, loaded_downscaled)
+    h, w = image.shape[:2]
+
+    mask, note, missing = None, None, None
+    if use_masks:
+        sem_rel = frame.get("semantic_path") or _default_semantic_path(rel)
+        dataset_file(root, sem_rel, where, "semantic_path")
+        sem_path = _downscaled_folder(root, sem_rel, opts.downscale) if loaded_downscaled else root / sem_rel
+        if not sem_path.is_file():
+            missing = str(sem_path)
+        else:
+            mask, note = match_mask_size(read_mask(sem_path), (h, w), sem_path)
+
+    geometry = {"size": [w, h], "K": K.tolist(), "dist": dist, "model": model}
+    if model in DISTORTED_MODELS and any(v != 0.0 for v in dist.values()):
+        if not opts.undistort:
+            raise DatasetError(
+                f"{where}: camera has lens distortion {dist} and data.undistort is false; "
+                "set data.undistort=true to undistort with OpenCV"
+            )
+        image, new_k = undistort(image, K, dist, model, cv2.INTER_AREA)
+        if mask is not None:
+            mask, _ = undistort(mask, K, dist, model, cv2.INTER_LINEAR)
+        K = new_k
+    size = (w, h)
+    if long_side is not None:
+        size = fitted_size(w, h, long_side)
+    elif opts.downscale > 1 and not loaded_downscaled:
+        size = (round(w / opts.downscale), round(h / opts.downscale))
+    if size != (w, h):
+        K = np.diag([size[0] / w, size[1] / h, 1.0]) @ K
+        image = resize_area(image, size)
+        if mask is not None:
+            mask = resize_area(mask, size)
+    return _View(image, mask, K, opengl_to_opencv_c2w(c2w_gl), frame_name(rel), geometry, image_path, note, missing)
+
+
+def _read_views(root: Path, frames: list, tf_path: Path, meta: dict, opts: LoadOptions, use_masks: bool,
+                long_side: int | None) -> tuple[np.ndarray, np.ndarray | None, list[_View]]:
+    """Every frame read into (N, H, W, 3) uint8 images and (N, H, W) float32 masks (None without masks), one view at
+    a time so that only one photo is in memory at full size; the views keep their cameras, not their pixels."""
+    images = masks = None
+    views = []
+    for idx, frame in enumerate(frames):
+        view = _read_view(root, frame, idx, tf_path, meta, opts, use_masks, long_side)
+        if images is None:
+            images = np.empty((len(frames), *view.image.shape), dtype=np.uint8)
+            masks = np.zeros((len(frames), *view.image.shape[:2]), dtype=np.float32) if use_masks else None
+        elif view.image.shape != images.shape[1:]:
+            raise DatasetError(f"{view.image_path}: images have different sizes: {view.image.shape[1]}x"
+                               f"{view.image.shape[0]} (as loaded) against {images.shape[2]}x{images.shape[1]} for "
+                               "the first; expected one size for all")
+        images[idx] = view.image
+        if view.mask is not None:
+            masks[idx] = view.mask
+        view.image = view.mask = None
+        views.append(view)
+    return images, masks, views
+
+
+def _camera(frame: dict, meta: dict, where: str, image: np.ndarray, image_path: Path, loaded_downscaled: bool
+            ) -> tuple[str, np.ndarray, dict[str, float]]:
+    """A frame's camera model, pinhole K of `image` (the file as read, pixels) and distortion, checked."""
+    model = str(frame.get("camera_model", meta.get("camera_model", "OPENCV"))).upper()
+    if model not in PINHOLE_MODELS | DISTORTED_MODELS:
+        raise DatasetError(
+            f"{where}: unknown camera_model '{model}'; supported: {sorted(PINHOLE_MODELS | DISTORTED_MODELS)}"
+        )
+    w_full = _intrinsic(frame, meta, "w", where)
+    h_full = _intrinsic(frame, meta, "h", where)
+    fx = _intrinsic(frame, meta, "fl_x", where)
+    fy = _intrinsic(frame, meta, "fl_y", where, fallback="fl_x")
+    cx = _intrinsic(frame, meta, "cx", where)
+    cy = _intrinsic(frame, meta, "cy", where)
+    dist = {k: _number(frame.get(k, meta.get(k, 0.0)), where, k) for k in DISTORTION_KEYS}
+    check_intrinsics(where, w_full, h_full, fx, fy, cx, cy, dist)
+    h, w = image.shape[:2]
+    sx, sy = w / w_full, h / h_full
+    if not loaded_downscaled and (abs(sx - 1) > 1e-6 or abs(sy - 1) > 1e-6):
+        raise DatasetError(f"{image_path}: image is {w}x{h} but transforms.json says {int(w_full)}x{int(h_full)}")
+    if loaded_downscaled and abs(sx / sy - 1) > ASPECT_TOLERANCE:
+        raise DatasetError(f"{image_path}: a {w}x{h} copy of a {int(w_full)}x{int(h_full)} image (another aspect "
+                           f"ratio): a stale {image_path.parent.name}/ folder? delete it, or set data.downscale=1")
+    return model, np.array([[fx * sx, 0, cx * sx], [0, fy * sy, cy * sy], [0, 0, 1.0]]), dist
+
+
 def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta: dict | None = None,
                     points: np.ndarray | None = None, mask_dir: Path | None = None) -> Capture:
     """Load a dataset folder in the FruitNeRF/nerfstudio layout.
@@ -211,18 +338,8 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
     Each photo is resized to the working resolution as it is read, so only one sits in memory at full size.
     """
     opts = options or LoadOptions()
-    root = Path(folder)
-    if root.is_file() and root.name.endswith(".json"):
-        root, tf_path = root.parent, root
-    else:
-        tf_path = root / TRANSFORMS
-    if meta is None:
-        meta = load_json(tf_path)
-    else:
-        tf_path = root / "(COLMAP model)"
-    frames = meta.get("frames")
-    if not isinstance(frames, list) or not frames:
-        raise DatasetError(f"{tf_path}: 'frames' must be a non-empty list")
+    root, tf_path, meta = _open_transforms(Path(folder), meta)
+    frames = meta["frames"]
 
     use_masks = opts.masks
     has_semantic_key = any("semantic_path" in f for f in frames)
@@ -230,103 +347,13 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         use_masks = False
 
     long_side = _working_long_side(root, frames, meta, opts, use_masks, mask_dir, tf_path)
-    images = masks = None  # (N, H, W, 3) uint8 and (N, H, W) float32, allocated once the first view is read
-    c2ws, intr, names, notes = [], [], [], []
-    geometries = {}  # image name -> how its file became the capture's image, for masks from elsewhere
-    missing_masks = []
-    for idx, frame in enumerate(frames):
-        where = f"{tf_path} frame {idx}"
-        if "file_path" not in frame:
-            raise DatasetError(f"{where}: missing 'file_path'")
-        if "transform_matrix" not in frame:
-            raise DatasetError(f"{where} ({frame['file_path']}): missing 'transform_matrix'")
-        where = f"{tf_path} frame {idx} ({frame['file_path']})"
-        rel = str(frame["file_path"])
-        dataset_file(root, rel, where, "file_path")
-        try:
-            matrix = np.asarray(frame["transform_matrix"], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise DatasetError(f"{where}: 'transform_matrix' is {frame['transform_matrix']!r}; expected a 4x4 list "
-                               "of numbers") from None
-        try:
-            c2w_gl = check_rigid(matrix, f"{where} transform_matrix")
-        except ValueError as e:
-            raise DatasetError(str(e)) from None
-        image_path = _downscaled_folder(root, rel, opts.downscale)
-        loaded_downscaled = image_path.is_file() and opts.downscale > 1
-        if not loaded_downscaled:
-            image_path = root / rel
-        image = read_image_u8(image_path)
-
-        model = str(frame.get("camera_model", meta.get("camera_model", "OPENCV"))).upper()
-        if model not in PINHOLE_MODELS | DISTORTED_MODELS:
-            raise DatasetError(
-                f"{where}: unknown camera_model '{model}'; supported: {sorted(PINHOLE_MODELS | DISTORTED_MODELS)}"
-            )
-        w_full = _intrinsic(frame, meta, "w", where)
-        h_full = _intrinsic(frame, meta, "h", where)
-        fx = _intrinsic(frame, meta, "fl_x", where)
-        fy = _intrinsic(frame, meta, "fl_y", where, fallback="fl_x")
-        cx = _intrinsic(frame, meta, "cx", where)
-        cy = _intrinsic(frame, meta, "cy", where)
-        dist = {k: _number(frame.get(k, meta.get(k, 0.0)), where, k) for k in DISTORTION_KEYS}
-        check_intrinsics(where, w_full, h_full, fx, fy, cx, cy, dist)
-        h, w = image.shape[:2]
-        sx, sy = w / w_full, h / h_full
-        if not loaded_downscaled and (abs(sx - 1) > 1e-6 or abs(sy - 1) > 1e-6):
-            raise DatasetError(f"{image_path}: image is {w}x{h} but transforms.json says {int(w_full)}x{int(h_full)}")
-        if loaded_downscaled and abs(sx / sy - 1) > ASPECT_TOLERANCE:
-            raise DatasetError(f"{image_path}: a {w}x{h} copy of a {int(w_full)}x{int(h_full)} image (another aspect "
-                               f"ratio): a stale {image_path.parent.name}/ folder? delete it, or set data.downscale=1")
-        K = np.array([[fx * sx, 0, cx * sx], [0, fy * sy, cy * sy], [0, 0, 1.0]])
-
-        mask = None
-        if use_masks:
-            sem_rel = frame.get("semantic_path") or _default_semantic_path(rel)
-            dataset_file(root, sem_rel, where, "semantic_path")
-            sem_path = _downscaled_folder(root, sem_rel, opts.downscale) if loaded_downscaled else root / sem_rel
-            if not sem_path.is_file():
-                missing_masks.append(str(sem_path))
-            else:
-                mask, note = match_mask_size(read_mask(sem_path), (h, w), sem_path)
-                if note:
-                    notes.append(note)
-
-        geometry = {"size": [w, h], "K": K.tolist(), "dist": dist, "model": model}
-        if model in DISTORTED_MODELS and any(v != 0.0 for v in dist.values()):
-            if not opts.undistort:
-                raise DatasetError(
-                    f"{where}: camera has lens distortion {dist} and data.undistort is false; "
-                    "set data.undistort=true to undistort with OpenCV"
-                )
-            image, new_k = undistort(image, K, dist, model, cv2.INTER_AREA)
-            if mask is not None:
-                mask, _ = undistort(mask, K, dist, model, cv2.INTER_LINEAR)
-            K = new_k
-        size = (w, h)
-        if long_side is not None:
-            size = fitted_size(w, h, long_side)
-        elif opts.downscale > 1 and not loaded_downscaled:
-            size = (round(w / opts.downscale), round(h / opts.downscale))
-        if size != (w, h):
-            K = np.diag([size[0] / w, size[1] / h, 1.0]) @ K
-            image = resize_area(image, size)
-            if mask is not None:
-                mask = resize_area(mask, size)
-        if images is None:
-            images = np.empty((len(frames), *image.shape), dtype=np.uint8)
-            masks = np.zeros((len(frames), *image.shape[:2]), dtype=np.float32) if use_masks else None
-        elif image.shape != images.shape[1:]:
-            raise DatasetError(f"{image_path}: images have different sizes: {image.shape[1]}x{image.shape[0]} "
-                               f"(as loaded) against {images.shape[2]}x{images.shape[1]} for the first; expected "
-                               "one size for all")
-        images[idx] = image
-        if mask is not None:
-            masks[idx] = mask
-        c2ws.append(opengl_to_opencv_c2w(c2w_gl))
-        intr.append((K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-        names.append(frame_name(rel))
-        geometries[names[-1]] = geometry
+    images, masks, views = _read_views(root, frames, tf_path, meta, opts, use_masks, long_side)
+    notes = [v.note for v in views if v.note]
+    missing_masks = [v.missing_mask for v in views if v.missing_mask]
+    names = [v.name for v in views]
+    c2ws = [v.c2w for v in views]
+    intr = [(v.K[0, 0], v.K[1, 1], v.K[0, 2], v.K[1, 2]) for v in views]
+    geometries = {v.name: v.geometry for v in views}  # how each file became the capture's image
 
     if missing_masks:
         shown = ", ".join(missing_masks[:5]) + (f" and {len(missing_masks) - 5} more" if len(missing_masks) > 5 else "")
@@ -365,6 +392,23 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
     if capture.source.get("roi") is not None:
         warn_if_roi_misses_the_look_at(capture)
     return place_capture(capture, opts.frame, opts.roi_camera_fraction)
+
+
+def _open_transforms(root: Path, meta: dict | None) -> tuple[Path, Path, dict]:
+    """(dataset folder, the transforms file's path as errors name it, its content with a non-empty 'frames')
+    for a folder, a .json file in one, or `meta` given in memory (a COLMAP model's)."""
+    if root.is_file() and root.name.endswith(".json"):
+        root, tf_path = root.parent, root
+    else:
+        tf_path = root / TRANSFORMS
+    if meta is None:
+        meta = load_json(tf_path)
+    else:
+        tf_path = root / "(COLMAP model)"
+    frames = meta.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise DatasetError(f"{tf_path}: 'frames' must be a non-empty list")
+    return root, tf_path, meta
 
 
 def warn_if_roi_misses_the_look_at(capture: Capture) -> None:

@@ -248,7 +248,10 @@ class NerfField(nn.Module, Field):
         """Volume rendering of R rays -> rgb (R, 3), fruit_logit (R,), fruit_prob (R,), depth (R,) (the median,
         _median_depth), alpha (R,), and the distortion loss terms. Samples in empty occupancy cells are skipped, and
         the colour and fruit heads run only where the weight exceeds `weight_threshold` (default
-        cfg.weight_threshold)."""
+        cfg.weight_threshold).
+
+        One function over 60 lines on purpose: the box's samples and the outer shell's composite along one ray, and
+        a split would hand a dozen (R, N) tensors from part to part in an order the gradients depend on."""
         cfg = self.cfg
         n = cfg.samples_per_ray
         near, far = self.ray_box(origins, dirs)
