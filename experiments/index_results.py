@@ -65,8 +65,9 @@ def main() -> None:
         title, command, date = describe(files)
         citers = cited_by(stem, files)
         links = ", ".join(f"[{f.suffix[1:]}]({f.name})" for f in files)
-        rows.append(f"| `{stem}` ({links}) | {title.replace('|', '/')} | {f'`{command}`' if command else ''} | {date} | "
-                    f"{added_in(files[0])} | {', '.join(citers) if citers else 'history: cited by no page'} |")
+        shown = f"`{command}`" if command else ""
+        rows.append(f"| `{stem}` ({links}) | {title.replace('|', '/')} | {shown} | {date} | {added_in(files[0])} | "
+                    f"{', '.join(citers) if citers else 'history: cited by no page'} |")
     INDEX.write_text(
         "# Results\n\n"
         "Every result in this folder, one row each: what it measures, the command that made it (where the result\n"

@@ -60,6 +60,7 @@ def run(cfg: DictConfig, out_dir: Path | None = None) -> dict:
     conf = OmegaConf.to_object(cfg)
     validate_config(conf)
     from fruitsplat.backends.base import resolve_device
+
     configure_locks(conf.lock_wait_s)
     resolve_device(conf.device)  # a device this torch lacks: one line now, not a traceback in the fit
     if out_dir is None:

@@ -77,8 +77,8 @@ def peak_rss_mb() -> float:
 def fit_key(conf, capture: Capture, eval_masks: np.ndarray | None = None) -> str:
     """The fit cache key: a digest of what the fit reads (the capture's content, and the masks that judge its
     held-out views), how it fits (backend config but its export-only and fit-neutral keys, seed, held-out split)
-    and the code that does it (fruitsplat.backends and what it imports). Paths and dataset configs are not in it: the same data gives the same key from anywhere, changed data
-    another one."""
+    and the code that does it (fruitsplat.backends and what it imports). Paths and dataset configs are not in it:
+    the same data gives the same key from anywhere, changed data another one."""
     from fruitsplat.cache import capture_fingerprint, code_version, digest
 
     how = {k: plain(getattr(conf, k)) for k in ("backend", "seed", "holdout_every")}

@@ -76,8 +76,8 @@ def _sfm_outdated(root: Path, sfm, say: bool = True) -> bool:
     if recorded == sfm_fingerprint(root / "images", sfm):
         return False
     if say:
-        warnings.warn(f"{root / TRANSFORMS}: SfM made it from other photos or data.sfm settings than these; running SfM "
-                      "again (the earlier model is kept in sfm_previous/)", stacklevel=3)
+        warnings.warn(f"{root / TRANSFORMS}: SfM made it from other photos or data.sfm settings than these; "
+                      "running SfM again (the earlier model is kept in sfm_previous/)", stacklevel=3)
     return True
 
 

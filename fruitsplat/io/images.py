@@ -135,8 +135,9 @@ def _one_class(mask: np.ndarray, path: Path, palette: bool = False) -> np.ndarra
         if len(classes) == 1:
             return (mask == np.asarray(classes[0])).all(2).astype(np.float32)
         shown = ", ".join(str(tuple(c[::-1][:3])) for c in classes[:4])  # cv2's BGR -> RGB
-        raise DatasetError(f"{path}: a colour label map with {len(classes)} classes ({shown}{', ...' if len(classes) > 4 else ''}); "
-                           "expected a fruit mask (fruit in the first channel, or one colour on black)")
+        more = ", ..." if len(classes) > 4 else ""
+        raise DatasetError(f"{path}: a colour label map with {len(classes)} classes ({shown}{more}); expected a fruit "
+                           "mask (fruit in the first channel, or one colour on black)")
     if palette:
         mask = np.where(mask == VOID_INDEX, 0, mask)
     values = np.unique(mask)
