@@ -104,8 +104,32 @@ register_configs()
 
 @hydra.main(version_base=None, config_path=str(conf_dir()), config_name="config")
 def _hydra_main(cfg: DictConfig) -> None:
+    if OmegaConf.select(cfg, "row.tree") is not None:
+        with tree_job_failures():
+            run(cfg)
+        return
     with one_line_errors():
         run(cfg)
+
+
+@contextlib.contextmanager
+def tree_job_failures():
+    """One tree's job of fruitsplat-row: its error is the usual one line, and failed.json in its folder, and the
+    multirun goes on with the other trees."""
+    try:
+        with one_line_errors():
+            yield
+    except SystemExit as e:
+        if e.code in (0, None):
+            return
+        if e.code == 130:  # Ctrl-C stops the whole row
+            raise
+        from hydra.core.hydra_config import HydraConfig
+
+        from fruitsplat.io.images import write_json
+
+        out_dir = Path(HydraConfig.get().runtime.output_dir)
+        write_json(out_dir / "failed.json", {"error": _LAST_ERROR.get("message"), "status": e.code})
 
 
 @contextlib.contextmanager
@@ -147,8 +171,12 @@ def _log_traceback() -> str:
     return path
 
 
+_LAST_ERROR: dict = {}  # the last error line _fail printed, for a row's tree job to record
+
+
 def _fail(message: str, status: int = 2) -> None:
     """One clear line on stderr (and in the run's log file) instead of a traceback."""
+    _LAST_ERROR["message"] = message
     logging.getLogger("fruitsplat").debug("error: %s", message)
     print(f"fruitsplat: error: {message}", file=sys.stderr)
     sys.exit(status)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from enum import Enum
 from typing import Any, Optional
@@ -14,6 +14,7 @@ from fruitsplat.backends import registered
 from fruitsplat.count.config import CountConfig, FruitConfig
 from fruitsplat.export import ExportConfig
 from fruitsplat.io.config import ColmapDataConfig, DataConfig, SyntheticDataConfig
+from fruitsplat.row.config import RowConfig
 from fruitsplat.segment.config import SEGMENTERS
 from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
 
@@ -34,6 +35,7 @@ class FruitsplatConfig:
     export: ExportConfig = MISSING
     backend: Any = MISSING  # a backend config (conf/backend/*.yaml: NerfConfig, ...); its schema types it
     segment: Any = MISSING  # a segmenter config (conf/segment/*.yaml): where the fruit masks come from
+    row: RowConfig = field(default_factory=RowConfig)  # orchard rows (fruitsplat-row): layout hints, the tree a job fits
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     holdout_every: int = 10  # every n-th view is held out of training for PSNR / fruit IoU (0: none)
     reuse: bool = True  # reuse a finished fit of the same data + backend config (and resume an interrupted one)

@@ -94,8 +94,13 @@ def fit_key(conf, capture: Capture, eval_masks: np.ndarray | None = None) -> str
 
 # --- stages ------------------------------------------------------------------------------------
 def load_stage(conf) -> Capture:
+    """The dataset as configured; with `row.tree` (a job of fruitsplat-row) only that tree of the row."""
     from fruitsplat.io import load_capture
 
+    if conf.row.tree is not None:
+        from fruitsplat.row.job import tree_capture
+
+        return tree_capture(conf, mask_dir=external_mask_dir(conf))
     return load_capture(conf.data, conf.scene, conf.cameras, conf.render, mask_dir=external_mask_dir(conf))
 
 

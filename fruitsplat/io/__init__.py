@@ -22,7 +22,8 @@ READERS: dict[str, Callable[..., Capture]] = {}
 
 
 def register_reader(kind: str):
-    """Function decorator: the reader of `data.kind=<kind>`, (data config, scene, cameras, render, mask_dir) -> Capture."""
+    """Function decorator: the reader of `data.kind=<kind>`, (data config, scene, cameras, render, mask_dir, names)
+    -> Capture (`names`: only these views, or None for all)."""
 
     def add(read: Callable[..., Capture]) -> Callable[..., Capture]:
         READERS[kind] = read
@@ -34,14 +35,15 @@ def register_reader(kind: str):
 MIN_VIEWS = 2  # a point in 3D needs two views; fewer leave a fit nothing to triangulate or place a ROI by
 
 
-def load_capture(data, scene=None, cameras=None, render=None, mask_dir: Path | None = None) -> Capture:
+def load_capture(data, scene=None, cameras=None, render=None, mask_dir: Path | None = None,
+                 names: list[str] | None = None) -> Capture:
     """Load the dataset a `data` config (conf/data/*.yaml, `fruitsplat.io.config`) points at, with the reader its
     `kind` names, and keep the configured views. `mask_dir`: masks kept outside the dataset, for
-    data.resolution=auto to measure."""
+    data.resolution=auto to measure; `names`: read only these views (a row's tree job)."""
     read = READERS.get(data.kind)
     if read is None:
         raise DatasetError(f"data.kind={data.kind!r}: no such reader; registered: {', '.join(sorted(READERS))}")
-    capture = read(data, scene, cameras, render, mask_dir)
+    capture = read(data, scene, cameras, render, mask_dir, names)
     views = data.views
     idx = select_views(len(capture), views.mode, views.n, views.every, views.seed)
     if len(idx) < MIN_VIEWS:
@@ -59,9 +61,9 @@ def _root(data) -> Path:
 
 
 @register_reader("folder")
-def _read_folder(data, scene, cameras, render, mask_dir) -> Capture:
+def _read_folder(data, scene, cameras, render, mask_dir, names=None) -> Capture:
     """A FruitNeRF/nerfstudio folder (transforms.json)."""
-    return read_nerfstudio(_root(data), data, mask_dir=mask_dir)
+    return read_nerfstudio(_root(data), data, mask_dir=mask_dir, names=names)
 
 
 def _sfm_outdated(root: Path, sfm, say: bool = True) -> bool:
@@ -82,15 +84,15 @@ def _sfm_outdated(root: Path, sfm, say: bool = True) -> bool:
 
 
 @register_reader("colmap")
-def _read_colmap_folder(data, scene, cameras, render, mask_dir) -> Capture:
+def _read_colmap_folder(data, scene, cameras, render, mask_dir, names=None) -> Capture:
     """A COLMAP model, or unposed photos for which SfM runs first (and writes transforms.json for the next run)."""
     root = _root(data)
     outdated = (root / TRANSFORMS).is_file() and _sfm_outdated(root, data.sfm)  # then sparse/0 is as old
     if (root / TRANSFORMS).is_file() and not outdated:
         log.info("%s: using %s (SfM or a previous run wrote it)", root, TRANSFORMS)
-        return read_nerfstudio(root, data, mask_dir=mask_dir)
+        return read_nerfstudio(root, data, mask_dir=mask_dir, names=names)
     if not outdated and find_model_dir(root) is not None:
-        return read_colmap(root, data, mask_dir=mask_dir)
+        return read_colmap(root, data, mask_dir=mask_dir, names=names)
     if not data.sfm.run:
         raise DatasetError(f"{root}: no transforms.json and no COLMAP model, and data.sfm.run is false")
     from fruitsplat.cache import entry_lock
@@ -100,17 +102,17 @@ def _read_colmap_folder(data, scene, cameras, render, mask_dir) -> Capture:
             report = run_sfm(root, data.sfm)
             print(f"SfM: registered {report.n_registered}/{report.n_images} images, {report.n_points} points, "
                   f"{report.seconds:.1f} s -> {report.model_dir}")
-    return read_nerfstudio(root, data, mask_dir=mask_dir)
+    return read_nerfstudio(root, data, mask_dir=mask_dir, names=names)
 
 
 @register_reader("synthetic")
-def _read_synthetic(data, scene, cameras, render, mask_dir) -> Capture:
+def _read_synthetic(data, scene, cameras, render, mask_dir, names=None) -> Capture:
     """The dataset of the `scene`, `cameras` and `render` params (fruitsplat.synth.config), generated into
     `data.cache_dir` on first use, then read like any folder."""
     from fruitsplat.synth.dataset import cached
 
     if scene is None or cameras is None or render is None:
         raise DatasetError("data.kind=synthetic needs the scene, cameras and render configs")
-    capture = read_nerfstudio(cached(scene, cameras, render, data.cache_dir), data, mask_dir=mask_dir)
+    capture = read_nerfstudio(cached(scene, cameras, render, data.cache_dir), data, mask_dir=mask_dir, names=names)
     capture.source["format"] = "synthetic"
     return capture

@@ -86,9 +86,10 @@ def sparse_points(rec) -> np.ndarray:
     return np.asarray(pts, dtype=np.float64).reshape(-1, 3)
 
 
-def read_colmap(folder: str | Path, options: LoadOptions | None = None, mask_dir: Path | None = None) -> Capture:
-    """Load `folder/images/` posed by the COLMAP model in `folder/sparse/0` (or `sparse/`); `mask_dir` as in
-    `read_nerfstudio`."""
+def read_colmap(folder: str | Path, options: LoadOptions | None = None, mask_dir: Path | None = None,
+                names=None) -> Capture:
+    """Load `folder/images/` posed by the COLMAP model in `folder/sparse/0` (or `sparse/`); `mask_dir` and `names` as
+    in `read_nerfstudio`."""
     root = Path(folder)
     if not root.is_dir():
         raise DatasetError(f"{root}: folder not found")
@@ -101,7 +102,7 @@ def read_colmap(folder: str | Path, options: LoadOptions | None = None, mask_dir
     rec = load_reconstruction(model_dir)
     points = sparse_points(rec)
     capture = read_nerfstudio(root, options, meta=transforms_from_reconstruction(rec, model_dir),
-                              points=points if len(points) else None, mask_dir=mask_dir)
+                              points=points if len(points) else None, mask_dir=mask_dir, names=names)
     capture.source.update(format="colmap", model=str(model_dir))
     return capture
 

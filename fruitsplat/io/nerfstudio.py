@@ -329,8 +329,9 @@ def _camera(frame: dict, meta: dict, where: str, image: np.ndarray, image_path: 
 
 
 def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta: dict | None = None,
-                    points: np.ndarray | None = None, mask_dir: Path | None = None) -> Capture:
-    """Load a dataset folder in the FruitNeRF/nerfstudio layout.
+                    points: np.ndarray | None = None, mask_dir: Path | None = None,
+                    names: Sequence[str] | None = None) -> Capture:
+    """Load a dataset folder in the FruitNeRF/nerfstudio layout (only the views `names` lists, when given).
 
     `meta` stands in for transforms.json and `points` for its sparse point cloud (the COLMAP reader
     builds both in memory); paths in `meta` are relative to `folder`. `mask_dir`: masks kept elsewhere
@@ -339,7 +340,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
     """
     opts = options or LoadOptions()
     root, tf_path, meta = _open_transforms(Path(folder), meta)
-    frames = meta["frames"]
+    frames = meta["frames"] if names is None else _named_frames(meta["frames"], names, tf_path)
 
     use_masks = opts.masks
     has_semantic_key = any("semantic_path" in f for f in frames)
@@ -392,6 +393,17 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
     if capture.source.get("roi") is not None:
         warn_if_roi_misses_the_look_at(capture)
     return place_capture(capture, opts.frame, opts.roi_camera_fraction)
+
+
+def _named_frames(frames: list, names: Sequence[str], where: Path) -> list:
+    """The frames of the views `names` lists, in the dataset's order; a name the dataset lacks is an error."""
+    wanted = set(names)
+    chosen = [f for f in frames if "file_path" in f and frame_name(str(f["file_path"])) in wanted]
+    missing = wanted - {frame_name(str(f["file_path"])) for f in chosen}
+    if missing:
+        raise DatasetError(f"{where}: no frame for the views {sorted(missing)[:3]} (of {len(missing)} asked for); "
+                           "was the row's layout made from another dataset?")
+    return chosen
 
 
 def _open_transforms(root: Path, meta: dict | None) -> tuple[Path, Path, dict]:

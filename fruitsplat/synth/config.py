@@ -62,14 +62,26 @@ class DistractorParams:
 
 
 @dataclass
+class RowParams:
+    """A hedgerow along x: `trees` trees whose crowns touch, instead of one free-standing tree."""
+
+    trees: int = 0  # trees in the row (0: one free-standing tree); fruit.count is the mean per tree
+    spacing: float = 1.6  # metres between neighbouring trunks; below the crown's width the crowns interleave
+    jitter: float = 0.1  # trunk positions (share of the spacing), crown sizes and fruit counts vary this much
+    neighbour_rows: float = 4.5  # metres to the rows on either side, seen behind the row (0: none)
+    posts: bool = True  # a post at each end of the row and a wire along it
+
+
+@dataclass
 class SceneParams:
-    """One fruit preset: the tree, its fruit, the foliage and the distractors."""
+    """One fruit preset: the tree (or a row of them), its fruit, the foliage and the distractors."""
 
     seed: int = 0
     fruit: FruitParams = field(default_factory=FruitParams)
     tree: TreeParams = field(default_factory=TreeParams)
     leaves: LeafParams = field(default_factory=LeafParams)
     distractors: DistractorParams = field(default_factory=DistractorParams)
+    row: RowParams = field(default_factory=RowParams)
     roi_margin: float = 0.1  # metres added around the crown for the region of interest
     ground_size: float = 80.0  # side of the square ground
 
@@ -77,6 +89,7 @@ class SceneParams:
 class Placement(str, Enum):
     hemisphere = "hemisphere"  # random directions on the upper hemisphere (the paper's synthetic data)
     rings = "rings"  # rings at several heights around the tree (the paper's real capture)
+    row_walk = "row_walk"  # a walk along one side of a row, a turn at its end, back along the other side
 
 
 @dataclass
@@ -87,11 +100,12 @@ class CameraParams:
     aspect: float = 1.0  # width / height
     focal_mm: float = 35.0
     sensor_mm: float = 36.0  # sensor width
-    distance: float = 0.0  # metres from the crown centre; 0 = frame the crown (see fill)
-    fill: float = 0.8  # with distance=0: the crown's width covers this fraction of the image width
+    distance: float = 0.0  # metres from the crown centre (row_walk: from the row's line); 0 = frame the crown (fill)
+    fill: float = 0.8  # with distance=0: the crown's width (row_walk: the tree's height) covers this share of the image
     min_elevation_deg: float = 5.0
     max_elevation_deg: float = 60.0
     rings: int = 3  # for placement=rings
+    height: float = 1.6  # placement=row_walk: camera height above the ground, metres (handheld 1.6, vehicle 2+)
     seed: int = 0
 
 

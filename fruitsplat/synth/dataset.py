@@ -26,8 +26,8 @@ from fruitsplat.cloud import save_points
 from fruitsplat.errors import DatasetError
 from fruitsplat.io.images import plain, write_bytes_atomic, write_image, write_json
 from fruitsplat.io.nerfstudio import FRUITS, SCENE, TRANSFORMS, write_nerfstudio
-from fruitsplat.synth.cameras import place_cameras
-from fruitsplat.synth.config import CameraParams, RenderParams, SceneParams
+from fruitsplat.synth.cameras import place_cameras, walk_row
+from fruitsplat.synth.config import CameraParams, Placement, RenderParams, SceneParams
 from fruitsplat.synth.render import Renderer
 from fruitsplat.synth.scene import MAIN_TREE, Scene, build_scene
 from fruitsplat.synth.sparse import simulated_sfm
@@ -37,6 +37,7 @@ DEPTH_SCALE = 1e-3  # metres per depth-PNG unit
 CONTACT_SHEET = "contact_sheet.png"
 TRUE_CAMERAS = "cameras_true.json"  # render=photo: the truth a loader must not see
 TRUE_SCENE = "scene_true.json"
+TRUE_ROW = "row_true.json"  # a row's trunks and true cells: the truth a loader must not see
 SPARSE = "sparse_pc.ply"
 
 
@@ -90,7 +91,7 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
     photo = render_p.photo
     if photo.enabled:
         camera_p = replace(camera_p, resolution=photo.width, aspect=photo.width / photo.height)
-    cams = place_cameras(camera_p, scene.crown_centre, scene.crown_radii)
+    cams = scene_cameras(camera_p, scene)
     renderer = Renderer(scene, render_p)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -128,9 +129,39 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
     write_nerfstudio(capture, tmp, extra=extra, frame_extras=frame_extras)
     write_json(tmp / FRUITS, fruit_records(scene, in_roi, n_views, f.name))
     write_json(tmp / SCENE, scene_record(scene, scene_p, camera_p, render_p))
+    if scene.trunks is not None:
+        write_json(tmp / TRUE_ROW, row_record(scene))
     write_image(tmp / CONTACT_SHEET, contact_sheet(images, masks, render_p.contact_sheet_views))
     _move_into_place(tmp, out)
     return _report(scene, in_roi, n_views, pixels, out, render_seconds)
+
+
+def scene_cameras(p: CameraParams, scene: Scene):
+    """The cameras of `cameras.placement` for this scene: around its tree, or walking its row."""
+    if Placement(p.placement) is not Placement.row_walk:
+        return place_cameras(p, scene.crown_centre, scene.crown_radii)
+    if scene.trunks is None:
+        raise DatasetError("cameras.placement=row_walk needs a row of trees: a scene with row.trees > 0 "
+                           "(e.g. scene=row_apple)")
+    top = float(scene.crown_centre[2] + scene.crown_radii[2])
+    return walk_row(p, scene.trunks, top, scene.params.row.spacing)
+
+
+def _tree_label(scene: Scene, tree: int) -> int | str:
+    """A fruit's `tree` in fruits.json: a row's tree id (0, 1, ... along x), else main; neighbour for the rest."""
+    if scene.trunks is not None:
+        return tree if tree >= 0 else "neighbour"
+    return "main" if tree == MAIN_TREE else "neighbour"
+
+
+def row_record(scene: Scene) -> dict:
+    """row_true.json: a row's trunk bases and true cells (halfway between trunks) along its axis, x."""
+    from fruitsplat.synth.row import true_cells
+
+    return {"axis": [1.0, 0.0, 0.0], "trunks": scene.trunks.round(6).tolist(),
+            "cells": true_cells(scene.trunks, scene.params.row.spacing).round(6).tolist(), "roi": scene.roi.to_list(),
+            "note": "the row's true layout, world frame, metres; a tree's true count is the fruit on a tree whose "
+                    "centre lies in its cell; no loader reads this file"}
 
 
 def fruit_records(scene: Scene, in_roi: np.ndarray, n_views: np.ndarray, name: str) -> dict:
@@ -139,7 +170,7 @@ def fruit_records(scene: Scene, in_roi: np.ndarray, n_views: np.ndarray, name: s
     return {"fruits": [
         {"id": k, "centre": fr.centres[k].round(6).tolist(), "radii": fr.radii[k].round(6).tolist(),
          "rotation": fr.rotations[k].round(6).tolist(), "type": name, "on_tree": bool(fr.on_tree[k]),
-         "tree": "main" if fr.tree[k] == MAIN_TREE else "neighbour", "in_roi": bool(in_roi[k]),
+         "tree": _tree_label(scene, int(fr.tree[k])), "in_roi": bool(in_roi[k]),
          "n_views": int(n_views[k])}
         for k in range(len(fr))
     ]}
@@ -149,8 +180,12 @@ def scene_record(scene: Scene, scene_p: SceneParams, camera_p: CameraParams, ren
     """scene.json content: the generator's params, the ROI and the fruit spec."""
     f = scene_p.fruit
     shape = f.shape.value if isinstance(f.shape, Enum) else f.shape
-    return {"generator": "fruitsplat.synth", **params_dict(scene_p, camera_p, render_p), "seed": scene_p.seed,
-            "roi": scene.roi.to_list(), "fruit": {"name": f.name, "shape": shape, "radius": f.radius, "axes": list(f.axes)}}
+    record = {"generator": "fruitsplat.synth", **params_dict(scene_p, camera_p, render_p), "seed": scene_p.seed,
+              "roi": scene.roi.to_list(), "fruit": {"name": f.name, "shape": shape, "radius": f.radius,
+                                                    "axes": list(f.axes)}}
+    if scene.trunks is not None:  # a row's layout is for the pipeline to find (row_true.json holds it)
+        del record["roi"]
+    return record
 
 
 def written_by_us(folder: Path) -> bool:
@@ -235,6 +270,8 @@ def _generate_photos(scene: Scene, cams, renderer: Renderer, scene_p: SceneParam
         "cx": float(cams.cx[0]), "cy": float(cams.cy[0]), "k1": render_p.photo.k1, "frames": frames,
         "note": "the true cameras (OpenGL camera-to-world, metres); no loader reads this file"})
     write_json(tmp / TRUE_SCENE, scene_record(scene, scene_p, camera_p, render_p))
+    if scene.trunks is not None:
+        write_json(tmp / TRUE_ROW, row_record(scene))
     write_image(tmp / CONTACT_SHEET, contact_sheet(np.stack(small), np.stack(small_masks), len(small)))
     _move_into_place(tmp, out)
     return _report(scene, in_roi, n_views, pixels, out, time.perf_counter() - start)

@@ -69,6 +69,7 @@ class Scene:
     wood_segments: np.ndarray  # (S, 2, 3) axis end points of the main tree's trunk and branches
     wood_radii: np.ndarray  # (S,) largest radius of each segment
     params: SceneParams
+    trunks: np.ndarray | None = None  # (T, 3) trunk bases of a row's trees, in tree-id order; None for one tree
 
 
 def hsv_to_rgb(hsv: np.ndarray) -> np.ndarray:
@@ -216,11 +217,12 @@ def _hanging_rotations(rng, n: int, max_tilt_deg: float) -> np.ndarray:
     return rots
 
 
-def _place_on_tree(rng, p: SceneParams, n: int, crown_centre, crown_radii, segs, seg_radii):
+def _place_on_tree(rng, p: SceneParams, n: int, crown_centre, crown_radii, segs, seg_radii, taken=None):
     """Non-overlapping fruit in the crown, a share of them grown in touching clusters.
 
     Overlap is tested on bounding spheres, and touching fruit are placed at exactly the sum of
-    their bounding radii, so no two meshes intersect. Returns centres (K, 3), semi-axes (K, 3).
+    their bounding radii, so no two meshes intersect. `taken`: (centres (J, 3), bounding radii (J,)) of fruit
+    other trees grew where the crowns interleave. Returns centres (K, 3), semi-axes (K, 3).
     """
     fp = p.fruit
     sizes = _sample_sizes(rng, fp, n)
@@ -228,9 +230,12 @@ def _place_on_tree(rng, p: SceneParams, n: int, crown_centre, crown_radii, segs,
     centres = np.empty((0, 3))
     placed_bound = np.empty(0)
     order = []
+    others, others_bound = taken if taken is not None else (np.empty((0, 3)), np.empty(0))
 
     def fits(c: np.ndarray, r: float) -> bool:
         if len(centres) and np.any(np.linalg.norm(centres - c, axis=1) < placed_bound + r - 1e-9):
+            return False
+        if len(others) and np.any(np.linalg.norm(others - c, axis=1) < others_bound + r - 1e-9):
             return False
         if np.any(_point_segment_distance(c[None], segs)[0] < seg_radii + r):
             return False
@@ -352,8 +357,19 @@ def _streams(seed: int, tree: int) -> dict:
     return {k: np.random.default_rng(s) for k, s in enumerate(seq.spawn(6))}
 
 
+def ground_mesh(size: float) -> Mesh:
+    half = size / 2
+    return Mesh(np.array([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]], float),
+                np.array([[0, 1, 2], [0, 2, 3]]), np.full((2, 3), 0.4, np.float32),
+                np.full(2, GROUND), np.full(2, -1))
+
+
 def build_scene(p: SceneParams) -> Scene:
-    """The full scene for one preset and seed."""
+    """The full scene for one preset and seed (a hedgerow when `row.trees` > 0)."""
+    if p.row.trees > 0:
+        from fruitsplat.synth.row import build_row
+
+        return build_row(p)
     main = _streams(p.seed, MAIN_TREE)
     wood, leaves, centres, sizes, rots, crown_c, crown_r, segs, seg_r = _tree(
         p, main, np.zeros(3), p.fruit.count, p.leaves.count)
@@ -379,11 +395,7 @@ def build_scene(p: SceneParams) -> Scene:
     fruit = Fruit(all_c, np.concatenate(parts_s), np.concatenate(parts_r), np.concatenate(on_tree),
                   np.concatenate(tree), colours)
     meshes.append(_fruit_mesh(fruit, FruitShape(p.fruit.shape), main[STREAM_COLOUR]))
-    half = p.ground_size / 2
-    ground = Mesh(np.array([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]], float),
-                  np.array([[0, 1, 2], [0, 2, 3]]), np.full((2, 3), 0.4, np.float32),
-                  np.full(2, GROUND), np.full(2, -1))
-    meshes.append(ground)
+    meshes.append(ground_mesh(p.ground_size))
 
     m = p.roi_margin
     roi = ROI(tuple(crown_c - crown_r - m), tuple(crown_c + crown_r + m))

@@ -1,0 +1,3 @@
+# The apple counting template, for the row_apple scene.
+defaults:
+  - apple

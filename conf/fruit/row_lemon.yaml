@@ -1,0 +1,3 @@
+# The lemon counting template, for the row_lemon scene.
+defaults:
+  - lemon

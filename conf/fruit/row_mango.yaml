@@ -1,0 +1,3 @@
+# The mango counting template, for the row_mango scene.
+defaults:
+  - mango

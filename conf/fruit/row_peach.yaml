@@ -1,0 +1,3 @@
+# The peach counting template, for the row_peach scene.
+defaults:
+  - peach

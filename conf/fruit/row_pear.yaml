@@ -1,0 +1,3 @@
+# The pear counting template, for the row_pear scene.
+defaults:
+  - pear

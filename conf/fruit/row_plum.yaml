@@ -1,0 +1,3 @@
+# The plum counting template, for the row_plum scene.
+defaults:
+  - plum
