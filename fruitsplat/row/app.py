@@ -48,10 +48,13 @@ def job_overrides(task: list[str], hydra_overrides: list[str]) -> list[str]:
 
 
 def job_key(overrides: list[str], layout: RowLayout, tree_id: int) -> str:
+    """What a tree's job computes from: its config overrides (not the launcher, which only says where it runs) and
+    its part of the layout."""
     from fruitsplat.cache import digest
 
     tree = layout.tree(tree_id)
-    return digest({"overrides": sorted(overrides), "tree": vars(tree), "to_row": layout.to_row.matrix().tolist()})
+    config = sorted(o for o in overrides if not o.startswith(("hydra/launcher", "hydra.launcher")))
+    return digest({"overrides": config, "tree": vars(tree), "to_row": layout.to_row.matrix().tolist()})
 
 
 def finished(row_dir: Path, tree_id: int, key: str) -> bool:

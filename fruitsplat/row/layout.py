@@ -32,7 +32,8 @@ CROWN_ABOVE = 0.3  # crowns: above this share of the row's height
 BIN = 1 / 50  # density histogram along the axis, in D
 MIN_SEPARATION = 0.2  # without a spacing hint two trunks are at least this many D apart (0.6 m at 3 m away)
 MIN_PROMINENCE = 0.2  # a trunk peak rises at least this share of the highest one above its surroundings
-MIN_CROWN = 0.3  # ... and carries at least this share of the median peak's crown points
+MIN_CROWN = 0.3  # ... and carries at least this share of the median peak's crown points, not counting its own
+COLUMN = 0.05  # column (this many D around it): a post's top is no crown
 MAX_CROWN_OFFSET = 0.35  # ... centred on it: their mean lies within this share of the separation (a post under a
 # crown's edge has the crown to one side)
 GROUND_CLEARANCE = 0.04  # the ROIs start this many D above the ground (fallen fruit lie on it)
@@ -197,7 +198,8 @@ def find_trunks(pts: np.ndarray, distance: float, opts: RowConfig) -> tuple[np.n
     found = np.empty(0)
     if len(trunk) >= 10:
         x, prominence = _peaks(trunk[:, 0], lo - min_sep, hi + min_sep, BIN * distance, min_sep)
-        crown_pts = np.array([(np.abs(crown[:, 0] - xi) < min_sep / 2).sum() for xi in x])
+        crown_pts = np.array([((np.abs(crown[:, 0] - xi) < min_sep / 2)
+                               & (np.hypot(crown[:, 0] - xi, crown[:, 1]) > COLUMN * distance)).sum() for xi in x])
         offset = np.array([_crown_offset(crown[:, 0], xi, min_sep) for xi in x])
         keep = (crown_pts >= MIN_CROWN * np.median(crown_pts)) & (offset < MAX_CROWN_OFFSET) if len(x) else \
             np.zeros(0, bool)
