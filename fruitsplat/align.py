@@ -7,6 +7,8 @@ frames is the least-squares fit of the camera centres (Umeyama); the run's fruit
 through it and scored with the same metrics as a synthetic run (`fruitsplat.evaluate`).
 
     fruitsplat-evaluate RUN_DIR TRUTH_DIR     ->  RUN_DIR/evaluation.json
+
+A row's run folder (row.json, from fruitsplat-row) is scored per tree and for the row (fruitsplat.row.evaluate).
 """
 
 from __future__ import annotations
@@ -136,12 +138,8 @@ def explain_aligned(run: CountedCloud, to_truth: Similarity, centres: np.ndarray
     return {**found.counts(), "fruit": found.missed, "predictions": found.false}
 
 
-def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:
-    """The run's metrics against the truth folder's fruit, after aligning the run's cameras to the true ones;
-    written to RUN_DIR/evaluation.json and returned."""
-    run_dir, truth_dir = Path(run_dir), Path(truth_dir)
-    truth, radius, true_cams = read_truth(truth_dir)
-    centres, fruit_cluster, run_cams = read_run(run_dir)
+def fit_to_truth(run_cams: dict, true_cams: dict, run_dir: Path, truth_dir: Path) -> tuple[Similarity, dict]:
+    """The similarity taking the run's camera centres onto the true ones (matched by image stem), and how well."""
     names = sorted(set(run_cams) & set(true_cams))
     if len(names) < 3:
         raise DatasetError(f"{run_dir}: only {len(names)} of the run's {len(run_cams)} views match a true camera "
@@ -154,6 +152,18 @@ def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:
         raise DatasetError(f"{run_dir}: cannot align the run's cameras to the truth's: {e}") from None
     residual = np.linalg.norm(sim.apply_points(src) - dst, axis=1)
     spread = float(np.median(np.linalg.norm(dst - dst.mean(0), axis=1)))
+    rms = float(np.sqrt((residual**2).mean()))
+    return sim, {"views": len(names), "run_views": len(run_cams), "scale": sim.scale, "to_truth": sim.matrix().tolist(),
+                 "rms_residual": rms, "max_residual": float(residual.max()), "rms_residual_relative": rms / spread}
+
+
+def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:
+    """The run's metrics against the truth folder's fruit, after aligning the run's cameras to the true ones;
+    written to RUN_DIR/evaluation.json and returned."""
+    run_dir, truth_dir = Path(run_dir), Path(truth_dir)
+    truth, radius, true_cams = read_truth(truth_dir)
+    centres, fruit_cluster, run_cams = read_run(run_dir)
+    sim, alignment = fit_to_truth(run_cams, true_cams, run_dir, truth_dir)
     metrics = evaluate(sim.apply_points(centres), truth, radius)
     h = metrics["hungarian"]
     try:
@@ -164,11 +174,7 @@ def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:
         diagnosis, unexplained = None, str(e)
     out = {"count": h["count"], "truth": h["truth"], "precision": h["precision"], "recall": h["recall"],
            "f1": h["f1"], "metrics": metrics, "diagnosis": diagnosis, "diagnosis_unavailable": unexplained,
-           "alignment": {"views": len(names), "run_views": len(run_cams), "scale": sim.scale,
-                         "to_truth": sim.matrix().tolist(), "rms_residual": float(np.sqrt((residual**2).mean())),
-                         "max_residual": float(residual.max()),
-                         "rms_residual_relative": float(np.sqrt((residual**2).mean())) / spread},
-           "truth_dir": str(truth_dir.resolve()), "fruit_radius": radius}
+           "alignment": alignment, "truth_dir": str(truth_dir.resolve()), "fruit_radius": radius}
     write_json(run_dir / EVALUATION, out)
     return out
 
@@ -176,9 +182,20 @@ def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="Score a fruitsplat run made in any frame against a dataset with "
                                  "ground truth (fruits.json + true cameras), aligning the cameras by image name.")
-    ap.add_argument("run_dir", type=Path, help="a finished run folder (fruits.csv, cameras.json)")
+    ap.add_argument("run_dir", type=Path, help="a finished run folder (fruits.csv, cameras.json), or a row's")
     ap.add_argument("truth_dir", type=Path, help="a dataset folder with fruits.json and the true cameras")
     args = ap.parse_args(argv)
+    if (args.run_dir / "row.json").is_file():
+        from fruitsplat.row.evaluate import evaluate_row_folder, per_tree_table
+
+        try:
+            r = evaluate_row_folder(args.run_dir, args.truth_dir)
+        except FruitsplatError as e:
+            print(f"fruitsplat-evaluate: error: {e}", file=sys.stderr)
+            sys.exit(2)
+        print(per_tree_table(r))
+        print(f"written      {args.run_dir / EVALUATION}")
+        return
     try:
         r = align_and_evaluate(args.run_dir, args.truth_dir)
     except FruitsplatError as e:

@@ -22,7 +22,7 @@ from fruitsplat.synth.dataset import generate
 
 # a small hedgerow: three trees, few leaves and fruit, a short walk at a small size
 SMALL_ROW = ["scene=row_apple", "scene.row.trees=3", "scene.fruit.count=40", "scene.leaves.count=2500",
-             "cameras=row_walk", "cameras.n_views=36", "cameras.resolution=192", "render.supersample=1"]
+             "cameras=row_walk", "cameras.stride=0.6", "cameras.resolution=192", "render.supersample=1"]
 
 
 @pytest.fixture(scope="module")
@@ -159,6 +159,12 @@ def test_a_small_row_is_counted_per_tree_with_no_fruit_counted_twice(small_row, 
         fruits = list(csv.DictReader(f))
     assert len(fruits) == metrics["count"] == sum(int(t["count"]) for t in trees)
     assert (run_dir / "counts.png").is_file() and (run_dir / "row.json").is_file()
+
+    evaluated = subprocess.run([sys.executable, "-m", "fruitsplat.align", str(run_dir), str(folder)],
+                               capture_output=True, text=True, env=env, timeout=120)
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert "row " in evaluated.stdout and evaluated.stdout.count("\n") >= 5  # a line per tree and the row's
+    assert json.loads((run_dir / "evaluation.json").read_text())["evaluation"]["trees"] == e["trees"]
 
     stamp = (run_dir / "trees" / "tree_1" / "metrics.json").stat().st_mtime_ns
     again = _run_row(args, tmp_path, env)

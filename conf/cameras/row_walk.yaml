@@ -4,7 +4,7 @@ defaults:
   - cameras_schema
 
 placement: row_walk
-n_views: 160
+stride: 0.2  # metres walked between frames: 167 frames for the 6-tree row, more for a longer one
 resolution: 320
 aspect: 1.3333
 focal_mm: 24.0

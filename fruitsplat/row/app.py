@@ -21,8 +21,8 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from fruitsplat.config import conf_dir, register_configs
-from fruitsplat.errors import DatasetError
 from fruitsplat.row.layout import LAYOUT, RowLayout, find_layout, read_layout, write_layout
+from fruitsplat.row.evaluate import TRUE_ROW
 from fruitsplat.row.merge import TREES, RowCount, merge_trees, read_tree_run, tree_folder
 
 LAYOUT_LONG_SIDE = 64  # pixels: the layout needs the cameras and points, not the photos; tiny images keep it cheap
@@ -76,66 +76,45 @@ def launch_trees(row_dir: Path, layout_path: Path, tree_ids: list[int], override
     return subprocess.run(cmd, check=False).returncode
 
 
-def to_truth_frame(capture, truth_dir: Path):
-    """Input frame -> the truth's frame: the identity where the dataset's poses are the true ones, else the
-    similarity that takes the run's cameras onto cameras_true.json by image name."""
-    from fruitsplat.align import camera_centres, _frames_json
+def row_outputs(row_dir: Path, layout: RowLayout, merged: RowCount, runs, capture, seconds: float) -> dict:
+    """cameras.json, trees.csv, fruits.csv, counts.png and metrics.json of the row (scored when the dataset has a
+    row's truth); returns metrics.json's content."""
     from fruitsplat.frames import Similarity
-
-    path = truth_dir / "cameras_true.json"
-    if not path.is_file():
-        return Similarity()
-    true = camera_centres(_frames_json(path, "camera frames"), path)
-    ours = {Path(n).stem: c for n, c in zip(capture.names, capture.cameras.centres)}
-    names = sorted(set(true) & set(ours))
-    if len(names) < 3:
-        raise DatasetError(f"{path}: only {len(names)} views match the dataset's by image name")
-    return Similarity.fit(np.stack([ours[n] for n in names]), np.stack([true[n] for n in names]))
-
-
-def row_outputs(row_dir: Path, layout: RowLayout, merged: RowCount, runs, capture, conf, seconds: float) -> dict:
-    """trees.csv, fruits.csv, counts.png and metrics.json of the row; returns metrics.json's content."""
     from fruitsplat.io.images import write_json
-    from fruitsplat.pipeline import write_csv
+    from fruitsplat.pipeline import CAMERAS, cameras_record, write_csv
     from fruitsplat.row.plot import counts_plot
 
     to_input = layout.to_row.inverse()
     trunks_in = to_input.apply_points(np.array([t.trunk for t in layout.trees]))
-    counts = {t.id: int((merged.tree == t.id).sum()) for t in layout.trees}
-    scores = None
-    truth_dir = Path(capture.source.get("path", ""))
-    if (truth_dir / "row_true.json").is_file() and (truth_dir / "fruits.json").is_file():
-        from fruitsplat.align import read_truth
-        from fruitsplat.row.evaluate import evaluate_row
-
-        to_truth = to_truth_frame(capture, truth_dir).compose(to_input)
-        _, radius, _ = read_truth(truth_dir)
-        index = {t.id: k for k, t in enumerate(layout.trees)}
-        scores = evaluate_row(to_truth.apply_points(merged.centres), np.array([index[t] for t in merged.tree]),
-                              to_truth.apply_points(np.array([t.trunk for t in layout.trees])), truth_dir, radius)
-    rows = []
-    for k, t in enumerate(layout.trees):
-        row = {"tree": t.id, "x": trunks_in[k, 0], "y": trunks_in[k, 1], "z": trunks_in[k, 2], "count": counts[t.id]}
-        if scores is not None:
-            s = scores["trees"][k]
-            row.update(truth=s["truth"], precision=s["precision"], recall=s["recall"], f1=s["f1"])
-        rows.append(row)
-    extra = ["truth", "precision", "recall", "f1"] if scores is not None else []
-    write_csv(row_dir / "trees.csv", rows, ["tree", "x", "y", "z", "count", *extra])
+    counts = [int((merged.tree == t.id).sum()) for t in layout.trees]
+    write_json(row_dir / CAMERAS, cameras_record(capture, Similarity()))
     fruit_in = to_input.apply_points(merged.centres)
     write_csv(row_dir / "fruits.csv", [{"id": i, "x": p[0], "y": p[1], "z": p[2], "tree": int(t)}
                                        for i, (p, t) in enumerate(zip(fruit_in, merged.tree))],
               ["id", "x", "y", "z", "tree"])
-    counts_plot(row_dir / "counts.png", [t.id for t in layout.trees], [counts[t.id] for t in layout.trees],
-                [s["truth"] for s in scores["trees"]] if scores else None)
+    rows = [{"tree": t.id, "x": trunks_in[k, 0], "y": trunks_in[k, 1], "z": trunks_in[k, 2], "count": counts[k]}
+            for k, t in enumerate(layout.trees)]
+    write_csv(row_dir / "trees.csv", rows, ["tree", "x", "y", "z", "count"])
+    truth_dir = Path(capture.source.get("path", ""))
+    scored = None
+    if (truth_dir / TRUE_ROW).is_file():
+        from fruitsplat.row.evaluate import score_row_folder
+
+        scored = score_row_folder(row_dir, truth_dir)
+        for row, s in zip(rows, scored["evaluation"]["trees"]):
+            row.update(truth=s["truth"], precision=s["precision"], recall=s["recall"], f1=s["f1"])
+        write_csv(row_dir / "trees.csv", rows, ["tree", "x", "y", "z", "count", "truth", "precision", "recall", "f1"])
+    counts_plot(row_dir / "counts.png", [t.id for t in layout.trees], counts,
+                [s["truth"] for s in scored["evaluation"]["trees"]] if scored else None)
     failed = [{"tree": r.id, "status": r.status, "error": r.error} for r in runs if r.status != "complete"]
     record = {"status": "complete" if not failed else "partial", "count": len(merged.centres),
               "trees": len(layout.trees), "layout": layout.found_from, "failed": failed,
               "removed_as_counted_twice": merged.removed_twice, "fruit_radius": merged.radius,
               "tree_seconds": {r.id: r.seconds for r in runs}, "seconds_total": seconds,
               "truth": None, "precision": None, "recall": None, "f1": None}
-    if scores is not None:
-        record.update({k: scores[k] for k in ("truth", "precision", "recall", "f1")}, evaluation=scores)
+    if scored is not None:
+        record.update({k: scored[k] for k in ("truth", "precision", "recall", "f1")}, evaluation=scored["evaluation"],
+                      alignment=scored["alignment"])
     write_json(row_dir / "metrics.json", record)
     return record
 
@@ -171,7 +150,7 @@ def run_row(cfg: DictConfig, row_dir: Path, task: list[str], hydra_overrides: li
         if r.status == "complete":
             write_json(tree_folder(row_dir, r.id) / JOB_RECORD, {"key": keys[r.id]})
     merged = merge_trees(layout, runs)
-    record = row_outputs(row_dir, layout, merged, runs, capture, conf, time.perf_counter() - start)
+    record = row_outputs(row_dir, layout, merged, runs, capture, time.perf_counter() - start)
     if conf.record:
         from fruitsplat.row.plot import record_row
 

@@ -85,3 +85,68 @@ def evaluate_row(pred: np.ndarray, pred_tree: np.ndarray, trunks: np.ndarray, tr
             "true_trees": len(true_trunks), "true_trees_unpaired": unpaired,
             "max_tree_count_error": max((abs(p["count_error"]) for p in per_tree if p["count_error"] is not None),
                                         default=None)}
+
+
+def read_row_run(row_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A row's run folder -> counted fruit (K, 3), their tree index into the trunks (K,), and the trunks (T, 3), all in
+    its output (input) frame, from fruits.csv and trees.csv."""
+    import csv
+
+    def rows(name: str) -> list[dict]:
+        path = Path(row_dir) / name
+        if not path.is_file():
+            raise DatasetError(f"{path}: file not found; expected a finished fruitsplat-row folder")
+        with path.open(newline="") as f:
+            return list(csv.DictReader(f))
+
+    try:
+        trees = rows("trees.csv")
+        ids = [int(t["tree"]) for t in trees]
+        trunks = np.array([[float(t["x"]), float(t["y"]), float(t["z"])] for t in trees]).reshape(-1, 3)
+        fruits = rows("fruits.csv")
+        centres = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in fruits]).reshape(-1, 3)
+        tree_index = np.array([ids.index(int(r["tree"])) for r in fruits], np.int64)
+    except (KeyError, ValueError) as e:
+        raise DatasetError(f"{row_dir}: trees.csv / fruits.csv lack a column or a number ({e})") from None
+    return centres, tree_index, trunks
+
+
+def score_row_folder(row_dir: str | Path, truth_dir: str | Path) -> dict:
+    """A finished row (any frame) against a truth folder: its cameras aligned to the true ones by image name, then
+    scored per tree and for the row."""
+    from fruitsplat.align import _frames_json, camera_centres, fit_to_truth, read_truth
+
+    row_dir, truth_dir = Path(row_dir), Path(truth_dir)
+    _, radius, true_cams = read_truth(truth_dir)
+    cam_path = row_dir / "cameras.json"
+    run_cams = camera_centres(_frames_json(cam_path, "the row's cameras.json"), cam_path)
+    sim, alignment = fit_to_truth(run_cams, true_cams, row_dir, truth_dir)
+    centres, tree_index, trunks = read_row_run(row_dir)
+    scores = evaluate_row(sim.apply_points(centres), tree_index, sim.apply_points(trunks), truth_dir, radius)
+    return {**{k: scores[k] for k in ("count", "truth", "precision", "recall", "f1")}, "evaluation": scores,
+            "alignment": alignment, "truth_dir": str(truth_dir.resolve()), "fruit_radius": radius}
+
+
+def evaluate_row_folder(row_dir: str | Path, truth_dir: str | Path) -> dict:
+    """`fruitsplat-evaluate ROW_DIR TRUTH_DIR`: score_row_folder, written to ROW_DIR/evaluation.json."""
+    from fruitsplat.align import EVALUATION
+    from fruitsplat.io.images import write_json
+
+    out = score_row_folder(row_dir, truth_dir)
+    write_json(Path(row_dir) / EVALUATION, out)
+    return out
+
+
+def per_tree_table(record: dict) -> str:
+    """What fruitsplat-evaluate prints for a row: a line per tree and the row's totals."""
+    e = record["evaluation"]
+    lines = ["tree  count  truth  precision  recall     F1   count error"]
+    for t in e["trees"]:
+        err = "" if t["count_error"] is None else f"{100 * t['count_error']:+.1f}%"
+        f1 = "" if t["f1"] is None else f"{t['f1']:.3f}"
+        p = "" if t["precision"] is None else f"{t['precision']:.3f}"
+        r = "" if t["recall"] is None else f"{t['recall']:.3f}"
+        lines.append(f"{t['tree']:>4}  {t['count']:>5}  {t['truth']:>5}  {p:>9}  {r:>6}  {f1:>5}  {err:>11}")
+    lines.append(f"row   {e['count']:>5}  {e['truth']:>5}  {e['precision']:.3f}      {e['recall']:.3f}   {e['f1']:.3f}"
+                 f"   ({e['duplicates_across_cells']} counted in two cells)")
+    return "\n".join(lines)

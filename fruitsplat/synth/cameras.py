@@ -67,16 +67,18 @@ def walk_distance(p: CameraParams, top: float) -> float:
 def walk_row(p: CameraParams, trunks: np.ndarray, top: float, spacing: float) -> Cameras:
     """A walk past a row along x (trunks (T, 3) on y = 0, the trees `top` high): down the y < 0 side from half a
     spacing before the first trunk to as far past the last, a half circle around the row's end, back up the y > 0
-    side; `n_views` frames equally spaced along the path, as a video's frames at a stride, each looking square-on
-    at the row (in the turn: at the end tree) at half its height, with a walker's wander."""
-    if p.n_views < 2:
-        raise ValueError(f"cameras.n_views must be >= 2 for a row walk, got {p.n_views}")
+    side; frames equally spaced along the path (`stride` metres apart, else `n_views` in all), as a video's frames
+    at a stride, each looking square-on at the row (in the turn: at the end tree) at half its height, with a
+    walker's wander."""
     rng = np.random.default_rng(p.seed)
     d = p.distance if p.distance > 0 else walk_distance(p, top)
     x0, x1 = trunks[:, 0].min() - spacing / 2, trunks[:, 0].max() + spacing / 2
     straight, turn = x1 - x0, np.pi * d
-    s = (np.arange(p.n_views) + 0.5) * (2 * straight + turn) / p.n_views  # arc length along the path
-    eyes, aims = np.empty((p.n_views, 3)), np.empty((p.n_views, 3))
+    n = int(np.ceil((2 * straight + turn) / p.stride)) if p.stride > 0 else p.n_views
+    if n < 2:
+        raise ValueError(f"cameras.n_views must be >= 2 for a row walk, got {n}")
+    s = (np.arange(n) + 0.5) * (2 * straight + turn) / n  # arc length along the path
+    eyes, aims = np.empty((n, 3)), np.empty((n, 3))
     for i, si in enumerate(s):
         if si < straight:  # down the first side
             eyes[i] = [x0 + si, -d, p.height]
@@ -88,9 +90,9 @@ def walk_row(p: CameraParams, trunks: np.ndarray, top: float, spacing: float) ->
         else:  # back up the other side
             eyes[i] = [x1 - (si - straight - turn), d, p.height]
             aims[i] = [eyes[i][0], 0.0, top / 2]
-    step = (2 * straight + turn) / p.n_views
+    step = (2 * straight + turn) / n
     eyes += rng.normal(0, WALK_STEP_JITTER * step, eyes.shape)
-    yaw = np.radians(WALK_YAW_JITTER_DEG) * rng.uniform(-1, 1, p.n_views)
+    yaw = np.radians(WALK_YAW_JITTER_DEG) * rng.uniform(-1, 1, n)
     rel = aims - eyes
     aims = eyes + np.stack([rel[:, 0] * np.cos(yaw) - rel[:, 1] * np.sin(yaw),
                             rel[:, 0] * np.sin(yaw) + rel[:, 1] * np.cos(yaw), rel[:, 2]], 1)

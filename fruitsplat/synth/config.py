@@ -106,6 +106,7 @@ class CameraParams:
     max_elevation_deg: float = 60.0
     rings: int = 3  # for placement=rings
     height: float = 1.6  # placement=row_walk: camera height above the ground, metres (handheld 1.6, vehicle 2+)
+    stride: float = 0.0  # placement=row_walk: metres walked between frames, so a longer row gets more (0: n_views)
     seed: int = 0
 
 
