@@ -52,6 +52,10 @@ def main() -> None:
                 r = one_row(backend, seed, args.overrides, Path(tmp))
                 rows[f"{backend} seed {seed}"] = r
                 print(backend, seed, r, flush=True)
+                write(rows, args)  # after every row, so a long benchmark keeps what it measured
+
+
+def write(rows: dict, args) -> None:
     command = "python " + " ".join(sys.argv)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{args.name}.json").write_text(json.dumps({"date": date.today().isoformat(), "command": command,
@@ -63,11 +67,12 @@ def main() -> None:
              "per tree (count/truth) | s per tree (median) | total s | peak MB of a job |", "|" + " --- |" * 12]
     for name, r in rows.items():
         secs = sorted(s for s in r["tree_seconds"] if s is not None)
-        median = secs[len(secs) // 2] if secs else None
+        median = secs[len(secs) // 2] if secs else float("nan")
         per_tree = ", ".join(f"{c}/{t}" for c, t in r["per_tree"])
         lines.append(f"| {name} | {r['count']} | {r['truth']} | {r['precision']:.3f} | {r['recall']:.3f} | "
                      f"{r['f1']:.3f} | {100 * (r['max_tree_count_error'] or 0):.1f}% | {r['duplicates_across_cells']} | "
-                     f"{per_tree} | {median:.0f} | {r['wall_s']:.0f} | {r['peak_rss_mb_per_job']:.0f} |")
+                     f"{per_tree} | {median:.0f} | {r['wall_s']:.0f} | {r['peak_rss_mb_per_job']:.0f} |"
+                     + (f" {r['failed']} trees failed" if r["failed"] else ""))
     (args.out / f"{args.name}.md").write_text("\n".join(lines) + "\n")
 
 
