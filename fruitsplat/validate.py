@@ -128,6 +128,8 @@ RULES = (
     Rule("data.frame.roi_cut_density", fraction, "a fraction in [0, 1]"),
     Rule("data.frame.seed", at_least(0), "an integer >= 0"),
     Rule("data.views.seed", at_least(0), "an integer >= 0"),
+    Rule("data.video.spacing", open_fraction, "a share of the image width in (0, 1)"),
+    Rule("data.video.candidates", lambda v: _number(v) and 0 < v <= 1, "a fraction in (0, 1]"),
     # synthetic scene and cameras
     Rule("scene.fruit.radius", positive, "a length > 0 in metres"),
     Rule("scene.fruit.count", at_least(0), "an integer >= 0"),

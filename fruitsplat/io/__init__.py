@@ -12,6 +12,7 @@ from fruitsplat.errors import DatasetError
 from fruitsplat.io.colmap import find_model_dir, read_colmap
 from fruitsplat.io.nerfstudio import TRANSFORMS, LoadOptions, read_nerfstudio, write_nerfstudio
 from fruitsplat.io.sfm import SfMOptions, run_sfm
+from fruitsplat.io.video import extract_frames, is_video
 
 __all__ = ["LoadOptions", "READERS", "SfMOptions", "load_capture", "register_reader", "read_colmap", "read_nerfstudio", "run_sfm",
            "write_nerfstudio"]
@@ -63,6 +64,9 @@ def _root(data) -> Path:
 @register_reader("folder")
 def _read_folder(data, scene, cameras, render, mask_dir, names=None) -> Capture:
     """A FruitNeRF/nerfstudio folder (transforms.json)."""
+    if is_video(Path(data.path).expanduser()):
+        raise DatasetError(f"data.path={data.path}: a video has no poses; use data=colmap, which picks its frames and "
+                           "runs SfM on them")
     return read_nerfstudio(_root(data), data, mask_dir=mask_dir, names=names)
 
 
@@ -85,8 +89,11 @@ def _sfm_outdated(root: Path, sfm, say: bool = True) -> bool:
 
 @register_reader("colmap")
 def _read_colmap_folder(data, scene, cameras, render, mask_dir, names=None) -> Capture:
-    """A COLMAP model, or unposed photos for which SfM runs first (and writes transforms.json for the next run)."""
+    """A COLMAP model, or unposed photos (or a video's frames) for which SfM runs first (and writes transforms.json for
+    the next run)."""
     root = _root(data)
+    if is_video(root):
+        root = extract_frames(root, data.video)
     outdated = (root / TRANSFORMS).is_file() and _sfm_outdated(root, data.sfm)  # then sparse/0 is as old
     if (root / TRANSFORMS).is_file() and not outdated:
         log.info("%s: using %s (SfM or a previous run wrote it)", root, TRANSFORMS)

@@ -10,6 +10,7 @@ from omegaconf import MISSING
 from fruitsplat.capture import ViewSelection
 from fruitsplat.io.nerfstudio import LoadOptions
 from fruitsplat.io.sfm import SfMOptions
+from fruitsplat.io.video import VideoOptions
 
 
 @dataclass
@@ -40,6 +41,7 @@ class SfMConfig(SfMOptions):
 class ColmapDataConfig(DataConfig):
     kind: str = "colmap"
     sfm: SfMConfig = field(default_factory=SfMConfig)
+    video: VideoOptions = field(default_factory=VideoOptions)  # data.path=walk.mp4: which frames SfM gets
 
 
 @dataclass
