@@ -143,6 +143,7 @@ RULES = (
     Rule("scene.row.jitter", fraction, "a fraction in [0, 1]"),
     Rule("scene.row.neighbour_rows", non_negative, "metres >= 0 (0: none)"),
     Rule("cameras.height", positive, "metres > 0"),
+    Rule("render.photo.gps_noise_m", non_negative, "metres >= 0 (0: no GPS)"),
     Rule("cameras.stride", non_negative, "metres >= 0 (0: cameras.n_views frames)"),
     # rows
     Rule("row.trees", at_least(1), "an integer >= 1, or null (find the trees)", optional=True),

@@ -227,3 +227,32 @@ def test_the_instance_maps_the_count_reads_are_the_written_ones_at_the_capture_s
     (root / "instances" / cap.names[0]).write_bytes(b"")  # a broken map is one clear error, naming the file
     with pytest.raises(DatasetError, match=str(root / "instances" / cap.names[0])):
         read_instance_maps(cap)
+
+
+
+def test_photos_carry_a_phones_noisy_gps_without_moving_any_other_draw():
+    import io
+
+    from PIL import Image
+
+    from fruitsplat.capture import Cameras
+    from fruitsplat.frames import look_at_c2w
+    from fruitsplat.synth.photo import GPS_ORIGIN, METRES_PER_DEGREE, Photographer, PhotoParams
+
+    eyes = np.array([[10.0, -3.0, 1.6], [11.0, -3.0, 1.6]])
+    cams = Cameras(np.stack([look_at_c2w(e, e + [0, 3, 0]) for e in eyes]), 40.0, 40.0, 32, 24, 64, 48)
+    rgb, mask = np.full((48, 64, 3), 0.5, np.float32), np.zeros((48, 64), np.float32)
+
+    def shots(noise):
+        photographer = Photographer(PhotoParams(enabled=True, gps_noise_m=noise, rotated_fraction=0), cams, 24.0)
+        return [photographer.shoot(i, rgb, mask)[0] for i in range(2)]
+
+    with_gps, without = shots(3.0), shots(0.0)
+    for data, plain, eye in zip(with_gps, without, eyes):
+        pixels = [np.asarray(Image.open(io.BytesIO(b))) for b in (data, plain)]
+        assert np.array_equal(*pixels)  # the same photo: GPS draws from its own stream
+        gps = Image.open(io.BytesIO(data)).getexif().get_ifd(0x8825)
+        assert not Image.open(io.BytesIO(plain)).getexif().get_ifd(0x8825)
+        lat = sum(v / 60**k for k, v in enumerate(gps[2]))
+        north = (lat - GPS_ORIGIN[0]) * METRES_PER_DEGREE
+        assert gps[1] == "N" and abs(north - eye[1]) < 15  # metres off, as a phone's fix is

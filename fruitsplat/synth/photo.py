@@ -1,5 +1,5 @@
 """Rendered pinhole views -> photo-like JPEGs: exposure and white-balance jitter, motion blur, radial
-distortion, EXIF focal length and orientation; the fruit masks distorted the same way.
+distortion, EXIF focal length, orientation and a phone's noisy GPS position; the fruit masks distorted the same way.
 
 A grower's photos reach SfM with none of the synthetic dataset's conveniences: no poses, a lens that
 bends straight lines, shots that differ in exposure and colour, a little shake, and some stored in the
@@ -21,6 +21,9 @@ from fruitsplat.io.images import EXIF_FOCAL_35MM, EXIF_FOCAL_MM, EXIF_IFD, EXIF_
 # EXIF orientation -> how the stored pixels are turned before writing (the reader undoes it):
 # 6 "rotate 90° clockwise to display" means the stored image is the upright one turned 90° anticlockwise.
 STORE_ROTATION = {6: cv2.ROTATE_90_COUNTERCLOCKWISE, 8: cv2.ROTATE_90_CLOCKWISE, 3: cv2.ROTATE_180}
+EXIF_GPS_IFD = 0x8825
+GPS_ORIGIN = (47.3769, 8.5417, 400.0)  # latitude, longitude (degrees), altitude (m) of the scene's origin
+METRES_PER_DEGREE = 111_320.0  # of latitude; of longitude times cos(latitude)
 
 
 @dataclass
@@ -36,6 +39,7 @@ class PhotoParams:
     motion_blur_px: float = 2.0  # shake: a line kernel of up to this length (at 2048 px wide), random direction
     k1: float = -0.04  # radial distortion of the lens (OpenCV k1, normalised coordinates)
     rotated_fraction: float = 0.2  # shots stored in sensor orientation with EXIF orientation 6 or 8
+    gps_noise_m: float = 3.0  # EXIF GPS of each shot (x east, y north), off by this std in metres, as a phone's (0: none)
     seed: int = 0
 
 
@@ -60,8 +64,25 @@ def motion_kernel(length: float, angle: float) -> np.ndarray:
     return kernel / kernel.sum()
 
 
-def photo_jpeg(rgb: np.ndarray, orientation: int, focal_mm: float, focal_35mm: float, quality: int) -> bytes:
-    """(H, W, 3) upright uint8 RGB -> JPEG bytes with EXIF orientation and focal lengths; the stored pixels are
+def _dms(degrees: float) -> tuple[float, float, float]:
+    d = abs(degrees)
+    minutes = (d - int(d)) * 60
+    return float(int(d)), float(int(minutes)), round((minutes - int(minutes)) * 60, 4)
+
+
+def gps_tags(position: np.ndarray) -> dict[int, object]:
+    """A world position (metres: x east, y north, z up) -> EXIF GPS tags around GPS_ORIGIN."""
+    lat0, lon0, alt0 = GPS_ORIGIN
+    lat = lat0 + position[1] / METRES_PER_DEGREE
+    lon = lon0 + position[0] / (METRES_PER_DEGREE * np.cos(np.radians(lat0)))
+    alt = alt0 + position[2]
+    return {1: "N" if lat >= 0 else "S", 2: _dms(lat), 3: "E" if lon >= 0 else "W", 4: _dms(lon),
+            5: 0, 6: round(float(alt), 2)}
+
+
+def photo_jpeg(rgb: np.ndarray, orientation: int, focal_mm: float, focal_35mm: float, quality: int,
+               gps: dict[int, object] | None = None) -> bytes:
+    """(H, W, 3) upright uint8 RGB -> JPEG bytes with EXIF orientation, focal lengths and GPS; the stored pixels are
     turned so that a reader applying the orientation gets the upright image back."""
     from PIL import Image
 
@@ -72,6 +93,8 @@ def photo_jpeg(rgb: np.ndarray, orientation: int, focal_mm: float, focal_35mm: f
     sub = exif.get_ifd(EXIF_IFD)
     sub[EXIF_FOCAL_MM] = float(focal_mm)
     sub[EXIF_FOCAL_35MM] = int(round(focal_35mm))
+    if gps:
+        exif.get_ifd(EXIF_GPS_IFD).update(gps)
     buf = io.BytesIO()
     image.save(buf, format="JPEG", quality=quality, exif=exif.tobytes())
     return buf.getvalue()
@@ -83,6 +106,7 @@ class Photographer:
     def __init__(self, p: PhotoParams, cams: Cameras, focal_mm: float):
         self.p, self.cams, self.focal_mm = p, cams, focal_mm
         self.rng = np.random.default_rng(p.seed)
+        self.gps_rng = np.random.default_rng([p.seed, EXIF_GPS_IFD])  # its own stream: GPS moves no other draw
         self.map_x, self.map_y = distortion_maps(cams, p.k1)
 
     def shoot(self, i: int, rgb: np.ndarray, mask: np.ndarray) -> tuple[bytes, np.ndarray, int]:
@@ -97,5 +121,9 @@ class Photographer:
         mask = cv2.remap(mask, self.map_x, self.map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
         orientation = int(rng.choice([6, 8])) if rng.random() < p.rotated_fraction else 1
         focal_35 = float(self.cams.fx[i]) / self.cams.width * FULL_FRAME_WIDTH_MM
-        data = photo_jpeg(np.rint(image * 255).astype(np.uint8), orientation, self.focal_mm, focal_35, p.jpeg_quality)
+        gps = None
+        if p.gps_noise_m > 0:
+            gps = gps_tags(self.cams.centres[i] + self.gps_rng.normal(0, p.gps_noise_m, 3) * [1, 1, 2])  # height is worse
+        data = photo_jpeg(np.rint(image * 255).astype(np.uint8), orientation, self.focal_mm, focal_35, p.jpeg_quality,
+                          gps)
         return data, mask, orientation
