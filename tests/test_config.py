@@ -68,3 +68,10 @@ def test_presets_hold_only_what_differs_from_the_defaults():
             assert not restated, f"conf/{group}/{option}.yaml restates defaults: {sorted(restated)}"
             checked += 1
     assert checked >= 15
+
+
+def test_the_row_config_composes_with_the_same_groups_and_a_row_scene():
+    conf = compose("row")
+    validate_config(conf)
+    assert conf.scene.row.trees > 0 and conf.cameras.placement.value == "row_walk"
+    assert conf.row.tree is None and conf.row.layout is None  # set per job by fruitsplat-row, never by default

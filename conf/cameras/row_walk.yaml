@@ -8,4 +8,3 @@ stride: 0.2  # metres walked between frames: 167 frames for the 6-tree row, more
 resolution: 320
 aspect: 1.3333
 focal_mm: 24.0
-height: 1.6
