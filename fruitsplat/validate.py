@@ -113,6 +113,7 @@ RULES = (
     Rule("data.sfm.min_registered_fraction", fraction, "a fraction in [0, 1]"),
     Rule("data.sfm.max_image_size", at_least(16), "pixels >= 16"),
     Rule("data.sfm.sequential_overlap", at_least(1), "an integer >= 1 (neighbours matched per image)"),
+    Rule("data.sfm.spatial_neighbours", at_least(1), "an integer >= 1 (nearest photos matched per photo)"),
     Rule("data.sfm.intrinsics", lambda v: isinstance(v, (list, tuple)) and len(v) == 4 and all(positive(x) for x in v),
          "[fx, fy, cx, cy] in pixels, each > 0, or null", optional=True),
     Rule("data.sfm.intrinsics.*", positive, "pixels > 0"),

@@ -136,7 +136,7 @@ def test_batched_extraction_and_matching_cover_every_image_and_pair_with_one_cam
     extraction.sift.max_num_features = 500
     sfm._extract(database, root / "images", names, pycolmap.CameraMode.SINGLE, pycolmap.ImageReaderOptions(),
                  extraction)
-    sfm._match_all_pairs(database, names)
+    sfm._match_pairs(database, [(a, b) for i, a in enumerate(names) for b in names[i + 1:]])
     with pycolmap.Database.open(database) as db:
         assert db.num_cameras() == 1 and db.num_images() == len(names)
         assert db.num_matched_image_pairs() == len(names) * (len(names) - 1) // 2
@@ -148,7 +148,7 @@ SFM_KILL_AT = {  # where `kill -9` strikes in run_sfm: in extraction, in matchin
                    "def extract_and_die(*a, **k):\n    real(*a, **k)\n    os.kill(os.getpid(), signal.SIGKILL)\n"
                    "pycolmap.extract_features = extract_and_die\n"),
     "matching": ("import fruitsplat.io.sfm as s\n"
-                 "s._match_all_pairs = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)\n"),
+                 "s._match_pairs = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)\n"),
     "mapping": ("import pycolmap\n"
                 "pycolmap.incremental_mapping = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)\n"),
     "writing": ("import fruitsplat.io.sfm as s\n"  # the new model written to its staging folder, nothing moved yet
@@ -216,3 +216,32 @@ def test_changed_photos_or_sfm_settings_run_sfm_again_instead_of_reading_the_old
     with pytest.warns(UserWarning, match="SfM made it from other photos or data.sfm settings"):
         load_stage(compose("config", args))
     assert (copy / "sfm_previous" / "1" / "transforms.json").is_file()
+
+
+def test_the_spatial_matcher_pairs_each_photo_with_its_nearest_by_gps_and_names_a_photo_without_one():
+    from fruitsplat.io import sfm
+
+    # a walk of 12 photos a metre apart, fixes near Zurich
+    lat0, lon0 = 47.3769, 8.5417
+    names = [f"p{i:02d}.jpg" for i in range(12)]
+    gps = {n: np.array([lat0, lon0 + i / (sfm.METRES_PER_DEGREE * np.cos(np.radians(lat0))), 400.0])
+           for i, n in enumerate(names)}
+    pairs = sfm.spatial_pairs(names, gps, neighbours=2)
+    assert ("p00.jpg", "p01.jpg") in pairs and ("p00.jpg", "p02.jpg") in pairs
+    assert ("p00.jpg", "p03.jpg") not in pairs  # three metres off: not among the two nearest
+    assert len(pairs) < 2 * len(names)  # linear in the photos, each pair once
+    gps["p05.jpg"] = None
+    with pytest.raises(SfMError, match="p05.jpg"):
+        sfm.spatial_pairs(names, gps, neighbours=2)
+
+
+def test_exif_gps_reads_the_fix_a_photo_was_written_with(tmp_path):
+    from fruitsplat.io import sfm
+    from fruitsplat.synth.photo import GPS_ORIGIN, gps_tags, photo_jpeg
+
+    path = tmp_path / "p.jpg"
+    path.write_bytes(photo_jpeg(np.zeros((8, 8, 3), np.uint8), 1, 24.0, 26.0, 90, gps_tags(np.array([30.0, -40.0, 2.0]))))
+    fix = sfm.exif_gps(path)
+    metres = sfm.local_metres(np.stack([fix, np.array(GPS_ORIGIN)]))
+    assert np.allclose(metres[0] - metres[1], [30.0, -40.0, 2.0], atol=0.05)
+    assert sfm.exif_gps(tmp_path / "missing.jpg") is None

@@ -46,6 +46,7 @@ MANY_FEATURES = 8192
 class Matcher(str, Enum):
     exhaustive = "exhaustive"  # every pair; fine up to a few hundred images
     sequential = "sequential"  # neighbours in file order (video frames, a walk around the tree)
+    spatial = "spatial"  # nearest neighbours by the photos' EXIF GPS positions, in any order
 
 
 @dataclass
@@ -54,6 +55,7 @@ class SfMOptions:
 
     matcher: Matcher = Matcher.exhaustive
     sequential_overlap: int = 10  # neighbours matched per image with the sequential matcher
+    spatial_neighbours: int = 20  # nearest photos by GPS matched per photo with the spatial matcher
     camera_model: str = "SIMPLE_RADIAL"  # COLMAP model to estimate when intrinsics are unknown
     single_camera: bool = True  # one camera for all photos (one device, fixed zoom)
     intrinsics: Optional[List[float]] = None  # known [fx, fy, cx, cy] in pixels: PINHOLE, kept fixed
@@ -99,6 +101,7 @@ class SfMImages:
     folder: Path
     full_sizes: dict[str, tuple[int, int]]  # name -> upright (width, height) of the photo
     focal_px: float | None  # EXIF focal length in pixels of the copies (35 mm equivalent), if every photo has one
+    gps: dict[str, np.ndarray | None] | None = None  # name -> EXIF GPS position (metres east, north, up), if read
 
 
 def exif_focal_35mm(path: Path) -> float | None:
@@ -113,13 +116,58 @@ def exif_focal_35mm(path: Path) -> float | None:
     return float(value) if value else None
 
 
+METRES_PER_DEGREE = 111_320.0  # of latitude; of longitude times cos(latitude)
+
+
+def exif_gps(path: Path) -> np.ndarray | None:
+    """The photo's EXIF GPS fix as (latitude, longitude, altitude) in degrees and metres, or None."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            gps = im.getexif().get_ifd(0x8825)
+    except (OSError, UnidentifiedImageError):
+        return None
+    if 2 not in gps or 4 not in gps:
+        return None
+
+    def degrees(dms, ref) -> float:
+        value = sum(float(v) / 60**k for k, v in enumerate(dms))
+        return -value if ref in ("S", "W") else value
+
+    return np.array([degrees(gps[2], gps.get(1, "N")), degrees(gps[4], gps.get(3, "E")), float(gps.get(6, 0.0))])
+
+
+def local_metres(fixes: np.ndarray) -> np.ndarray:
+    """(N, 3) latitude, longitude, altitude -> (N, 3) metres east, north, up from their mean (flat over a field)."""
+    mean = fixes.mean(0)
+    east = (fixes[:, 1] - mean[1]) * METRES_PER_DEGREE * np.cos(np.radians(mean[0]))
+    north = (fixes[:, 0] - mean[0]) * METRES_PER_DEGREE
+    return np.stack([east, north, fixes[:, 2] - mean[2]], 1)
+
+
+def spatial_pairs(names: list[str], gps: dict, neighbours: int) -> list[tuple[str, str]]:
+    """Each photo with its `neighbours` nearest by GPS (horizontal distance), each pair once."""
+    from scipy.spatial import cKDTree
+
+    missing = [n for n in names if gps.get(n) is None]
+    if missing:
+        raise SfMError(f"data.sfm.matcher=spatial: {len(missing)} of {len(names)} photos carry no EXIF GPS position "
+                       f"(e.g. {missing[0]}); use data.sfm.matcher=sequential for a walk in file order")
+    xy = local_metres(np.stack([gps[n] for n in names]))[:, :2]
+    k = min(neighbours + 1, len(names))
+    _, idx = cKDTree(xy).query(xy, k=k)
+    pairs = {tuple(sorted((i, int(j)))) for i, row in enumerate(np.atleast_2d(idx)) for j in row if j != i}
+    return [(names[i], names[j]) for i, j in sorted(pairs)]
+
+
 def prepare_images(image_dir: Path, names: list[str], out: Path, max_size: int) -> SfMImages:
     """Upright copies (EXIF orientation applied, as the loader reads them) with the long side at most `max_size`:
     extraction and matching cost grows with the pixels, and COLMAP alone would not turn the photos upright."""
     from fruitsplat.io.images import _imread, write_bytes_atomic
 
     out.mkdir(parents=True, exist_ok=True)
-    sizes, focals = {}, []
+    sizes, focals, gps = {}, [], {}
     for name in tqdm(names, desc="SfM: upright copies", unit="image", disable=len(names) < PROGRESS_MIN_IMAGES):
         image = _imread(image_dir / name, cv2.IMREAD_COLOR)
         h, w = image.shape[:2]
@@ -130,8 +178,9 @@ def prepare_images(image_dir: Path, names: list[str], out: Path, max_size: int) 
         write_bytes_atomic(out / name, cv2.imencode(".png", image)[1].tobytes())
         f35 = exif_focal_35mm(image_dir / name)
         focals.append(None if f35 is None else f35 / FULL_FRAME_WIDTH_MM * max(size))
+        gps[name] = exif_gps(image_dir / name)
     focal = float(np.median(focals)) if focals and all(f is not None for f in focals) else None
-    return SfMImages(out, sizes, focal)
+    return SfMImages(out, sizes, focal, gps)
 
 
 def _extract_and_match(database: Path, copies: SfMImages, names: list[str], opts: SfMOptions) -> None:
@@ -167,8 +216,10 @@ def _extract_and_match(database: Path, copies: SfMImages, names: list[str], opts
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = opts.sequential_overlap
         pycolmap.match_sequential(database, pairing_options=pairing, device=pycolmap.Device.cpu)
+    elif matcher is Matcher.spatial:
+        _match_pairs(database, spatial_pairs(names, copies.gps or {}, opts.spatial_neighbours))
     else:
-        _match_all_pairs(database, names)
+        _match_pairs(database, [(a, b) for i, a in enumerate(names) for b in names[i + 1:]])
 
 
 def _batches(items: list, size: int) -> list[list]:
@@ -202,16 +253,15 @@ def _only_camera_id(database: Path) -> int:
     return cameras[0].camera_id
 
 
-def _match_all_pairs(database: Path, names: list[str]) -> None:
-    """Every pair of images matched and verified (what COLMAP's exhaustive matcher does), a batch of pairs per
-    call so that progress shows and Ctrl-C stops between batches."""
+def _match_pairs(database: Path, pairs: list[tuple[str, str]]) -> None:
+    """These pairs of images matched and verified (every pair: what COLMAP's exhaustive matcher does), a batch of
+    pairs per call so that progress shows and Ctrl-C stops between batches."""
     import pycolmap
 
-    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
     pair_file = database.parent / "pairs.txt"
     pairing = pycolmap.ImportedPairingOptions()
     pairing.match_list_path = str(pair_file)
-    with tqdm(total=len(pairs), desc="SfM: matching", unit="pair", disable=len(names) < PROGRESS_MIN_IMAGES) as bar:
+    with tqdm(total=len(pairs), desc="SfM: matching", unit="pair", disable=len(pairs) < PROGRESS_MIN_IMAGES) as bar:
         for batch in _batches(pairs, MATCH_BATCH):
             pair_file.write_text("".join(f"{a} {b}\n" for a, b in batch))
             pycolmap.match_image_pairs(database, pairing_options=pairing, device=pycolmap.Device.cpu)
@@ -224,15 +274,18 @@ def matching_key(image_dir: Path, names: list[str], opts: SfMOptions) -> str:
     photos = [(n, (image_dir / n).stat().st_size, (image_dir / n).stat().st_mtime_ns) for n in names]
     settings = {k: getattr(opts, k) for k in ("matcher", "sequential_overlap", "camera_model", "single_camera",
                                               "intrinsics", "max_image_size", "max_num_features")}
+    if Matcher(opts.matcher) is Matcher.spatial:  # a key that only the spatial matcher reads leaves the others' alone
+        settings["spatial_neighbours"] = opts.spatial_neighbours
     blob = json.dumps({"photos": photos, "settings": settings}, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()
 
 
 def sfm_fingerprint(image_dir: Path, opts: SfMOptions) -> str:
     """What a reconstruction depends on: the photos (name, size, mtime) and every SfM setting but the retry's,
-    which only decides whether a second try runs. Kept in transforms.json, so that changed photos or settings
+    which only decides whether a second try runs (and the spatial matcher's, where another matcher runs). Kept in transforms.json, so that changed photos or settings
     are noticed instead of read through an old model."""
-    settings = plain({f.name: getattr(opts, f.name) for f in fields(SfMOptions) if f.name != "retry_max_num_features"})
+    unread = {"retry_max_num_features"} | ({"spatial_neighbours"} if Matcher(opts.matcher) is not Matcher.spatial else set())
+    settings = plain({f.name: getattr(opts, f.name) for f in fields(SfMOptions) if f.name not in unread})
     blob = json.dumps({"photos": matching_key(image_dir, list_images(image_dir), opts), "settings": settings},
                       sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
