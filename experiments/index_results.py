@@ -2,9 +2,10 @@
 that made it, its date, the commit that added it, and who cites it.
 
 A result is the files sharing a stem (`pipeline.md`, `pipeline.json`). "cited by" lists the docs, code and config
-that name the result: a result no page cites any more is history, kept for the figures others quote.
+that name the result: a result no page cites any more is superseded, and `--archive` moves it (git mv) to
+experiments/results/archive/, where it is kept for the figures other results quote.
 
-    python experiments/index_results.py          # rewrites experiments/results/README.md
+    python experiments/index_results.py [--archive]     # rewrites experiments/results/README.md
 """
 
 from __future__ import annotations
@@ -17,16 +18,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 INDEX = RESULTS / "README.md"
+ARCHIVE = RESULTS / "archive"
 # where a citation makes a result current: the user's pages, the code and configs (not other results)
 CITERS = ["README.md", "docs", "fruitsplat", "conf", "experiments"]
 DATE = re.compile(r"20\d\d-[01]\d-[0-3]\d")
 COMMAND = re.compile(r"`((?:python|fruitsplat)[^`]*)`")
 
 
-def results() -> dict[str, list[Path]]:
-    """Stem -> the result's files (the index itself left out)."""
+def results(folder: Path = RESULTS) -> dict[str, list[Path]]:
+    """Stem -> the result's files in `folder` (the index itself left out)."""
     out: dict[str, list[Path]] = defaultdict(list)
-    for path in sorted(RESULTS.iterdir()):
+    for path in sorted(folder.iterdir()) if folder.is_dir() else []:
         if path.is_file() and path != INDEX:
             out[path.stem].append(path)
     return dict(out)
@@ -59,24 +61,47 @@ def cited_by(stem: str, files: list[Path]) -> list[str]:
     return [line for line in out.stdout.splitlines() if line]
 
 
+def row(stem: str, files: list[Path], citers: list[str], folder: Path) -> str:
+    title, command, date = describe(files)
+    links = ", ".join(f"[{f.suffix[1:]}]({f.relative_to(RESULTS)})" for f in files)
+    shown = f"`{command}`" if command else ""
+    cited = ", ".join(citers) if citers else ("superseded: cited by no page" if folder == ARCHIVE else "")
+    return f"| `{stem}` ({links}) | {title.replace('|', '/')} | {shown} | {date} | {added_in(files[0])} | {cited} |"
+
+
+def archive(current: dict[str, list[Path]]) -> int:
+    """Move every current result no page cites to archive/ (git mv); returns how many moved."""
+    ARCHIVE.mkdir(exist_ok=True)
+    moved = 0
+    for stem, files in current.items():
+        if not cited_by(stem, files):
+            for f in files:
+                subprocess.run(["git", "mv", str(f), str(ARCHIVE / f.name)], cwd=ROOT, check=True)
+            moved += 1
+    return moved
+
+
 def main() -> None:
-    rows = []
-    for stem, files in results().items():
-        title, command, date = describe(files)
-        citers = cited_by(stem, files)
-        links = ", ".join(f"[{f.suffix[1:]}]({f.name})" for f in files)
-        shown = f"`{command}`" if command else ""
-        rows.append(f"| `{stem}` ({links}) | {title.replace('|', '/')} | {shown} | {date} | {added_in(files[0])} | "
-                    f"{', '.join(citers) if citers else 'history: cited by no page'} |")
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--archive", action="store_true", help="move results no page cites to archive/")
+    args = ap.parse_args()
+    if args.archive:
+        print(f"archived {archive(results())} results no page cites")
+    current = [row(stem, files, cited_by(stem, files), RESULTS) for stem, files in results().items()]
+    old = [row(stem, files, cited_by(stem, files), ARCHIVE) for stem, files in results(ARCHIVE).items()]
+    header = "| result | what it measures | command | date | added in | cited by |\n| --- | --- | --- | --- | --- | --- |\n"
     INDEX.write_text(
         "# Results\n\n"
-        "Every result in this folder, one row each: what it measures, the command that made it (where the result\n"
-        "names one), its date, the commit that added it, and the pages, code and configs that cite it. A result\n"
-        "none of them cites is history: superseded by later measurements, kept for the figures other results\n"
-        "quote. Made by `python experiments/index_results.py`; run it again after adding a result.\n\n"
-        "| result | what it measures | command | date | added in | cited by |\n"
-        "| --- | --- | --- | --- | --- | --- |\n" + "\n".join(rows) + "\n")
-    print(f"wrote {INDEX}: {len(rows)} results")
+        "Every result, one row each: what it measures, the command that made it (where the result names one), its\n"
+        "date, the commit that added it, and the pages, code and configs that cite it. Made by\n"
+        "`python experiments/index_results.py`; run it again after adding a result.\n\n"
+        "## Current\n\n" + header + "\n".join(current) + "\n\n"
+        "## Superseded (archive/)\n\n"
+        "Results no page cites any more: later measurements replaced them. They are kept for the figures other\n"
+        "results quote.\n\n" + header + "\n".join(old) + "\n")
+    print(f"wrote {INDEX}: {len(current)} current results, {len(old)} superseded")
 
 
 if __name__ == "__main__":

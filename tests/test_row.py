@@ -142,7 +142,7 @@ def test_a_small_row_is_counted_per_tree_with_no_fruit_counted_twice(small_row, 
     folder, _ = small_row
     env = {**os.environ, "FRUITSPLAT_CACHE": str(tmp_path / "cache")}
     run_dir = tmp_path / "run"
-    args = ["data=folder", f"data.path={folder}", "backend=oracle", "record=false", f"hydra.run.dir={run_dir}"]
+    args = ["data=folder", f"data.path={folder}", "backend=oracle", f"hydra.run.dir={run_dir}"]
     out = _run_row([*args, "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10"], tmp_path, env)
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -170,6 +170,11 @@ def test_a_small_row_is_counted_per_tree_with_no_fruit_counted_twice(small_row, 
     again = _run_row(args, tmp_path, env)
     assert again.returncode == 0 and "running" not in again.stdout  # every tree is finished: none is run again
     assert (run_dir / "trees" / "tree_1" / "metrics.json").stat().st_mtime_ns == stamp
+    from fruitsplat.record import entity_paths
+
+    entities = set(entity_paths(run_dir / "run.rrd"))  # the row in 3D: cameras, and each tree's cell and fruit
+    assert "/world/cameras" in entities
+    assert all(f"/world/trees/{t}/{part}" in entities for t in range(3) for part in ("cell", "fruit_cloud", "fruit"))
 
     layout = json.loads((run_dir / "row.json").read_text())
     layout["trees"][1]["views"] = ["no_such_view.png"]  # tree 1's job cannot load its views
