@@ -1,9 +1,10 @@
 """Orchard rows end to end: `fruitsplat-row` on synthetic hedgerows, per backend and seed; row F1, the worst tree's
 count error, fruit counted in two cells, time per tree and in all, peak memory of a tree's job.
 
-    python experiments/bench_row.py [--backends splat oracle] [--seeds 1] [--name row] [overrides ...]
+    python experiments/bench_row.py [--backends splat oracle] [--seeds 1] [--trees 6] [--name row] [overrides ...]
 
-Writes experiments/results/<name>.md and .json. Overrides go to every run (e.g. scene.row.trees=3).
+Writes experiments/results/<name>.md and .json. Overrides go to every run. With several --trees, the table ends
+with the least-squares slope and intercept of the total time against the number of trees (is it linear?).
 """
 
 from __future__ import annotations
@@ -18,9 +19,9 @@ from datetime import date
 from pathlib import Path
 
 
-def one_row(backend: str, seed: int, overrides: list[str], out: Path) -> dict:
-    run_dir = out / f"{backend}-seed{seed}"
-    cmd = ["fruitsplat-row", f"backend={backend}", f"scene.seed={seed}", "record=false",
+def one_row(backend: str, seed: int, trees: int, overrides: list[str], out: Path) -> dict:
+    run_dir = out / f"{backend}-seed{seed}-trees{trees}"
+    cmd = ["fruitsplat-row", f"backend={backend}", f"scene.seed={seed}", f"scene.row.trees={trees}", "record=false",
            f"hydra.run.dir={run_dir}", *overrides]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=False, stdout=subprocess.DEVNULL)
@@ -42,6 +43,7 @@ def main() -> None:
     ap.add_argument("overrides", nargs="*", default=[])
     ap.add_argument("--backends", nargs="+", default=["splat", "oracle"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[1])
+    ap.add_argument("--trees", nargs="+", type=int, default=[6])
     ap.add_argument("--name", default="row")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = ap.parse_args()
@@ -49,9 +51,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for backend in args.backends:
             for seed in args.seeds:
-                r = one_row(backend, seed, args.overrides, Path(tmp))
-                rows[f"{backend} seed {seed}"] = r
-                print(backend, seed, r, flush=True)
+                for trees in args.trees:
+                    r = one_row(backend, seed, trees, args.overrides, Path(tmp))
+                    rows[f"{backend} seed {seed}, {trees} trees"] = {**r, "n_trees": trees}
+                    print(backend, seed, trees, r, flush=True)
                 write(rows, args)  # after every row, so a long benchmark keeps what it measured
 
 
@@ -73,6 +76,15 @@ def write(rows: dict, args) -> None:
                      f"{r['f1']:.3f} | {100 * (r['max_tree_count_error'] or 0):.1f}% | {r['duplicates_across_cells']} | "
                      f"{per_tree} | {median:.0f} | {r['wall_s']:.0f} | {r['peak_rss_mb_per_job']:.0f} |"
                      + (f" {r['failed']} trees failed" if r["failed"] else ""))
+    if len(args.trees) > 1:
+        import numpy as np
+
+        for backend in args.backends:
+            mine = [r for name, r in rows.items() if name.startswith(backend + " ")]
+            if len(mine) >= 2:
+                slope, intercept = np.polyfit([r["n_trees"] for r in mine], [r["wall_s"] for r in mine], 1)
+                lines.append(f"\n{backend}: total time = {intercept:.0f} s + {slope:.1f} s per tree (least squares "
+                             f"over {len(mine)} rows)")
     (args.out / f"{args.name}.md").write_text("\n".join(lines) + "\n")
 
 
