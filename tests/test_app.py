@@ -32,7 +32,7 @@ def test_app_rejects_unknown_key_and_wrong_type(dataset, tmp_path):
     assert out.returncode != 0 and "Key 'colour' not in 'DataConfig'" in out.stderr
     out = run_app("data=folder", f"data.path={dataset}", "data.downscale=half", cwd=tmp_path)
     assert out.returncode != 0 and "data.downscale" in out.stderr
-    out = run_app("data=colmap", f"data.path={dataset}", "data.sfm.matcher=spatial", cwd=tmp_path)
+    out = run_app("data=colmap", f"data.path={dataset}", "data.sfm.matcher=vocabtree", cwd=tmp_path)
     assert out.returncode != 0 and "expected one of [exhaustive, sequential, spatial]" in out.stderr
 
 
