@@ -179,6 +179,44 @@ def align_and_evaluate(run_dir: str | Path, truth_dir: str | Path) -> dict:
     return out
 
 
+def score_row_folder(row_dir: str | Path, truth_dir: str | Path) -> dict:
+    """A finished row (any frame) against a truth folder: its cameras aligned to the true ones by image name, then
+    scored per tree and for the row."""
+    from fruitsplat.row.evaluate import evaluate_row, read_row_run
+
+    row_dir, truth_dir = Path(row_dir), Path(truth_dir)
+    _, radius, true_cams = read_truth(truth_dir)
+    cam_path = row_dir / "cameras.json"
+    run_cams = camera_centres(_frames_json(cam_path, "the row's cameras.json"), cam_path)
+    sim, alignment = fit_to_truth(run_cams, true_cams, row_dir, truth_dir)
+    centres, tree_index, trunks = read_row_run(row_dir)
+    scores = evaluate_row(sim.apply_points(centres), tree_index, sim.apply_points(trunks), truth_dir, radius)
+    return {**{k: scores[k] for k in ("count", "truth", "precision", "recall", "f1")}, "evaluation": scores,
+            "alignment": alignment, "truth_dir": str(truth_dir.resolve()), "fruit_radius": radius}
+
+
+def evaluate_row_folder(row_dir: str | Path, truth_dir: str | Path) -> dict:
+    """`fruitsplat-evaluate ROW_DIR TRUTH_DIR`: score_row_folder, written to ROW_DIR/evaluation.json."""
+    out = score_row_folder(row_dir, truth_dir)
+    write_json(Path(row_dir) / EVALUATION, out)
+    return out
+
+
+def per_tree_table(record: dict) -> str:
+    """What fruitsplat-evaluate prints for a row: a line per tree and the row's totals."""
+    e = record["evaluation"]
+    lines = ["tree  count  truth  precision  recall     F1   count error"]
+    for t in e["trees"]:
+        err = "" if t["count_error"] is None else f"{100 * t['count_error']:+.1f}%"
+        f1 = "" if t["f1"] is None else f"{t['f1']:.3f}"
+        p = "" if t["precision"] is None else f"{t['precision']:.3f}"
+        r = "" if t["recall"] is None else f"{t['recall']:.3f}"
+        lines.append(f"{t['tree']:>4}  {t['count']:>5}  {t['truth']:>5}  {p:>9}  {r:>6}  {f1:>5}  {err:>11}")
+    lines.append(f"row   {e['count']:>5}  {e['truth']:>5}  {e['precision']:.3f}      {e['recall']:.3f}   {e['f1']:.3f}"
+                 f"   ({e['duplicates_across_cells']} counted in two cells)")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="Score a fruitsplat run made in any frame against a dataset with "
                                  "ground truth (fruits.json + true cameras), aligning the cameras by image name.")
@@ -186,8 +224,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("truth_dir", type=Path, help="a dataset folder with fruits.json and the true cameras")
     args = ap.parse_args(argv)
     if (args.run_dir / "row.json").is_file():
-        from fruitsplat.row.evaluate import evaluate_row_folder, per_tree_table
-
         try:
             r = evaluate_row_folder(args.run_dir, args.truth_dir)
         except FruitsplatError as e:

@@ -98,7 +98,7 @@ def row_outputs(row_dir: Path, layout: RowLayout, merged: RowCount, runs, captur
     truth_dir = Path(capture.source.get("path", ""))
     scored = None
     if (truth_dir / TRUE_ROW).is_file():
-        from fruitsplat.row.evaluate import score_row_folder
+        from fruitsplat.align import score_row_folder
 
         scored = score_row_folder(row_dir, truth_dir)
         for row, s in zip(rows, scored["evaluation"]["trees"]):

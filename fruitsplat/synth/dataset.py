@@ -29,6 +29,7 @@ from fruitsplat.io.nerfstudio import FRUITS, SCENE, TRANSFORMS, write_nerfstudio
 from fruitsplat.synth.cameras import place_cameras, walk_row
 from fruitsplat.synth.config import CameraParams, Placement, RenderParams, SceneParams
 from fruitsplat.synth.render import Renderer
+from fruitsplat.synth.row import build_row
 from fruitsplat.synth.scene import MAIN_TREE, Scene, build_scene
 from fruitsplat.synth.sparse import simulated_sfm
 
@@ -87,7 +88,7 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
     out = Path(out)
     check_output_folder(out, overwrite)
     start = time.perf_counter()
-    scene = build_scene(scene_p)
+    scene = build_row(scene_p) if scene_p.row.trees > 0 else build_scene(scene_p)
     photo = render_p.photo
     if photo.enabled:
         camera_p = replace(camera_p, resolution=photo.width, aspect=photo.width / photo.height)

@@ -365,11 +365,7 @@ def ground_mesh(size: float) -> Mesh:
 
 
 def build_scene(p: SceneParams) -> Scene:
-    """The full scene for one preset and seed (a hedgerow when `row.trees` > 0)."""
-    if p.row.trees > 0:
-        from fruitsplat.synth.row import build_row
-
-        return build_row(p)
+    """The full scene of one free-standing tree for one preset and seed (a hedgerow: synth.row.build_row)."""
     main = _streams(p.seed, MAIN_TREE)
     wood, leaves, centres, sizes, rots, crown_c, crown_r, segs, seg_r = _tree(
         p, main, np.zeros(3), p.fruit.count, p.leaves.count)
