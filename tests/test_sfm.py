@@ -220,11 +220,12 @@ def test_changed_photos_or_sfm_settings_run_sfm_again_instead_of_reading_the_old
 
 def test_the_spatial_matcher_pairs_each_photo_with_its_nearest_by_gps_and_names_a_photo_without_one():
     from fruitsplat.io import sfm
+    from fruitsplat.io.images import METRES_PER_DEGREE
 
     # a walk of 12 photos a metre apart, fixes near Zurich
     lat0, lon0 = 47.3769, 8.5417
     names = [f"p{i:02d}.jpg" for i in range(12)]
-    gps = {n: np.array([lat0, lon0 + i / (sfm.METRES_PER_DEGREE * np.cos(np.radians(lat0))), 400.0])
+    gps = {n: np.array([lat0, lon0 + i / (METRES_PER_DEGREE * np.cos(np.radians(lat0))), 400.0])
            for i, n in enumerate(names)}
     pairs = sfm.spatial_pairs(names, gps, neighbours=2)
     assert ("p00.jpg", "p01.jpg") in pairs and ("p00.jpg", "p02.jpg") in pairs

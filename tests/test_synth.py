@@ -237,7 +237,8 @@ def test_photos_carry_a_phones_noisy_gps_without_moving_any_other_draw():
 
     from fruitsplat.capture import Cameras
     from fruitsplat.frames import look_at_c2w
-    from fruitsplat.synth.photo import GPS_ORIGIN, METRES_PER_DEGREE, Photographer, PhotoParams
+    from fruitsplat.io.images import METRES_PER_DEGREE
+    from fruitsplat.synth.photo import GPS_ORIGIN, Photographer, PhotoParams
 
     eyes = np.array([[10.0, -3.0, 1.6], [11.0, -3.0, 1.6]])
     cams = Cameras(np.stack([look_at_c2w(e, e + [0, 3, 0]) for e in eyes]), 40.0, 40.0, 32, 24, 64, 48)

@@ -40,6 +40,8 @@ EXIF_ORIENTATION = 0x0112
 EXIF_IFD = 0x8769  # the Exif sub-IFD holding the focal lengths
 EXIF_FOCAL_MM = 0x920A
 EXIF_FOCAL_35MM = 0xA405
+EXIF_GPS_IFD = 0x8825  # the GPS sub-IFD: latitude (2), longitude (4), altitude (6) and their refs
+METRES_PER_DEGREE = 111_320.0  # of latitude; of longitude times cos(latitude): flat over a field or an orchard
 FULL_FRAME_WIDTH_MM = 36.0  # the 35 mm-equivalent focal length is defined on a 36 mm wide sensor
 
 

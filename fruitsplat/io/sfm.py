@@ -24,7 +24,8 @@ from tqdm import tqdm
 
 from fruitsplat.errors import DatasetError, SfMError
 from fruitsplat.io.colmap import SPARSE_PLY, sparse_points, transforms_from_reconstruction
-from fruitsplat.io.images import EXIF_FOCAL_35MM, EXIF_IFD, FULL_FRAME_WIDTH_MM, plain, write_json
+from fruitsplat.io.images import (EXIF_FOCAL_35MM, EXIF_GPS_IFD, EXIF_IFD, FULL_FRAME_WIDTH_MM, METRES_PER_DEGREE, plain,
+                                  write_json)
 from fruitsplat.io.resolution import fitted_size
 from fruitsplat.io.nerfstudio import TRANSFORMS
 
@@ -116,16 +117,13 @@ def exif_focal_35mm(path: Path) -> float | None:
     return float(value) if value else None
 
 
-METRES_PER_DEGREE = 111_320.0  # of latitude; of longitude times cos(latitude)
-
-
 def exif_gps(path: Path) -> np.ndarray | None:
     """The photo's EXIF GPS fix as (latitude, longitude, altitude) in degrees and metres, or None."""
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(path) as im:
-            gps = im.getexif().get_ifd(0x8825)
+            gps = im.getexif().get_ifd(EXIF_GPS_IFD)
     except (OSError, UnidentifiedImageError):
         return None
     if 2 not in gps or 4 not in gps:

@@ -16,14 +16,13 @@ import cv2
 import numpy as np
 
 from fruitsplat.capture import Cameras
-from fruitsplat.io.images import EXIF_FOCAL_35MM, EXIF_FOCAL_MM, EXIF_IFD, EXIF_ORIENTATION, FULL_FRAME_WIDTH_MM
+from fruitsplat.io.images import (EXIF_FOCAL_35MM, EXIF_FOCAL_MM, EXIF_GPS_IFD, EXIF_IFD, EXIF_ORIENTATION,
+                                  FULL_FRAME_WIDTH_MM, METRES_PER_DEGREE)
 
 # EXIF orientation -> how the stored pixels are turned before writing (the reader undoes it):
 # 6 "rotate 90° clockwise to display" means the stored image is the upright one turned 90° anticlockwise.
 STORE_ROTATION = {6: cv2.ROTATE_90_COUNTERCLOCKWISE, 8: cv2.ROTATE_90_CLOCKWISE, 3: cv2.ROTATE_180}
-EXIF_GPS_IFD = 0x8825
 GPS_ORIGIN = (47.3769, 8.5417, 400.0)  # latitude, longitude (degrees), altitude (m) of the scene's origin
-METRES_PER_DEGREE = 111_320.0  # of latitude; of longitude times cos(latitude)
 
 
 @dataclass
