@@ -28,22 +28,22 @@ from fruitsplat.row.merge import TREES, RowCount, merge_trees, read_tree_run, tr
 LAYOUT_LONG_SIDE = 64  # pixels: the layout needs the cameras and points, not the photos; tiny images keep it cheap
 JOB_RECORD = "row_job.json"  # in a tree's folder: the job it ran, so a rerun of the row can skip it
 ROW_KEYS = ("row.layout", "row.tree")  # set per job by this command, never passed through
+LAUNCHER = ("hydra/launcher", "hydra.launcher")  # overrides that say where the jobs run, not what they compute
 
 
 def layout_capture(conf):
     """The whole dataset at a tiny working size in its own frame: the cameras, sparse points and truth."""
     from fruitsplat.io import load_capture
-    from fruitsplat.orient import FrameMode
+    from fruitsplat.row.job import in_own_frame
 
-    data = replace(conf.data, roi=None, resolution=LAYOUT_LONG_SIDE, downscale=1,
-                   frame=replace(conf.data.frame, mode=FrameMode.input))
+    data = replace(in_own_frame(conf.data), resolution=LAYOUT_LONG_SIDE, downscale=1)
     return load_capture(data, conf.scene, conf.cameras, conf.render)
 
 
 def job_overrides(task: list[str], hydra_overrides: list[str]) -> list[str]:
     """The row command's overrides as each tree job gets them: its own config choices, and the launcher's."""
     own = [o for o in task if o.split("=", 1)[0].lstrip("+~") not in ROW_KEYS]
-    launcher = [o for o in hydra_overrides if o.startswith(("hydra/launcher", "hydra.launcher"))]
+    launcher = [o for o in hydra_overrides if o.startswith(LAUNCHER)]
     return own + launcher
 
 
@@ -53,7 +53,7 @@ def job_key(overrides: list[str], layout: RowLayout, tree_id: int) -> str:
     from fruitsplat.cache import digest
 
     tree = layout.tree(tree_id)
-    config = sorted(o for o in overrides if not o.startswith(("hydra/launcher", "hydra.launcher")))
+    config = sorted(o for o in overrides if not o.startswith(LAUNCHER))
     return digest({"overrides": config, "tree": vars(tree), "to_row": layout.to_row.matrix().tolist()})
 
 
@@ -145,7 +145,7 @@ def run_row(cfg: DictConfig, row_dir: Path, task: list[str], hydra_overrides: li
         for t in todo:
             (tree_folder(row_dir, t) / "failed.json").unlink(missing_ok=True)
         launch_trees(row_dir, layout_path, todo, overrides)
-    runs = [read_tree_run(row_dir, t.id, layout) for t in layout.trees]
+    runs = [read_tree_run(row_dir, t.id) for t in layout.trees]
     for r in runs:
         if r.status == "complete":
             write_json(tree_folder(row_dir, r.id) / JOB_RECORD, {"key": keys[r.id]})

@@ -11,6 +11,11 @@ from fruitsplat.orient import FrameMode
 from fruitsplat.row.layout import read_layout
 
 
+def in_own_frame(data):
+    """The `data` config that reads a dataset in its own frame with no ROI: a row's frame and ROIs are the layout's."""
+    return replace(data, roi=None, frame=replace(data.frame, mode=FrameMode.input))
+
+
 def tree_capture(conf, mask_dir=None) -> Capture:
     """Load the views of tree `conf.row.tree` of the layout `conf.row.layout` and place them in the row frame."""
     from fruitsplat.io import load_capture
@@ -19,9 +24,8 @@ def tree_capture(conf, mask_dir=None) -> Capture:
         raise ConfigError("row.tree is set but row.layout is not; give the row.json that fruitsplat-row wrote")
     layout = read_layout(conf.row.layout)
     tree = layout.tree(conf.row.tree)
-    # the views are the layout's choice and the frame is the row's: the dataset is read in its own frame
-    data = replace(conf.data, roi=None, frame=replace(conf.data.frame, mode=FrameMode.input))
-    capture = load_capture(data, conf.scene, conf.cameras, conf.render, mask_dir=mask_dir, names=tree.views)
+    # the views are the layout's choice and the frame is the row's
+    capture = load_capture(in_own_frame(conf.data), conf.scene, conf.cameras, conf.render, mask_dir=mask_dir, names=tree.views)
     placed = capture.transformed(layout.to_row)
     placed.roi = ROI.from_list(tree.roi)
     if placed.truth is not None:  # the job's own scores are against the fruit in its ROI

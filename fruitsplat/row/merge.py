@@ -38,7 +38,7 @@ class TreeRun:
     error: str | None = None
 
 
-def read_tree_run(row_dir: Path, tree_id: int, layout: RowLayout) -> TreeRun:
+def read_tree_run(row_dir: Path, tree_id: int) -> TreeRun:
     folder = tree_folder(row_dir, tree_id)
     failed = folder / "failed.json"
     metrics_path = folder / "metrics.json"
