@@ -185,8 +185,19 @@ def _crown_offset(crown_x: np.ndarray, x: float, min_sep: float) -> float:
     return float(abs(near.mean() - x) / min_sep) if len(near) else np.inf
 
 
-def find_trunks(pts: np.ndarray, distance: float, opts: RowConfig) -> tuple[np.ndarray, str]:
-    """Row-frame points -> trunk x positions (sorted) and what they were found from."""
+@dataclass
+class RowPoints:
+    """The sparse points on the row (row frame), split by height."""
+
+    height: float  # the row's height: 99th percentile of the points on it
+    trunk: np.ndarray  # (P, 3) points at trunk height
+    crown: np.ndarray  # (Q, 3) points in the crowns
+    lo: float  # the crowns' extent along the row
+    hi: float
+
+
+def row_points(pts: np.ndarray, distance: float) -> RowPoints:
+    """Row-frame points -> those on the row (within BAND D of its line, above the ground), by height."""
     band = pts[(np.abs(pts[:, 1]) < BAND * distance) & (pts[:, 2] > 0)]
     if len(band) < 20:
         raise DatasetError("row: fewer than 20 sparse points on the row; cannot find its trees (give row.layout)")
@@ -194,6 +205,12 @@ def find_trunks(pts: np.ndarray, distance: float, opts: RowConfig) -> tuple[np.n
     trunk = band[(band[:, 2] > TRUNK_ZONE[0] * height) & (band[:, 2] < TRUNK_ZONE[1] * height)]
     crown = band[band[:, 2] > CROWN_ABOVE * height]
     lo, hi = np.percentile(crown[:, 0], [0.5, 99.5]) if len(crown) >= 20 else (band[:, 0].min(), band[:, 0].max())
+    return RowPoints(height, trunk, crown, float(lo), float(hi))
+
+
+def find_trunks(row: RowPoints, distance: float, opts: RowConfig) -> tuple[np.ndarray, str]:
+    """The row's points -> trunk x positions (sorted) and what they were found from."""
+    trunk, crown, lo, hi = row.trunk, row.crown, row.lo, row.hi
     min_sep = 0.6 * opts.spacing_m if opts.spacing_m else MIN_SEPARATION * distance
     found = np.empty(0)
     if len(trunk) >= 10:
@@ -241,14 +258,11 @@ def find_layout(cameras: Cameras, points: np.ndarray | None, names: list[str], o
         raise DatasetError("row: the dataset has no sparse points (ply_file_path or a COLMAP model), which the row's "
                            "trees are found from; give row.layout")
     to_row, distance = row_frame(cameras, points)
-    pts = to_row.apply_points(points)
-    trunks, found_from = find_trunks(pts, distance, opts)
+    row = row_points(to_row.apply_points(points), distance)
+    trunks, found_from = find_trunks(row, distance, opts)
     spacing = opts.spacing_m or (float(np.median(np.diff(trunks))) if len(trunks) > 1 else 2 * BAND * distance)
-    band = pts[(np.abs(pts[:, 1]) < BAND * distance) & (pts[:, 2] > 0)]
-    height = float(np.percentile(band[:, 2], 99))
-    crown = band[band[:, 2] > CROWN_ABOVE * height]
-    crown_lo, crown_hi = np.percentile(crown[:, 0], [0.5, 99.5])
-    cells = _cells(trunks, crown_lo, crown_hi, spacing)
+    crown, height = row.crown, row.height
+    cells = _cells(trunks, row.lo, row.hi, spacing)
     margin = opts.margin * spacing
     cams = cameras.transformed(to_row)
     trees, dropped = [], []
