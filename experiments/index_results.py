@@ -99,8 +99,8 @@ def main() -> None:
         "`python experiments/index_results.py`; run it again after adding a result.\n\n"
         "## Current\n\n" + header + "\n".join(current) + "\n\n"
         "## Superseded (archive/)\n\n"
-        "Results no page cites any more: later measurements replaced them. They are kept for the figures other\n"
-        "results quote.\n\n" + header + "\n".join(old) + "\n")
+        "Results later measurements replaced, kept for the figures other results quote, and the dated histories\n"
+        "(`*_history`) behind a current summary (`recall`, `photos_sfm`), whose sections the docs name.\n\n" + header + "\n".join(old) + "\n")
     print(f"wrote {INDEX}: {len(current)} current results, {len(old)} superseded")
 
 
