@@ -9,7 +9,8 @@ import torch
 from fruitsplat.backends import kernels
 from fruitsplat.errors import ConfigError
 from fruitsplat.backends.splat.rasterize import (Camera, RasterSettings, bin_gaussians, composite_kernel, project,
-                                                  quat_to_rotmat, rasterize)
+                                                  rasterize)
+from fruitsplat.backends.splat.reference import reference_render
 
 HAS_CC = kernels.compiler() is not None
 C_PATH = pytest.param("c", marks=pytest.mark.skipif(not HAS_CC, reason="no C compiler"))
@@ -22,42 +23,6 @@ def float64():
     torch.set_default_dtype(torch.float64)
     yield
     torch.set_default_dtype(previous)
-
-
-def reference_render(means, quats, scales, opacities, feats, cam: Camera, s: RasterSettings, n_geom, background):
-    """Straight from the definitions: full-matrix EWA projection, per-pixel sort by depth, sequential compositing."""
-    R = quat_to_rotmat(quats)
-    sigma = R @ torch.diag_embed(scales**2) @ R.transpose(1, 2)
-    p = means @ cam.R.T + cam.t
-    keep = p[:, 2] > s.near
-    p, sigma, o, f = p[keep], sigma[keep], opacities[keep], feats[keep]
-    x, y, z = p.unbind(-1)
-    lx, ly = s.fov_clamp * 0.5 * cam.width / cam.fx, s.fov_clamp * 0.5 * cam.height / cam.fy
-    tx, ty = (x / z).clamp(-lx, lx) * z, (y / z).clamp(-ly, ly) * z
-    J = torch.zeros(len(z), 2, 3)
-    J[:, 0, 0], J[:, 0, 2] = cam.fx / z, -cam.fx * tx / z**2
-    J[:, 1, 1], J[:, 1, 2] = cam.fy / z, -cam.fy * ty / z**2
-    cov = J @ cam.R @ sigma @ cam.R.T @ J.transpose(1, 2) + s.low_pass * torch.eye(2)
-    conic = torch.linalg.inv(cov)
-    mu = torch.stack([cam.fx * x / z + cam.cx, cam.fy * y / z + cam.cy], -1)
-    v, u = torch.meshgrid(torch.arange(cam.height) + 0.5, torch.arange(cam.width) + 0.5, indexing="ij")
-    pix = torch.stack([u, v], -1).reshape(-1, 2)
-    d = pix[:, None, :] - mu[None]  # (P, G, 2)
-    power = -0.5 * torch.einsum("pgi,gij,pgj->pg", d, conic, d)
-    alpha = (o[None] * torch.exp(power)).clamp(max=s.alpha_max)
-    alpha = torch.where(alpha >= s.alpha_min, alpha, torch.zeros_like(alpha))
-    order = torch.argsort(z)
-    out = torch.zeros(len(pix), f.shape[1])
-    T = torch.ones(len(pix))
-    for g in order.tolist():
-        a = alpha[:, g] * (T >= s.t_min)
-        w = a * T
-        geom = w[:, None] * f[g, :n_geom]
-        rest = w.detach()[:, None] * f[g, n_geom:]
-        out = out + torch.cat([geom, rest], 1)
-        T = T * (1 - a)
-    out = out + torch.cat([T[:, None] * background[:n_geom], T.detach()[:, None] * background[n_geom:]], 1)
-    return out.reshape(cam.height, cam.width, -1), (1 - T).reshape(cam.height, cam.width)
 
 
 def random_problem(seed, n=12):
@@ -252,7 +217,7 @@ def test_without_a_compiler_auto_renders_with_torch_and_c_says_why(monkeypatch, 
         torch_img, _ = fast_render(means, quats, scales, opacities, feats, cam, RasterSettings(kernel="torch"), 3, None)
         assert torch.equal(auto, torch_img)
         assert "no C compiler found" in capfd.readouterr().err
-        with pytest.raises(ConfigError, match="backend.raster.kernel=c"):
+        with pytest.raises(ConfigError, match="backend.kernel=c"):
             fast_render(means, quats, scales, opacities, feats, cam, RasterSettings(kernel="c"), 3, None)
         assert not list(tmp_path.rglob("*.so"))
     finally:
