@@ -18,7 +18,8 @@ threads: 0
 seed: 0
 holdout_every: 10
 reuse: true
-fit_cache_dir: ${oc.env:FRUITSPLAT_CACHE,'~/.cache/fruitsplat'}/fits
+cache_dir: ${oc.env:FRUITSPLAT_CACHE,'~/.cache/fruitsplat'}  # the root of every cache (fits/, synthetic/, segmenters/)
+fit_cache_dir: ${cache_dir}/fits  # '' : no fit cache
 record: true
 record_images: 4
 stop_after: null

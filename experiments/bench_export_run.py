@@ -3,7 +3,7 @@
     python experiments/bench_export_run.py RUN_DIR [--kernels torch c] [--repeats 3] [--tag NAME] [overrides ...]
 
 Loads RUN_DIR/model.pt with the run's own overrides (RUN_DIR/.hydra/overrides.yaml), then per repeat runs the
-export and the count once per kernel (`backend.query_kernel`, alternating, so drifting load hits both alike) and
+export and the count once per kernel (`backend.kernel`, alternating, so drifting load hits both alike) and
 prints one line per run. Reports the medians, the new/old ratio, and whether the kernels' clouds and counts agree.
 Writes experiments/results/export_count[_NAME].md. The NeRF has no query kernel: give `--kernels auto`.
 """
@@ -56,7 +56,7 @@ def main() -> None:
         torch.set_num_threads(conf.threads)
     capture = segment_stage(load_stage(conf), conf, progress=False)
     size = size_stage(make_backend(conf.backend, conf.device).load(args.run / "model.pt"), capture, conf)
-    confs = {k: conf if k == "auto" else compose("config", [*base, f"backend.query_kernel={k}"]) for k in args.kernels}
+    confs = {k: conf if k == "auto" else compose("config", [*base, f"backend.kernel={k}"]) for k in args.kernels}
     runs: dict[str, list[dict]] = {k: [] for k in args.kernels}
     for rep in range(args.repeats):
         for k in args.kernels:

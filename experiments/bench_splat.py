@@ -7,7 +7,7 @@
 `steps` times one training step (render + loss + backward + Adam) on views of the default scene, with the
 Gaussians of a trained checkpoint randomly subsampled to each size (a sparser model is less opaque,
 so the small sizes are pessimistic); without a checkpoint, the SfM initialisation is used. With several
-`--kernels` (backend.raster.kernel: torch = the pure-torch compositing, c = the compiled kernel) every view is
+`--kernels` (backend.kernel: torch = the pure-torch compositing, c = the compiled kernel) every view is
 stepped with each in turn, so the ratio is measured side by side on the same views and Gaussians.
 `fit` fits the default scene from scratch and reports fit seconds, held-out PSNR / fruit IoU, the
 Gaussian count and peak memory (medians over the repeats). Both write splat_*.md / .json under
@@ -30,7 +30,7 @@ from kornia.metrics import ssim
 
 import fruitsplat  # noqa: F401  (import-order guard)
 from fruitsplat.backends import fit
-from fruitsplat.backends.base import working_to_model
+from fruitsplat.backends.base import Kernel, working_to_model
 from fruitsplat.backends.splat import SplatBackend
 from fruitsplat.backends.splat.gaussians import Gaussians
 from fruitsplat.backends.splat.trainer import view_camera
@@ -59,7 +59,7 @@ def step_times(args, conf, capture) -> list[dict]:
                 cam = view_camera(cap.cameras, i, backend.device)
                 target = torch.from_numpy(cap.image(i))
                 for k in args.kernels:
-                    backend.cfg.raster.kernel = k
+                    backend.cfg.kernel = Kernel(k)
                     t0 = time.perf_counter()
                     rgb, fruit, _, _, proj = backend._render(cam, 0, torch.zeros(3))
                     loss = (rgb - target).abs().mean() + 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], 11).mean()
@@ -109,7 +109,7 @@ def main() -> None:
         rows = step_times(args, conf, capture)
         lines = ["# Splatting: one training step vs Gaussians and resolution\n", head,
                  "Median over views of render + L1/SSIM loss + backward + Adam, per compositing kernel "
-                 "(`backend.raster.kernel`; with several, each view is stepped with each in turn).\n",
+                 "(`backend.kernel`; with several, each view is stepped with each in turn).\n",
                  "| Gaussians | resolution | visible | " + " | ".join(f"s / step ({k})" for k in args.kernels)
                  + (f" | {args.kernels[0]} / {args.kernels[-1]} |" if len(args.kernels) > 1 else " |"),
                  "| --- | --- | --- | " + " | ".join("---" for _ in args.kernels) + (" | --- |" if len(args.kernels) > 1 else " |")]

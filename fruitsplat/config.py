@@ -12,6 +12,7 @@ from omegaconf import MISSING
 
 from fruitsplat.backends import registered
 from fruitsplat.count.config import CountConfig, FruitConfig
+from fruitsplat.domains import at_least, device_name, knob, non_negative, random_seed, zero_or_at_least
 from fruitsplat.export import ExportConfig
 from fruitsplat.io.config import ColmapDataConfig, DataConfig, SyntheticDataConfig
 from fruitsplat.row.config import RowConfig
@@ -36,16 +37,20 @@ class FruitsplatConfig:
     backend: Any = MISSING  # a backend config (conf/backend/*.yaml: NerfConfig, ...); its schema types it
     segment: Any = MISSING  # a segmenter config (conf/segment/*.yaml): where the fruit masks come from
     row: RowConfig = field(default_factory=RowConfig)  # orchard rows (fruitsplat-row): layout hints, the tree a job fits
-    device: str = "auto"  # auto | cpu | cuda | cuda:N
-    holdout_every: int = 10  # every n-th view is held out of training for PSNR / fruit IoU (0: none)
+    device: str = knob("auto", device_name)  # auto | cpu | cuda | cuda:N
+    # every n-th view is held out of training for PSNR / fruit IoU (0: none)
+    holdout_every: int = knob(10, zero_or_at_least(2)("0 (no held-out views) or an integer >= 2 (1 would hold out "
+                                                      "every view, leaving none to train on)"))
     reuse: bool = True  # reuse a finished fit of the same data + backend config (and resume an interrupted one)
+    cache_dir: str = "~/.cache/fruitsplat"  # the root of every cache: fits/, synthetic/, segmenters/
     fit_cache_dir: str = "~/.cache/fruitsplat/fits"  # where finished fits are kept ('' : no cache)
     record: bool = True  # write run.rrd (rerun); false never imports rerun
-    record_images: int = 4  # camera images shown in the recording
+    record_images: int = knob(4, at_least(0))  # camera images shown in the recording
     stop_after: Optional[StopAfter] = None  # data | segment: stop after that stage, printing its summary
-    threads: int = 0  # torch CPU threads; 0 keeps torch's default
-    seed: int = 0
-    lock_wait_s: float = 3 * 3600.0  # how long to wait for another job's lock on a cache entry (0: forever)
+    threads: int = knob(0, at_least(0)("an integer >= 0 (0: torch's default)"))  # torch CPU threads, set once per run
+    seed: int = knob(0, random_seed)  # every stage's seed follows it (conf/*: `seed: ${seed}`)
+    # how long to wait for another job's lock on a cache entry (0: forever)
+    lock_wait_s: float = knob(3 * 3600.0, non_negative("seconds >= 0 (0: wait without end)"))
 
 
 @dataclass
@@ -57,7 +62,8 @@ class SynthConfig:
     render: RenderParams = MISSING
     out: str = MISSING
     overwrite: bool = False
-    lock_wait_s: float = 3 * 3600.0  # how long to wait for another job making the same dataset (0: forever)
+    # how long to wait for another job making the same dataset (0: forever)
+    lock_wait_s: float = knob(3 * 3600.0, non_negative("seconds >= 0 (0: wait without end)"))
 
 
 def conf_dir() -> Path:

@@ -19,8 +19,11 @@ from tqdm import tqdm
 from fruitsplat.backends.base import Field
 from fruitsplat.capture import ROI
 from fruitsplat.cloud import FruitCloud
+from fruitsplat.domains import at_least, fraction, knob, non_negative, positive
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
+
+DIAGNOSTIC_POINTS = 200_000  # random grid points whose density distribution the stats report: stable quantiles
 
 
 class DensityMode(str, Enum):
@@ -33,26 +36,19 @@ class DensityMode(str, Enum):
 class ExportConfig:
     """conf/export/*.yaml. Lengths in the input world frame's units."""
 
-    voxel_size: float = 0.0  # 0: fruit radius / voxels_per_radius
-    voxels_per_radius: float = 8.0
+    voxel_size: float = knob(0.0, non_negative("a length >= 0 (0: from the fruit radius)"))  # 0: radius / voxels_per_radius
+    voxels_per_radius: float = knob(8.0, positive)
     density_mode: DensityMode = DensityMode.radius
-    density_threshold: float = 0.5
-    # FruitNeRF's 0.9 cut fruit whose surface leans fruit but is blended with its surroundings at the grid spacing
-    # (13 of 17 apples the splat missed); 0.5 lets a NeRF's fruit channel bleed onto leaves. 0.7 was at least as
-    # good as 0.9 on all six models measured, both backends, apple and plum (experiments/results/recall.md)
-    fruit_threshold: float = 0.7
-    chunk_points: int = 262144  # grid points per field query: bounds peak memory
-    # the grid is walked in bricks of this many voxels a side, skipping those the field's support boxes miss (0: walk
-    # every point). Smaller bricks walk fewer points that the support test then rejects: of 16, 8 and 4, 4 exported
-    # fastest on every tree measured, both backends, photos and synthetic (experiments/results/export_support_*.md:
-    # 0.52-0.72 of 16's time on the paper capture's mango and plum); the per-brick counts it builds
-    # number a 64th of the grid's points (20 M on the photo plum's 1.3e9-point grid)
-    brick_voxels: int = 4
-    diagnostic_points: int = 200000  # random grid points whose density distribution the stats report
-    # refuse to test more grid points than this (a voxel size far too small); only the walked bricks count, since
-    # nothing else grows with the grid: a small fruit's grid over a whole crown passes 1e9 (the SfM photo plum's
-    # 1220 x 1220 x 915 at radius / 8) while its bricks hold a few percent of it
-    max_grid_points: int = 1_000_000_000
+    density_threshold: float = knob(0.5, non_negative)  # an opacity in (0, 1) for the radius and alpha modes
+    # fruit_prob a point must reach: 0.7 was at least as good as FruitNeRF's 0.9 on every model measured
+    # (experiments/results/recall.md)
+    fruit_threshold: float = knob(0.7, fraction("a probability in [0, 1]"))
+    chunk_points: int = knob(262144, at_least(1))  # grid points per field query: bounds peak memory
+    # the grid is walked in bricks of this many voxels a side, skipping those the field's support boxes miss (0: every
+    # point); 4 exported fastest of 16, 8 and 4 on every tree measured (experiments/results/export_support_splat_bricks.md)
+    brick_voxels: int = knob(4, at_least(0)("an integer >= 0 (0: walk every point)"))
+    # refuse to test more grid points than this (a voxel size far too small); only the walked bricks count
+    max_grid_points: int = knob(1_000_000_000, at_least(1))
     progress: bool = True
 
 
@@ -235,11 +231,11 @@ def export_fruit_cloud(field: Field, roi: ROI, cfg: ExportConfig, fruit_radius: 
                           f"={cfg.max_grid_points:.3g}; raise export.voxel_size or lower export.voxels_per_radius")
     rng = np.random.default_rng(0)
     # the density distribution for the diagnostics, from random grid points (the support test would bias it)
-    pick = torch.from_numpy(rng.choice(grid.size, size=min(cfg.diagnostic_points, grid.size), replace=False))
+    pick = torch.from_numpy(rng.choice(grid.size, size=min(DIAGNOSTIC_POINTS, grid.size), replace=False))
     sample_measure = opacity(field.query(grid.points(pick).to(device))[0].float().cpu(), t.step)
     # a bounded reservoir of the dense points' fruit probabilities, so it does not grow with the grid
     prob_sample = []
-    per_chunk_sample = max(1, cfg.diagnostic_points // max(1, math.ceil(grid.size / cfg.chunk_points)))
+    per_chunk_sample = max(1, DIAGNOSTIC_POINTS // max(1, math.ceil(grid.size / cfg.chunk_points)))
     bar = tqdm(total=n_to_walk, desc="export", unit="pt", unit_scale=True, disable=not cfg.progress)
     keep_idx, keep_rgb, keep_prob, tested = [], [], [], [False]
     n_dense = n_evaluated = 0

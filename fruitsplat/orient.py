@@ -26,7 +26,18 @@ from enum import Enum
 import numpy as np
 
 from fruitsplat.capture import ROI, Cameras, nearest_point_to_axes
+from fruitsplat.domains import fraction, knob, non_negative
 from fruitsplat.frames import Similarity
+
+# the ground plane: RANSAC over the sparse points, among planes near the cameras' up
+GROUND_MAX_ANGLE_DEG = 25.0  # a plane tilted more than this from the cameras' up is not the ground
+GROUND_INLIER_DISTANCE = 0.01  # RANSAC inlier band, share of the median camera distance
+GROUND_MIN_FRACTION = 0.05  # the ground plane must hold at least this share of the sparse points
+RANSAC_ITERATIONS = 1000  # plane hypotheses; the ground holds a large share of the points, so few are needed
+RANSAC_SEED = 0  # a fixed draw: the same capture always gets the same frame
+# the ROI search
+ROI_GRID = 64  # visibility grid cells per side when searching the ROI
+ROI_CUT_DENSITY = 0.5  # warn when the sparse points just outside an ROI face are this dense relative to inside
 
 
 class FrameMode(str, Enum):
@@ -47,17 +58,11 @@ class FrameOptions:
 
     mode: FrameMode = FrameMode.auto  # auto | canonical | input
     up: UpFrom = UpFrom.auto  # auto | cameras | ground
-    ground_max_angle_deg: float = 25.0  # a plane tilted more than this from the cameras' up is not the ground
-    ground_inlier_distance: float = 0.01  # RANSAC inlier band, fraction of the median camera distance
-    ground_min_fraction: float = 0.05  # the ground plane must hold at least this fraction of the sparse points
-    ransac_iterations: int = 1000
-    roi_visible_fraction: float = 0.8  # the ROI holds the space inside the images of at least this share of views
-    roi_grid: int = 64  # visibility grid cells per side when searching the ROI
-    roi_ground_clearance: float = 0.04  # the ROI starts this far above the ground (fraction of the camera distance):
-    # fallen fruit lie on the ground
-    roi_cut_density: float = 0.5  # warn when the sparse points just outside an ROI face are this dense relative to inside
+    # the ROI holds the space inside the images of at least this share of views
+    roi_visible_fraction: float = knob(0.8, fraction)
+    # the ROI starts this far above the ground (share of the camera distance): fallen fruit lie on the ground
+    roi_ground_clearance: float = knob(0.04, non_negative("a share of the camera distance >= 0"))
     roi_follows_fruit: bool = True  # the faces of the ROI found here that counted fruit press against move out
-    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -107,14 +112,14 @@ def camera_up(cameras: Cameras) -> tuple[np.ndarray, float]:
 
 
 def fit_ground(points: np.ndarray, up: np.ndarray, unit: float, opts: FrameOptions) -> Ground | None:
-    """RANSAC plane among planes within `ground_max_angle_deg` of `up`, then a least-squares refit of its
-    inliers; None when no such plane holds `ground_min_fraction` of the points. `unit`: a scene length."""
+    """RANSAC plane among planes within `GROUND_MAX_ANGLE_DEG` of `up`, then a least-squares refit of its
+    inliers; None when no such plane holds `GROUND_MIN_FRACTION` of the points. `unit`: a scene length."""
     if points is None or len(points) < 10:
         return None
-    rng = np.random.default_rng(opts.seed)
-    band = opts.ground_inlier_distance * unit
-    min_cos = np.cos(np.radians(opts.ground_max_angle_deg))
-    triples = points[rng.integers(0, len(points), (opts.ransac_iterations, 3))]  # (T, 3, 3)
+    rng = np.random.default_rng(RANSAC_SEED)
+    band = GROUND_INLIER_DISTANCE * unit
+    min_cos = np.cos(np.radians(GROUND_MAX_ANGLE_DEG))
+    triples = points[rng.integers(0, len(points), (RANSAC_ITERATIONS, 3))]  # (T, 3, 3)
     normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
     length = np.linalg.norm(normals, axis=1)
     ok = length > 1e-12
@@ -132,7 +137,7 @@ def fit_ground(points: np.ndarray, up: np.ndarray, unit: float, opts: FrameOptio
         j = int(counts.argmax())
         if counts[j] > best_n:
             best_n, best = int(counts[j]), d[j] < band
-    if best_n < max(3, opts.ground_min_fraction * len(points)):
+    if best_n < max(3, GROUND_MIN_FRACTION * len(points)):
         return None
     inliers = points[best]
     centre = inliers.mean(0)
@@ -214,7 +219,7 @@ def crown_roi(cameras: Cameras, ground_height: float | None, opts: FrameOptions 
     of the views, from `roi_ground_clearance` above the ground (when one was found) upward."""
     opts = opts or FrameOptions()
     reach = float(np.median(np.linalg.norm(cameras.centres, axis=1)))  # 1 in a canonical frame
-    axis = np.linspace(-reach, reach, opts.roi_grid)
+    axis = np.linspace(-reach, reach, ROI_GRID)
     grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
     grid = grid[np.linalg.norm(grid[:, :2], axis=1) < np.linalg.norm(cameras.centres[:, :2], axis=1).min()]
     inside = grid[visible_fraction(cameras, grid) >= opts.roi_visible_fraction]
@@ -240,7 +245,7 @@ def roi_cut_report(roi: ROI, points: np.ndarray | None, ground_height: float | N
         return []
     pts = points
     if ground_height is not None:
-        pts = pts[pts[:, 2] > ground_height + opts.ground_inlier_distance * 2]
+        pts = pts[pts[:, 2] > ground_height + GROUND_INLIER_DISTANCE * 2]
     inside = roi.contains(pts)
     if inside.sum() < 20:
         return []
@@ -257,7 +262,7 @@ def roi_cut_report(roi: ROI, points: np.ndarray | None, ground_height: float | N
             else:
                 near = within & (pts[:, axis] > face) & (pts[:, axis] <= face + slab)
             outside_density = near.sum() / (slab * np.prod(size[other]))
-            if outside_density > opts.roi_cut_density * density and near.sum() >= 10:
+            if outside_density > ROI_CUT_DENSITY * density and near.sum() >= 10:
                 lines.append(f"the ROI's {name}{side} face cuts dense sparse points: {int(near.sum())} points in the "
                              f"slab just outside it, {outside_density / density:.2f}x the density inside "
                              f"({int(inside.sum())} points); check data.roi or data.frame.roi_visible_fraction")

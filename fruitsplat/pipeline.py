@@ -85,19 +85,14 @@ def peak_rss_mb() -> float:
 
 def fit_key(conf, capture: Capture, eval_masks: np.ndarray | None = None) -> str:
     """The fit cache key: a digest of what the fit reads (the capture's content, and the masks that judge its
-    held-out views), how it fits (backend config but its export-only and fit-neutral keys, seed, held-out split)
+    held-out views), how it fits (backend config but its fit-neutral keys, seed, held-out split)
     and the code that does it (fruitsplat.backends and what it imports). Paths and dataset configs are not in it:
     the same data gives the same key from anywhere, changed data another one."""
     from fruitsplat.cache import capture_fingerprint, code_version, digest
 
     how = {k: plain(getattr(conf, k)) for k in ("backend", "seed", "holdout_every")}
-    # what only the export reads, and what changes how a fit runs but not the model it makes, stay out
-    for key in (*conf.backend.export_only, *conf.backend.fit_neutral):
-        *parents, leaf = key.split(".")
-        node = how["backend"]
-        for part in parents:
-            node = node.get(part, {})
-        node.pop(leaf, None)
+    for key in conf.backend.fit_neutral:  # what changes how a fit runs but not the model it makes stays out
+        how["backend"].pop(key, None)
     return digest(how, capture_fingerprint(capture, eval_masks), code_version("fruitsplat.backends"))[:16]
 
 
@@ -134,13 +129,11 @@ def segment_stage(capture: Capture, conf, progress: bool = True) -> Capture:
     if isinstance(seg, UnetSegmentConfig) and not seg.weights:
         if seg.train.source == "synthetic":
             seed = conf.scene.seed if conf.data.kind == "synthetic" else None
-            cache_dir = getattr(conf.data, "cache_dir", "") or str(Path(conf.fit_cache_dir).expanduser().parent / "synthetic")
+            cache_dir = str(Path(conf.cache_dir).expanduser() / "synthetic")
             training = synthetic_training_data(seg.train, conf.scene, conf.cameras, conf.render, cache_dir, seed)
-        elif seg.train.source == "folder":
+        else:  # folder
             training = folder_training_data(seg.train.path)
-        else:
-            raise ConfigError(f"segment.train.source={seg.train.source!r}; expected synthetic or folder")
-        weights_cache = Path(conf.fit_cache_dir).expanduser().parent / "segmenters" if conf.fit_cache_dir else None
+        weights_cache = Path(conf.cache_dir).expanduser() / "segmenters" if conf.fit_cache_dir else None
     own = getattr(seg, "device", "auto")  # a segmenter may run elsewhere than the backend
     device = str(resolve_device(conf.device, "device") if own == "auto" else resolve_device(own, "segment.device"))
     return segment_capture(capture, seg, conf.fruit, device, training, weights_cache, progress)
@@ -206,7 +199,7 @@ def fit_stage(capture: Capture, conf, cache_dir: Path | None, recorder=None, pro
     with entry_lock(cache_dir / fit_key(conf, capture, eval_masks), "fit") as key_dir:
         done, partial = key_dir / "model.pt", key_dir / "model.partial.pt"
         if conf.reuse and done.is_file():
-            backend.load(done)  # keeps this run's export-only settings
+            backend.load(done)  # keeps this run's fit-neutral settings (the kernel switch)
             heldout = json.loads((key_dir / "heldout.json").read_text()) if (key_dir / "heldout.json").is_file() else {}
             return backend, heldout, True
         return _fit(backend, train, test, recorder, progress, done, partial, resume=conf.reuse and partial.is_file())
@@ -286,8 +279,7 @@ def export_stage(backend, capture: Capture, conf, size: FruitSize) -> tuple[Frui
 
 
 def count_stage(cloud: FruitCloud, capture: Capture, conf, size: FruitSize) -> CountResult:
-    count = working_lengths(conf.count, ("outlier_radius", "dbscan_eps", "merge_distance"), capture.to_input)
-    return count_fruit(cloud, conf.fruit, count, radius=size.radius, views=instance_views(capture, conf.count))
+    return count_fruit(cloud, conf.fruit, conf.count, radius=size.radius, views=instance_views(capture, conf.count))
 
 
 def roi_to_fruit(capture: Capture, conf, backend, count: CountResult, size: FruitSize) -> Capture:

@@ -22,6 +22,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from fruitsplat.domains import at_least, knob
+
+MIN_AREA_PX = 6  # smaller blobs are too coarse to measure
+MAX_BLOBS_PER_VIEW = 400  # the largest blobs of a view are measured: plenty for a median, bounded time
+# the density of log r is smoothed over 6 % of the radius: 4–8 % all read within 3 % of it (experiments/results/size.md)
+BANDWIDTH = 0.06
 PIXEL_VARIANCE = 1.0 / 12.0  # variance a hard-edged pixel grid adds along each axis of a blob's moments
 
 
@@ -29,10 +35,7 @@ PIXEL_VARIANCE = 1.0 / 12.0  # variance a hard-edged pixel grid adds along each 
 class SizeOptions:
     """Mirrors `fruit.estimate` (conf/fruit/*.yaml): how the radius is read from masks and depths."""
 
-    views: int = 12  # views measured, evenly spread over the capture
-    min_area_px: int = 6  # smaller blobs are too coarse to measure
-    bandwidth: float = 0.06  # of the density of log r (6 % of the radius); 4–8 % read within 3 % of it (size.md)
-    max_blobs_per_view: int = 400
+    views: int = knob(12, at_least(1))  # views measured, evenly spread over the capture
 
 
 @dataclass
@@ -84,7 +87,7 @@ def radius_from_masks(masks: np.ndarray, depths: np.ndarray, focal: np.ndarray, 
     opts = opts or SizeOptions()
     radii, areas = [], []
     for mask, depth, f in zip(masks, depths, focal):
-        semi, pixels = blob_semi_axes(mask, opts.min_area_px, opts.max_blobs_per_view)
+        semi, pixels = blob_semi_axes(mask, MIN_AREA_PX, MAX_BLOBS_PER_VIEW)
         flat = depth.ravel()
         for a, idx in zip(semi, pixels):
             z = flat[idx]
@@ -93,10 +96,10 @@ def radius_from_masks(masks: np.ndarray, depths: np.ndarray, focal: np.ndarray, 
                 radii.append(a * float(np.median(z)) / float(f))
                 areas.append(len(idx))
     if len(radii) < 5:
-        raise ValueError(f"only {len(radii)} whole fruit blobs of at least {opts.min_area_px} px in the masks; "
+        raise ValueError(f"only {len(radii)} whole fruit blobs of at least {MIN_AREA_PX} px in the masks; "
                          "too few to measure the fruit size (set fruit.radius or fruit.size_m)")
     radii = np.asarray(radii)
-    peak = log_mode(radii, np.sqrt(np.asarray(areas, dtype=np.float64)), opts.bandwidth)
+    peak = log_mode(radii, np.sqrt(np.asarray(areas, dtype=np.float64)), BANDWIDTH)
     q10, q50, q90 = np.quantile(radii, [0.1, 0.5, 0.9])
     return peak / shape_factor(axes), len(radii), float((q90 - q10) / q50)
 

@@ -34,6 +34,8 @@ def test_app_rejects_unknown_key_and_wrong_type(dataset, tmp_path):
     assert out.returncode != 0 and "data.downscale" in out.stderr
     out = run_app("data=colmap", f"data.path={dataset}", "data.sfm.matcher=vocabtree", cwd=tmp_path)
     assert out.returncode != 0 and "expected one of [exhaustive, sequential, spatial]" in out.stderr
+    out = run_app("data=folder", f"data.path={dataset}", "backend=nerf", "backend.kernel=fast", cwd=tmp_path)
+    assert out.returncode != 0 and "expected one of [auto, torch, c]" in out.stderr
 
 
 def test_app_missing_path_and_bad_dataset_give_one_line_errors(tmp_path):

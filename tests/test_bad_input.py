@@ -120,7 +120,6 @@ CONFIG_CASES = [
     (["backend=nerf", "backend.sfm_init_alpha=1"], "backend.sfm_init_alpha"),
     (["backend=nerf", "backend.init_alpha_unseeded=0"], "backend.init_alpha_unseeded"),
     (["backend=nerf", "backend.fog_condense_at=1"], "backend.fog_condense_at"),
-    (["backend=nerf", "backend.fog_condense_ratio=0"], "backend.fog_condense_ratio"),
     (["backend.lr.means=0"], "backend.lr.means"),
     (["backend.lr.fruit=-0.01"], "backend.lr.fruit"),
     (["backend.densify.max_gaussians=0"], "backend.densify.max_gaussians"),
@@ -129,7 +128,7 @@ CONFIG_CASES = [
     (["backend.densify.fruit_room=2"], "backend.densify.fruit_room"),
     (["backend.densify.fruit_overflow=-1"], "backend.densify.fruit_overflow"),
     (["backend.densify.overflow_per_edge=-1"], "backend.densify.overflow_per_edge"),
-    (["backend.raster.alpha_min=0.995"], "backend.raster.alpha_min"),
+    (["backend.densify.reset_opacity=1"], "backend.densify.reset_opacity"),
     (["backend.fruit_share=1.5"], "backend.fruit_share"),
     (["backend.init.n_box=0"], "backend.init.n_box"),
     (["cameras.n_views=0"], "cameras.n_views=0"),
@@ -151,7 +150,6 @@ CONFIG_CASES = [
     (["holdout_every=-1"], "holdout_every"),
     (["threads=-1"], "threads"),
     (["seed=-1"], "seed"),
-    (["count.hausdorff_percentile=150"], "count.hausdorff_percentile"),
     (["count.min_points=0"], "count.min_points"),
     (["count.max_k=0"], "count.max_k"),
     (["count.outlier_fill=2"], "count.outlier_fill"),
@@ -159,9 +157,8 @@ CONFIG_CASES = [
     (["count.split_gain_solid=-1"], "count.split_gain_solid"),
     (["count.instance_min_pairs=0"], "count.instance_min_pairs"),
     (["count.instance_prior_views=0"], "count.instance_prior_views"),
-    (["backend.raster.kernel=cuda"], "backend.raster.kernel"),
-    (["backend=nerf", "backend.grid_kernel=fast"], "backend.grid_kernel"),
-    (["count.merge_distance=-1"], "count.merge_distance"),
+    (["count.merge_radii=-1"], "count.merge_radii"),
+    (["fruit.colour.hue=[[340.0,400.0]]"], "fruit.colour.hue.0.1"),
 ]
 
 

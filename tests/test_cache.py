@@ -10,7 +10,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import cv2
-import numpy as np
 import pytest
 
 from fruitsplat.config import compose
@@ -72,15 +71,15 @@ def test_fit_key_changes_with_the_code(dataset, monkeypatch):
     assert key_of(dataset) != key
 
 
-def test_a_setting_only_the_export_reads_reuses_the_fit_and_takes_effect(dataset, tmp_path):
-    """backend.query_* decide how the exporter reads the Gaussians, not how they are fitted: changing one must
-    not refit, and the reused fit must be read with the new value, not the cached one."""
+def test_a_fit_neutral_setting_reuses_the_fit_and_takes_effect(dataset, tmp_path):
+    """backend.kernel decides how this process runs the model (the fit and the exporter's query), not what model a
+    fit makes: changing it must not refit, and the reused fit must run with the new value, not the cached one."""
     cache = tmp_path / "fits"
-    first = conf_for(dataset, "backend.query_kernel=torch", "backend.query_cutoff=2.5")
+    first = conf_for(dataset, "backend.kernel=torch", "backend.eval_every=0")
     assert fit_stage(load_stage(first), first, cache, progress=False)[2] is False
-    again = conf_for(dataset, "backend.query_kernel=c", "backend.query_cutoff=3.0")
+    again = conf_for(dataset, "backend.kernel=auto", "backend.eval_every=5")
     backend, _, reused = fit_stage(load_stage(again), again, cache, progress=False)
-    assert reused and (backend.cfg.query_kernel, backend.cfg.query_cutoff) == ("c", 3.0)
+    assert reused and (backend.cfg.kernel.value, backend.cfg.eval_every) == ("auto", 5)
     assert key_of(dataset, "backend.steps=4") != key_of(dataset)  # a fit setting still makes another key
 
 

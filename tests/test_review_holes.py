@@ -22,7 +22,7 @@ from fruitsplat.backends import kernels
 from fruitsplat.errors import ConfigError, DatasetError
 from fruitsplat.io import read_nerfstudio, write_nerfstudio
 from scenes import small_capture
-from test_bad_input import assert_one_line_error, cli, run
+from test_bad_input import assert_one_line_error, run
 
 HAS_CC = kernels.compiler() is not None
 needs_cc = pytest.mark.skipif(not HAS_CC, reason="no C compiler")
@@ -114,9 +114,9 @@ def test_a_compiler_command_with_a_wrapper_is_two_words(monkeypatch):
 
 def test_kernel_c_without_a_compiler_is_one_line_naming_the_key(monkeypatch, clean, tmp_path, capsys, fresh_kernels):
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
-    status, err = run(["backend=splat_tiny", "data=folder", f"data.path={clean}", "backend.raster.kernel=c",
+    status, err = run(["backend=splat_tiny", "data=folder", f"data.path={clean}", "backend.kernel=c",
                        "backend.steps=2", "fit_cache_dir="], tmp_path / "run", capsys)
-    assert_one_line_error(status, err, "backend.raster.kernel=c", "CC")
+    assert_one_line_error(status, err, "backend.kernel=c", "CC")
 
 
 def _umask() -> int:
@@ -132,65 +132,68 @@ def _which(name):
 
 
 # --- 2. every config key has a domain; no kernel crashes on an accepted value ------------------------------------
-def _typed_leaves(node, prefix=""):
-    """(dotted key, field type) of every field of a composed, typed config, list items under `*`."""
+def _schema_fields(node_type, prefix=""):
+    """(dotted key, field, type hint) of every field of a config schema and the schemas nested in it."""
     import typing
 
-    hints = typing.get_type_hints(type(node))
-    for f in fields(node):
-        value, hint = getattr(node, f.name), hints[f.name]
-        key = f"{prefix}{f.name}"
-        if is_dataclass(value):
-            yield from _typed_leaves(value, key + ".")
-            continue
+    hints = typing.get_type_hints(node_type)
+    for f in fields(node_type):
+        hint = hints[f.name]
         args = [a for a in typing.get_args(hint) if a is not type(None)]
         base = args[0] if typing.get_origin(hint) is typing.Union and len(args) == 1 else hint
-        origin = typing.get_origin(base)
-        if origin in (list, tuple):
-            yield key, origin
-        if isinstance(value, (list, tuple)) and value and is_dataclass(value[0]):  # backend.schedule
-            for i, item in enumerate(value):
-                yield from _typed_leaves(item, f"{key}.{i}.")
-        elif origin in (list, tuple) and typing.get_args(base):
-            inner = typing.get_args(base)[0]
-            if typing.get_origin(inner) in (list, tuple):  # a list of pairs (fruit.colour.hue)
-                yield key + ".0.0", typing.get_args(inner)[0]
-            else:
-                yield key + ".0", inner
+        item = typing.get_args(base)[0] if typing.get_origin(base) in (list, tuple) else None
+        if is_dataclass(base):
+            yield from _schema_fields(base, f"{prefix}{f.name}.")
+        elif item is not None and is_dataclass(item):  # backend.schedule
+            yield from _schema_fields(item, f"{prefix}{f.name}.*.")
         else:
-            yield key, base
+            yield f"{prefix}{f.name}", f, base
 
 
-def _composed_configs():
+def _all_schemas():
+    from fruitsplat.backends import registered
+    from fruitsplat.config import FruitsplatConfig, SynthConfig
+    from fruitsplat.io.config import ColmapDataConfig, SyntheticDataConfig
+    from fruitsplat.segment.config import SEGMENTERS
+
+    yield "", FruitsplatConfig
+    yield "", SynthConfig
+    yield "data.", ColmapDataConfig
+    yield "data.", SyntheticDataConfig
+    for backend in registered().values():
+        yield "backend.", backend.config_type
+    for segmenter in SEGMENTERS.values():
+        yield "segment.", segmenter
+
+
+def _numeric(hint) -> bool:
+    import typing
+
+    while typing.get_origin(hint) in (list, tuple):
+        hint = typing.get_args(hint)[0]
+    return hint in (int, float)
+
+
+def test_every_numeric_config_field_declares_its_domain():
+    """A numeric field with no domain takes any value (a block side of 512 crashed the compositing kernel): each
+    one, in every schema a run or the generator composes, declares its domain beside its default (knob)."""
+    from fruitsplat.domains import DOMAIN
+
+    missing = sorted({prefix + key for prefix, schema in _all_schemas()
+                      for key, f, hint in _schema_fields(schema) if _numeric(hint) and DOMAIN not in f.metadata})
+    assert not missing, f"numeric config fields without a domain (declare them with fruitsplat.domains.knob): {missing}"
+
+
+def test_a_list_item_outside_its_domain_names_its_index():
     from fruitsplat.config import compose
+    from fruitsplat.validate import validate_config
 
-    options = ["backend=nerf", "backend=oracle", *(f"segment={s}" for s in ("gt", "color", "unet", "grounded_sam")),
-               "data=folder data.path=x", "data=colmap data.path=x"]
-    yield compose("config", [])  # each group's default; then each other option of a group, one at a time
-    for option in options:
-        yield compose("config", option.split())
-    yield compose("synth", ["out=x"])
+    with pytest.raises(ConfigError, match=r"fruit\.colour\.hue\.0\.1=400\.0: expected hue bounds"):
+        validate_config(compose("config", ["fruit.colour.hue=[[340.0,400.0]]"]))
 
 
-def test_every_numeric_config_field_has_a_domain_and_every_rule_a_field():
-    """A numeric field with no rule takes any value (backend.raster.block=512 crashed the process); a rule whose key
-    no longer exists (a renamed field) checks nothing. Both fail here."""
-    from fruitsplat.validate import RULES, _matches
-
-    keys, missing = set(), set()
-    for conf in _composed_configs():
-        for key, kind in _typed_leaves(conf):
-            keys.add(key)
-            if kind in (int, float) and not any(_matches(r.pattern, key) for r in RULES):
-                missing.add(key)
-    assert not missing, f"numeric config fields without a domain in fruitsplat/validate.py: {sorted(missing)}"
-    dead = [r.pattern for r in RULES if not any(_matches(r.pattern, k) for k in keys)]
-    assert not dead, f"rules that match no config field: {dead}"
-
-
-@pytest.mark.parametrize("override", ["backend.raster.block=512", "backend.raster.block=0", "backend.sh_degree=7",
-                                      "backend.ssim_window=4", "backend.query_level_factor=1",
-                                      "backend.query_max_cells=0", "backend.raster.depth_stage=0"])
+@pytest.mark.parametrize("override", ["backend.sh_degree=7", "backend.init.colour_views=0",
+                                      "backend.densify.every=0"])
 def test_splat_keys_out_of_their_domain_are_one_line(override, clean, tmp_path, capsys):
     status, err = run(["backend=splat_tiny", "data=folder", f"data.path={clean}", override], tmp_path, capsys)
     assert_one_line_error(status, err, override.split("=")[0])
@@ -514,8 +517,8 @@ def test_the_fit_key_ignores_what_cannot_change_the_model_and_code_outside_the_f
 
     capture = small_capture(n_views=3)
     for backend, neutral in (("splat", ["backend.eval_every=7", "backend.eval_views=5", "backend.checkpoint_every=3",
-                                        "backend.threads=1", "backend.raster.kernel=torch"]),
-                             ("nerf", ["backend.eval_every=7", "backend.threads=1", "backend.grid_kernel=torch"])):
+                                        "threads=1", "backend.kernel=torch"]),
+                             ("nerf", ["backend.eval_every=7", "threads=1", "backend.kernel=torch"])):
         base = fit_key(compose("config", [f"backend={backend}"]), capture)
         for override in neutral:
             assert fit_key(compose("config", [f"backend={backend}", override]), capture) == base, override
@@ -526,7 +529,7 @@ def test_the_fit_key_ignores_what_cannot_change_the_model_and_code_outside_the_f
     assert not {"count/cascade.py", "export.py", "pipeline.py", "evaluate.py"} & fit_code
 
 
-def _short_splat_fit(**changes):
+def _short_splat_fit(threads: int | None = None, **changes):
     import dataclasses
 
     from test_splat import TINY
@@ -536,7 +539,12 @@ def _short_splat_fit(**changes):
 
     capture = small_capture(n_views=6, width=48, height=36)
     backend = SplatBackend(dataclasses.replace(TINY, steps=30, **changes))
-    fit(backend, capture, eval_capture=small_capture(n_views=2, width=48, height=36, seed=1), progress=False)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads or before)
+    try:
+        fit(backend, capture, eval_capture=small_capture(n_views=2, width=48, height=36, seed=1), progress=False)
+    finally:
+        torch.set_num_threads(before)
     return {k: v.detach().clone() for k, v in backend.state_dict(training=False)["params"].items()}
 
 
@@ -548,13 +556,11 @@ def test_eval_and_checkpoint_settings_leave_the_fitted_model_bit_for_bit_the_sam
 
 @needs_cc
 def test_threads_and_the_kernel_switch_change_the_fitted_model_by_float_rounding_only():
-    import dataclasses
-
-    from test_splat import TINY
+    from fruitsplat.backends.base import Kernel
 
     reference = _short_splat_fit(threads=2)
     one_thread = _short_splat_fit(threads=1)
-    in_torch = _short_splat_fit(raster=dataclasses.replace(TINY.raster, kernel="torch"))
+    in_torch = _short_splat_fit(kernel=Kernel.torch)
     for other in (one_thread, in_torch):
         for name in reference:
             torch.testing.assert_close(other[name], reference[name], rtol=1e-3, atol=1e-4, msg=name)

@@ -201,7 +201,7 @@ def test_photo_capture_holds_only_photos_and_masks_for_the_loader(tmp_path):
     orientations = {f["exif_orientation"] for f in truth["frames"]}
     assert 1 in orientations and orientations & {6, 8}  # some shots are stored rotated
     with Image.open(root / "images" / names[0]) as im:
-        assert im.getexif().get_ifd(0x8769)[0xA405] == round(cam_p.focal_mm / cam_p.sensor_mm * 36)
+        assert im.getexif().get_ifd(0x8769)[0xA405] == round(cam_p.focal_mm)  # a full-frame sensor
     under, turned = [], []
     for n in names:
         image = read_image(root / "images" / n)

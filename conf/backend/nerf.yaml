@@ -5,3 +5,4 @@ defaults:
 
 name: nerf
 preset: nerf
+seed: ${seed}

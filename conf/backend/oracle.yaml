@@ -6,3 +6,4 @@ defaults:
 
 name: oracle
 preset: oracle
+seed: ${seed}

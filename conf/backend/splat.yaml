@@ -6,3 +6,4 @@ defaults:
 
 name: splat
 preset: splat
+seed: ${seed}

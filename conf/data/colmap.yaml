@@ -4,6 +4,10 @@ defaults:
   - colmap_schema
 
 kind: colmap
+views:
+  seed: ${seed}
+sfm:
+  seed: ${seed}
 resolution: auto     # photos: the long side at which a fruit spans resolution_auto.fruit_radius_px (or a number, or null)
 # resolution_auto: .fruit_radius_px, .min_long_side, .max_long_side, .without_masks (defaults in
 # fruitsplat.io.resolution.ResolutionOptions); auto measures the dataset's masks, or segment=files' segment.path

@@ -4,3 +4,5 @@ defaults:
   - folder_schema
 
 kind: folder
+views:
+  seed: ${seed}

@@ -5,4 +5,6 @@ defaults:
   - synthetic_schema
 
 kind: synthetic
-cache_dir: ${oc.env:FRUITSPLAT_CACHE,'~/.cache/fruitsplat'}/synthetic
+cache_dir: ${cache_dir}/synthetic
+views:
+  seed: ${seed}

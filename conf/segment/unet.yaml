@@ -6,3 +6,5 @@ defaults:
   - unet_schema
 
 name: unet
+train:
+  seed: ${seed}

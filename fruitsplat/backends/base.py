@@ -7,6 +7,7 @@ import io
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
+from enum import Enum
 from pathlib import Path
 from typing import ClassVar, Protocol
 
@@ -16,6 +17,7 @@ from omegaconf import OmegaConf
 
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.cloud import Fill
+from fruitsplat.domains import at_least, fraction, knob, non_negative, random_seed
 from fruitsplat.errors import ConfigError
 from fruitsplat.frames import Similarity
 from fruitsplat.io.images import write_bytes_atomic
@@ -103,45 +105,53 @@ class FitReport:
     eval: dict = field(default_factory=dict)  # held-out metrics (psnr, fruit_iou) when an eval capture was given
 
 
+class Kernel(str, Enum):
+    """Which implementation of a backend's hot loops runs on CPU tensors."""
+
+    auto = "auto"
+    torch = "torch"
+    c = "c"
+
+
 @dataclass
 class ScheduleStage:
     """Train at 1/downscale resolution from `from_fraction` of the steps on, on random crops of `crop` pixels
     (0: whole image)."""
 
-    from_fraction: float = 0.0
-    downscale: int = 1
-    crop: int = 0
+    from_fraction: float = knob(0.0, fraction("a fraction of the steps in [0, 1]"))
+    downscale: int = knob(1, at_least(1))
+    crop: int = knob(0, at_least(0)("pixels >= 0 (0: whole views)"))
 
 
 @dataclass
 class FitConfig:
     """The fields of every backend config that the fit loop reads (each backend's config extends it)."""
 
-    # keys that only the field the exporter samples reads, never the fit: they are left out of the fit cache key,
-    # and a loaded model keeps the loading backend's values of them, not the saved ones (Backend.load)
-    export_only: ClassVar[tuple[str, ...]] = ()
-    # keys (dotted below the backend) that change how a fit runs but not the model it makes, also left out of the
-    # fit key. The very same model: eval_every and eval_views (held-out renders draw no random numbers) and
-    # checkpoint_every (a resumed fit equals the uninterrupted one). The same up to float rounding: threads (sums
-    # split another way) and each backend's kernel switch (the compiled paths sum in float64); the test of each
-    # is in tests/test_review_holes.py
-    fit_neutral: ClassVar[tuple[str, ...]] = ("eval_every", "eval_views", "checkpoint_every", "threads")
+    # keys that change how a fit runs but not the model it makes: left out of the fit cache key, and a loaded model
+    # runs with the loading config's values of them (Backend.load). The very same model: eval_every and eval_views
+    # (held-out renders draw no random numbers) and checkpoint_every (a resumed fit equals the uninterrupted one);
+    # the same up to float rounding: the kernel switch (the compiled paths sum in float64), tested in
+    # tests/test_review_holes.py
+    fit_neutral: ClassVar[tuple[str, ...]] = ("eval_every", "eval_views", "checkpoint_every", "kernel")
 
     name: str = ""  # the registered backend that reads this config
     preset: str = ""  # which conf/backend file it came from (a label for results: splat, splat_tiny, ...)
-    steps: int = 1000
+    steps: int = knob(1000, at_least(0))  # >= 1 for a backend that trains (validate_config)
     schedule: list[ScheduleStage] = field(default_factory=lambda: [ScheduleStage()])  # the resolution schedule
-    eval_every: int = 500  # steps between held-out evaluations (0: only at the end)
-    eval_views: int = 2  # held-out views rendered at each of them
-    checkpoint_every: int = 500  # steps between resumable checkpoints (when the fit is given a path)
-    threads: int = 0  # torch CPU threads; 0 keeps the process setting
-    seed: int = 0
+    eval_every: int = knob(500, at_least(0)("an integer >= 0 (0: only at the end)"))  # steps between held-out evaluations
+    eval_views: int = knob(2, at_least(1))  # held-out views rendered at each of them
+    checkpoint_every: int = knob(500, at_least(0)("an integer >= 0 (0: never)"))  # steps between resumable checkpoints
+    seed: int = knob(0, random_seed)
+    # compiled CPU kernels: auto = where a C compiler builds them, else pure torch; torch = always the pure-torch
+    # reference they are tested against; c = the compiled kernels or an error
+    kernel: Kernel = Kernel.auto
     # the samplers of the trainable backends (backends/relevance.py):
-    fruit_share: float = 0.5  # share of the rays (NeRF) or crops (splat) drawn near fruit; 0: all uniform
-    fruit_dilate_radii: float = 1.0  # "near fruit": within this many fruit radii (pixels, measured on the masks)
+    fruit_share: float = knob(0.5, fraction)  # share of the rays (NeRF) or crops (splat) drawn near fruit; 0: all uniform
+    # "near fruit": within this many fruit radii (pixels, measured on the masks)
+    fruit_dilate_radii: float = knob(1.0, non_negative("a number of fruit radii >= 0"))
     # where the schedule ends on crops, the fit runs more than `steps` when its last stage would otherwise draw each
     # training pixel fewer than this many times (planned_steps; 0: `steps` as given)
-    full_res_passes: float = 0.0
+    full_res_passes: float = knob(0.0, non_negative("passes >= 0 (0: backend.steps as given)"))
 
 
 def stage_at(schedule: list[ScheduleStage], step: int, steps: int) -> ScheduleStage:
@@ -292,8 +302,8 @@ class Backend(ABC):
         if state.get("backend") != self.name:
             raise ConfigError(f"{path}: a {state.get('backend') or 'older'} checkpoint, not one of backend={self.name}")
         saved = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(self.config_type), state["config"]))
-        # the fit is the saved one; how the exporter reads it is this backend's own config
-        self.cfg = replace(saved, **{k: getattr(self.cfg, k) for k in self.cfg.export_only})
+        # the fit is the saved one; how this process runs it is this backend's own config
+        self.cfg = replace(saved, **{k: getattr(self.cfg, k) for k in self.cfg.fit_neutral})
         self.to_model = Similarity.from_matrix(np.asarray(state["to_model"]))
         self.step = state["step"]
         self.load_state_dict(state["model"], training)

@@ -33,8 +33,6 @@ def fit(backend: Backend, capture: Capture, recorder: Recorder | None = None, ev
     and when the run is interrupted (Ctrl-C), which then still raises KeyboardInterrupt."""
     recorder = recorder or NullRecorder()
     warn_about_masks(backend, capture)
-    if backend.cfg.threads > 0:
-        torch.set_num_threads(backend.cfg.threads)
     generator = torch.Generator().manual_seed(backend.cfg.seed)
     torch.manual_seed(backend.cfg.seed)
     if resume is not None:

@@ -37,6 +37,11 @@ from fruitsplat.count.split import SplitResult, count_workers, split_clusters
 from fruitsplat.count.templates import Template, make_template
 
 SINGLE, MULTI, MERGED, PRUNED = "single", "multi", "merged", "pruned"
+# finer clouds are voxel-downsampled to radius / this first: eight voxels per radius keep a fruit's shape, and the
+# cascade's cost then does not grow with the export resolution
+MAX_VOXELS_PER_RADIUS = 8.0
+VOLUME_VOXEL_RADII = 0.34  # edge of the voxels a cluster's volume is counted in, in fruit radii (about 100 to a sphere)
+ESTIMATE_MIN_POINTS = 30  # clusters that measure the fruit size need this many points for a stable sphere fit
 SPHERE_FIT_MAX_EXTENTS = 2.0  # a fitted radius beyond twice the cluster's half-extent is a fragment's blow-up
 K_CAP_MARGIN = 1.5  # fruit counts tried in a split: up to 1.5x what volume and extent suggest, plus one
 SINGLE_SCORE_SAMPLE = 64  # one-fruit clusters scored for the residual a split must beat; their median is stable
@@ -210,13 +215,13 @@ def estimate_radius(cloud: FruitCloud, cfg: CountConfig) -> float:
     """
     v = cloud.voxel_size
     pts = cloud.points
-    if len(pts) < cfg.estimate_min_points:
+    if len(pts) < ESTIMATE_MIN_POINTS:
         raise ValueError(f"count: {len(pts)} points are too few to estimate the fruit size; set fruit.radius")
     labels = dbscan(pts, cfg.dbscan_eps_voxels * v, cfg.dbscan_min_samples)
     radii, extents = [], []
     for idx in members_of(labels).values():
         p = pts[idx]
-        if len(p) < cfg.estimate_min_points:
+        if len(p) < ESTIMATE_MIN_POINTS:
             continue
         c = fit_sphere_centre(p, 0.0, np.inf)
         radii.append(np.median(np.linalg.norm(p - c, axis=1)))
@@ -257,12 +262,11 @@ class Lengths:
 
     @classmethod
     def of(cls, cfg: CountConfig, r: float, v: float, fill: Fill) -> "Lengths":
-        outlier_radius = cfg.outlier_radius or cfg.outlier_radius_voxels * v
+        outlier_radius = cfg.outlier_radius_voxels * v
         per_neighbourhood = (math.pi * (outlier_radius / v) ** 2 if fill == Fill.surface
                              else 4 / 3 * math.pi * (outlier_radius / v) ** 3)
-        min_nb = cfg.outlier_min_neighbours or max(1, int(round(cfg.outlier_fill * per_neighbourhood)))
-        return cls(outlier_radius, min_nb, cfg.dbscan_eps or cfg.dbscan_eps_voxels * v,
-                   cfg.merge_distance or cfg.merge_radii * r, cfg.volume_voxel_radii * r)
+        min_nb = max(1, int(round(cfg.outlier_fill * per_neighbourhood)))
+        return cls(outlier_radius, min_nb, cfg.dbscan_eps_voxels * v, cfg.merge_radii * r, VOLUME_VOXEL_RADII * r)
 
 
 def counting_radius(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius: float | None,
@@ -349,10 +353,10 @@ def count_fruit(cloud: FruitCloud, fruit: FruitConfig, cfg: CountConfig, radius:
     fill = cloud_fill(cloud, fruit)
     r, estimated = counting_radius(cloud, fruit, cfg, radius, fill)
     pts_in = cloud.points
-    if r / v > cfg.max_voxels_per_radius:
+    if r / v > MAX_VOXELS_PER_RADIUS:
         # a finer export than the counter needs: thin it to the coarsest voxel that keeps the shapes,
         # so the cascade's cost does not grow with the export resolution
-        v = r / cfg.max_voxels_per_radius
+        v = r / MAX_VOXELS_PER_RADIUS
         pts, to_coarse = voxel_downsample(pts_in, v)
     else:
         pts, to_coarse = pts_in, np.arange(len(pts_in))

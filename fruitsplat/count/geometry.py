@@ -13,6 +13,7 @@ from fruitsplat.count.config import CountConfig, FruitConfig, VolumeMeasure
 from fruitsplat.count.templates import Template
 from fruitsplat.deps import open3d as _open3d
 
+HAUSDORFF_PERCENTILE = 95.0  # robust Hausdorff: this percentile of the distances, so stray points do not decide k
 HAUSDORFF_SAMPLE = 4000  # query points per direction of the robust Hausdorff distance
 # the fixed-radius sphere refit (a cap too flat or noisy for the algebraic fit) runs on at most this many of the
 # points, since its centre's error from the subsample (~noise / sqrt(2000)) is far below a voxel, and stops once a
@@ -147,7 +148,7 @@ def single_score(points: np.ndarray, template: Template, cfg: CountConfig, fruit
     """Robust Hausdorff distance (world units) between one fruit's points (M, 3) and its template's cap."""
     r_lo, r_hi = radius_bounds(template, fruit)
     centre = fruit_centre(points, template.fill, r_lo, r_hi)
-    return hausdorff(points, cap_template(template.points, centre, points), cfg.hausdorff_percentile)
+    return hausdorff(points, cap_template(template.points, centre, points), HAUSDORFF_PERCENTILE)
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 
 from fruitsplat.cloud import Fill
 from fruitsplat.count.config import CountConfig, FruitConfig
-from fruitsplat.count.geometry import cap_template, fruit_centre, hausdorff, radius_bounds
+from fruitsplat.count.geometry import HAUSDORFF_PERCENTILE, cap_template, fruit_centre, hausdorff, radius_bounds
 from fruitsplat.count.instances import (agreement, agreement_and_halves, halves_agreement, instance_tree,
                                         views_halves)
 from fruitsplat.count.templates import Template
@@ -82,7 +82,7 @@ class SplitGeometry:
     def of(cls, points: np.ndarray, template: Template, cfg: CountConfig, fruit: FruitConfig) -> "SplitGeometry":
         r_lo, r_hi = radius_bounds(template, fruit)
         radii = cfg.min_separation_radii_solid if template.fill == Fill.solid else cfg.min_separation_radii
-        return cls(points, template, r_lo, r_hi, radii * r_lo, max(cfg.min_points, 3), cfg.hausdorff_percentile)
+        return cls(points, template, r_lo, r_hi, radii * r_lo, max(cfg.min_points, 3), HAUSDORFF_PERCENTILE)
 
     def centre_of(self, group: np.ndarray) -> np.ndarray:
         return fruit_centre(group, self.template.fill, self.r_lo, self.r_hi)
@@ -205,7 +205,7 @@ def choose_k(cands: list[Candidate | None], one_fruit: np.ndarray, margin: float
     fruit's edges. With `ties_to_shape`, a larger k that the shape chooses stands where its agreement is within
     INSTANCE_TIE of the views' choice: ids that lean to joining fruit cannot break that tie."""
     best, by_shape = None, None
-    best_score = shape_score = math.inf
+    shape_score = math.inf
     best_agreement, best_halves, shape_agreement = -math.inf, (-math.inf, -math.inf), -math.inf
     for c in cands:
         if c is None:
@@ -214,7 +214,7 @@ def choose_k(cands: list[Candidate | None], one_fruit: np.ndarray, margin: float
             by_shape, shape_score, shape_agreement = c, c.score, c.agreement
         if (use_views and c.agreement > best_agreement + (INSTANCE_TIE if c.k > 1 else 0.0)
                 and all(h > b for h, b in zip(c.halves, best_halves))):
-            best, best_score, best_agreement, best_halves = c, c.score, c.agreement, c.halves
+            best, best_agreement, best_halves = c, c.agreement, c.halves
     if not use_views:
         return by_shape, False
     k_best, k_shape = (best.k if best else 1), (by_shape.k if by_shape else 1)

@@ -8,6 +8,7 @@ from typing import Optional
 from omegaconf import MISSING
 
 from fruitsplat.capture import ViewSelection
+from fruitsplat.domains import at_least, knob, random_seed
 from fruitsplat.io.nerfstudio import LoadOptions
 from fruitsplat.io.sfm import SfMOptions
 from fruitsplat.io.video import VideoOptions
@@ -18,9 +19,9 @@ class ViewsConfig:
     """Which views of the dataset to use."""
 
     mode: ViewSelection = ViewSelection.all
-    n: Optional[int] = None  # for first / random
-    every: int = 1  # for every
-    seed: int = 0  # for random
+    n: Optional[int] = knob(None, at_least(1))  # for first / random
+    every: int = knob(1, at_least(1))  # for every
+    seed: int = knob(0, random_seed)  # for random
 
 
 @dataclass

@@ -22,6 +22,7 @@ import numpy as np
 from fruitsplat.capture import (ROI, Cameras, Capture, FruitSpec, Truth, estimate_roi, nearest_point_to_axes,
                                 resize_area)
 from fruitsplat.deps import open3d as _open3d
+from fruitsplat.domains import at_least, finite, knob, long_side, roi_box
 from fruitsplat.errors import DatasetError
 from fruitsplat.frames import Similarity, check_rigid, opencv_to_opengl_c2w, opengl_to_opencv_c2w
 from fruitsplat.orient import FrameMode, FrameOptions, place, roi_floor
@@ -50,13 +51,13 @@ DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 class LoadOptions:
     """How to turn a dataset folder into a Capture (mirrors `conf/data/*.yaml`)."""
 
-    downscale: int = 1  # use images_<d>/ when present, else resize on load
-    resolution: Optional[str] = None  # long side of the working images in pixels, "auto" (from the fruit masks) or null
+    downscale: int = knob(1, at_least(1))  # use images_<d>/ when present, else resize on load
+    # long side of the working images in pixels, "auto" (from the fruit masks) or null
+    resolution: Optional[str] = knob(None, long_side)
     resolution_auto: ResolutionOptions = field(default_factory=ResolutionOptions)
     undistort: bool = True  # False: refuse distorted cameras instead of undistorting them
     masks: bool = True  # False: ignore semantics/ even when present
-    roi: Optional[List[float]] = None  # [xmin, ymin, zmin, xmax, ymax, zmax] overrides everything
-    roi_camera_fraction: float = 0.5  # see capture.estimate_roi (data.frame.mode=input without an ROI)
+    roi: Optional[List[float]] = knob(None, roi_box, items=finite("finite coordinates"))  # overrides everything
     frame: FrameOptions = field(default_factory=FrameOptions)  # the canonical frame and the ROI found in it
 
 
@@ -392,7 +393,7 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         capture.source["roi"] = "data.roi"
     if capture.source.get("roi") is not None:
         warn_if_roi_misses_the_look_at(capture)
-    return place_capture(capture, opts.frame, opts.roi_camera_fraction)
+    return place_capture(capture, opts.frame)
 
 
 def _named_frames(frames: list, names: Sequence[str], where: Path) -> list:
@@ -462,7 +463,7 @@ def _working_long_side(root: Path, frames: list, meta: dict, opts: LoadOptions, 
     return working_long_side(setting, full_long_side, mask_files, opts.resolution_auto)
 
 
-def place_capture(capture: Capture, frame: FrameOptions, roi_camera_fraction: float = 0.5) -> Capture:
+def place_capture(capture: Capture, frame: FrameOptions) -> Capture:
     """The capture in its working frame with its ROI: the canonical frame (z up, the tree at the origin) unless the
     dataset gives an ROI (data.roi or scene.json: axis-aligned in the input frame) or data.frame.mode=input."""
     given = "roi" in capture.source
@@ -472,7 +473,7 @@ def place_capture(capture: Capture, frame: FrameOptions, roi_camera_fraction: fl
         raise DatasetError(f"data.frame.mode={frame.mode!r}; expected auto, canonical or input") from None
     if mode is FrameMode.input or (mode is FrameMode.auto and given):
         if not given:
-            capture.roi = estimate_roi(capture.cameras, capture.points, camera_fraction=roi_camera_fraction)
+            capture.roi = estimate_roi(capture.cameras, capture.points)
         return capture
     try:
         orientation, roi = place(capture.cameras, capture.points, frame)

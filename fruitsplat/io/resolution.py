@@ -20,22 +20,25 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from fruitsplat.domains import at_least, knob, positive
 from fruitsplat.errors import DatasetError
 
 log = logging.getLogger(__name__)
 AUTO = "auto"
+MEASURED_VIEWS = 8  # masks measured for the fruit size in pixels, evenly spread over the capture
+MIN_BLOB_AREA_PX = 6  # smaller blobs, at the masks' own resolution, are speckle, not fruit
 
 
 @dataclass
 class ResolutionOptions:
     """Mirrors `data.resolution_auto` (conf/data/*.yaml): how `data.resolution=auto` picks the long side."""
 
-    fruit_radius_px: float = 6.0  # a fruit's radius in working pixels: 256 px renders of apples (F1 0.93) read 5.9
-    min_long_side: int = 256  # the camera geometry gets too coarse below this, whatever the fruit size
-    max_long_side: int = 1600  # bounds the fit's cost on trees of tiny fruit
-    without_masks: int = 1024  # the long side when there are no masks to measure (a segmenter makes them later)
-    views: int = 8  # masks measured, evenly spread over the capture
-    min_blob_area_px: int = 6  # at the masks' own resolution
+    # a fruit's radius in working pixels (the default 256 px apple renders read 5.9)
+    fruit_radius_px: float = knob(6.0, positive("pixels > 0"))
+    min_long_side: int = knob(256, at_least(16)("pixels >= 16"))  # coarser camera geometry fails whatever the fruit
+    max_long_side: int = knob(1600, at_least(16)("pixels >= 16"))  # bounds the fit's cost on trees of tiny fruit
+    # the long side when there are no masks to measure (a segmenter makes them later)
+    without_masks: int = knob(1024, at_least(16)("pixels >= 16"))
 
 
 def parse_resolution(value) -> Optional[int | str]:
@@ -64,11 +67,11 @@ def fruit_radius_fraction(mask_files: Sequence[Path], opts: ResolutionOptions) -
 
     if not mask_files:
         return None, 0
-    picked = np.unique(np.linspace(0, len(mask_files) - 1, min(opts.views, len(mask_files))).round().astype(int))
+    picked = np.unique(np.linspace(0, len(mask_files) - 1, min(MEASURED_VIEWS, len(mask_files))).round().astype(int))
     semi, area = [], []
     for i in picked:
         mask = read_mask(Path(mask_files[i]))
-        axes, pixels = blob_semi_axes(mask, opts.min_blob_area_px, max_blobs=100_000)
+        axes, pixels = blob_semi_axes(mask, MIN_BLOB_AREA_PX, max_blobs=100_000)
         semi.extend(axes / max(mask.shape))
         area.extend(len(p) for p in pixels)
     if not semi:

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from fruitsplat.domains import Domain, at_least, fraction, knob, list_of, open_fraction, positive, random_seed
 from fruitsplat.errors import DatasetError, SfMError
 from fruitsplat.io.colmap import SPARSE_PLY, sparse_points, transforms_from_reconstruction
 from fruitsplat.io.images import (EXIF_FOCAL_35MM, EXIF_GPS_IFD, EXIF_IFD, FULL_FRAME_WIDTH_MM, METRES_PER_DEGREE, plain,
@@ -55,26 +56,30 @@ class SfMOptions:
     """Mirrors `data.sfm` in conf/data/colmap.yaml."""
 
     matcher: Matcher = Matcher.exhaustive
-    sequential_overlap: int = 10  # neighbours matched per image with the sequential matcher
-    spatial_neighbours: int = 20  # nearest photos by GPS matched per photo with the spatial matcher
+    # neighbours matched per image with the sequential matcher
+    sequential_overlap: int = knob(10, at_least(1)("an integer >= 1 (neighbours matched per image)"))
+    # nearest photos by GPS matched per photo with the spatial matcher
+    spatial_neighbours: int = knob(20, at_least(1)("an integer >= 1 (nearest photos matched per photo)"))
     camera_model: str = "SIMPLE_RADIAL"  # COLMAP model to estimate when intrinsics are unknown
     single_camera: bool = True  # one camera for all photos (one device, fixed zoom)
-    intrinsics: Optional[List[float]] = None  # known [fx, fy, cx, cy] in pixels: PINHOLE, kept fixed
-    max_image_size: int = 1600  # pixels; larger images are downscaled for feature extraction
-    # per image: 99-100 of 100 photo-like shots of four trees registered, 6.5-8.5 min in all; the seed-2 pear's
-    # crown needed MANY_FEATURES
-    max_num_features: int = 4096
-    min_registered_fraction: float = 0.8  # fail below this fraction of registered images
+    # known [fx, fy, cx, cy] in pixels: PINHOLE, kept fixed
+    intrinsics: Optional[List[float]] = knob(None, list_of(4, positive("pixels > 0"),
+                                                           "[fx, fy, cx, cy] in pixels, each > 0, or null"))
+    # pixels; larger images are downscaled for feature extraction
+    max_image_size: int = knob(1600, at_least(16)("pixels >= 16"))
+    max_num_features: int = knob(4096, at_least(16))  # per image (experiments/results/photos_sfm.md)
+    min_registered_fraction: float = knob(0.8, fraction)  # fail below this fraction of registered images
     # below it, SfM runs once more with this many features (null, or not above max_num_features: no second try);
-    # each try keeps its features and matches until SfM succeeds, so a rerun maps again without extracting
-    retry_max_num_features: Optional[int] = MANY_FEATURES
-    # COLMAP registers a new image when its pose has this many 2D-3D inliers at this share of its matches
-    # (COLMAP: 30 and 0.25). Foliage repeats itself, so true matches are a small share: on 100 photo-like lemon
-    # shots 15 and 0.1 registered 100 views against 98, with the same pose error (experiments/results/sfm_*.md)
-    abs_pose_min_num_inliers: int = 15
-    abs_pose_min_inlier_ratio: float = 0.1
-    seed: int = 0
-    num_threads: int = -1  # -1: all cores
+    # each try keeps its features and matches, so a rerun maps again without extracting
+    retry_max_num_features: Optional[int] = knob(MANY_FEATURES, at_least(16)("an integer >= 16, or null (no second "
+                                                                             "try)"), optional=True)
+    # COLMAP registers a new image when its pose has this many 2D-3D inliers at this share of its matches (COLMAP:
+    # 30 and 0.25; foliage repeats itself, so true matches are a small share: experiments/results/sfm_lemon_photo0.md)
+    abs_pose_min_num_inliers: int = knob(15, at_least(3))
+    abs_pose_min_inlier_ratio: float = knob(0.1, open_fraction)
+    seed: int = knob(0, random_seed)
+    num_threads: int = knob(-1, Domain(lambda v: isinstance(v, int) and (v >= 1 or v == -1),
+                                       "an integer >= 1, or -1 (all cores)"))
 
 
 @dataclass

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from fruitsplat.domains import fraction_above_zero, knob, open_fraction
 from fruitsplat.errors import DatasetError
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm")
@@ -32,8 +33,10 @@ JPEG_QUALITY = 95
 class VideoOptions:
     """Mirrors `data.video`: how frames are picked from a video."""
 
-    spacing: float = 0.04  # the view moves this share of the image width between kept frames
-    candidates: float = 0.5  # the sharpest frame of the last share of each step is kept
+    # the view moves this share of the image width between kept frames
+    spacing: float = knob(0.04, open_fraction("a share of the image width in (0, 1)"))
+    # the sharpest frame of the last share of each step is kept
+    candidates: float = knob(0.5, fraction_above_zero("a fraction in (0, 1]"))
 
 
 def is_video(path: Path) -> bool:

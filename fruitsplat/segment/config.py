@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import List, Optional
+
+from fruitsplat.domains import (Domain, at_least, between, device_name, fraction, int_between, knob, learning_rate,
+                                non_negative, random_seed)
 
 
 @dataclass
@@ -11,9 +15,11 @@ class HsvRange:
     """Where a fruit's colour lies in HSV: hue intervals in degrees [0, 360) (lo > hi wraps through 0,
     as red does), saturation and value in [0, 1]."""
 
-    hue: List[List[float]] = field(default_factory=lambda: [[340.0, 20.0]])
-    saturation: List[float] = field(default_factory=lambda: [0.4, 1.0])
-    value: List[float] = field(default_factory=lambda: [0.15, 1.0])
+    hue: List[List[float]] = knob(factory=lambda: [[340.0, 20.0]],
+                                  items=Domain(lambda v: isinstance(v, (list, tuple)), "a [lo, hi] pair",
+                                               items=between(0, 360)("hue bounds in degrees [0, 360]")))
+    saturation: List[float] = knob(factory=lambda: [0.4, 1.0], items=fraction("saturation bounds in [0, 1]"))
+    value: List[float] = knob(factory=lambda: [0.15, 1.0], items=fraction("value bounds in [0, 1]"))
 
 
 @dataclass
@@ -47,28 +53,39 @@ class ColorSegmentConfig(SegmentConfig):
     shorter side, so a photo of any resolution is cleaned the same way."""
 
     name: str = "color"
-    blur_fraction: float = 0.0  # Gaussian pre-blur sigma (sensor noise; kills fruit a few pixels wide)
-    open_fraction: float = 0.0  # opening radius: removes isolated fruit-coloured pixels
-    close_fraction: float = 0.0  # closing radius: bridges highlights and shadows inside a fruit
-    min_area_fraction: float = 2.0e-5  # connected components smaller than this share of the image are dropped
+    # Gaussian pre-blur sigma (sensor noise; kills fruit a few pixels wide)
+    blur_fraction: float = knob(0.0, non_negative("a share of the fruit's radius >= 0"))
+    # opening radius: removes isolated fruit-coloured pixels
+    open_fraction: float = knob(0.0, non_negative("a share of the fruit's radius >= 0"))
+    # closing radius: bridges highlights and shadows inside a fruit
+    close_fraction: float = knob(0.0, non_negative("a share of the fruit's radius >= 0"))
+    # connected components smaller than this share of the image are dropped
+    min_area_fraction: float = knob(2.0e-5, fraction("a share of the image in [0, 1]"))
     fill_holes: bool = True  # a fruit is a disc in the image: fill enclosed holes (specular highlights)
+
+
+class TrainSource(str, Enum):
+    synthetic = "synthetic"  # views of other seeds of the same scene preset
+    folder = "folder"  # `path`
 
 
 @dataclass
 class UnetTrainConfig:
     """Where the U-Net's image/mask pairs come from when no weights are given."""
 
-    source: str = "synthetic"  # synthetic: views of other seeds of the same scene preset | folder: `path`
+    source: TrainSource = TrainSource.synthetic
     path: Optional[str] = None  # a FruitNeRF-layout folder with images/ and semantics/ (source=folder)
-    seeds: List[int] = field(default_factory=lambda: [101])  # synthetic scene seeds (never the evaluated one)
-    n_views: int = 24
-    steps: int = 400
-    batch: int = 8
-    crop: int = 96  # random training crops, pixels
-    lr: float = 2.0e-3
-    weight_decay: float = 1.0e-4
-    positive_weight: float = 0.0  # BCE weight of fruit pixels; 0: from the class balance of the training masks
-    seed: int = 0
+    # synthetic scene seeds (never the evaluated one)
+    seeds: List[int] = knob(factory=lambda: [101], items=random_seed("scene seeds >= 0"))
+    n_views: int = knob(24, at_least(1))
+    steps: int = knob(400, at_least(1))
+    batch: int = knob(8, at_least(1))
+    crop: int = knob(96, at_least(16)("pixels >= 16"))  # random training crops, pixels
+    lr: float = knob(2.0e-3, learning_rate)
+    weight_decay: float = knob(1.0e-4, non_negative)
+    # BCE weight of fruit pixels; 0: from the class balance of the training masks
+    positive_weight: float = knob(0.0, non_negative("a weight >= 0 (0: from the fruit share)"))
+    seed: int = knob(0, random_seed)
 
 
 @dataclass
@@ -77,11 +94,12 @@ class UnetSegmentConfig(SegmentConfig):
 
     name: str = "unet"
     weights: Optional[str] = None  # a saved U-Net (.pt); null: train one (cached by its config)
-    base_channels: int = 16
-    depth: int = 3  # down-sampling steps
-    tile: int = 256  # prediction tiles (pixels) for large photos
-    overlap: int = 32  # tile overlap (pixels), blended
-    threshold: float = 0.5  # probability -> binary mask (the cached masks keep the probability)
+    base_channels: int = knob(16, at_least(1))
+    depth: int = knob(3, int_between(1, 8))  # down-sampling steps
+    tile: int = knob(256, at_least(16)("pixels >= 16"))  # prediction tiles (pixels) for large photos
+    overlap: int = knob(32, at_least(0)("pixels >= 0"))  # tile overlap (pixels), blended
+    # probability -> binary mask (the cached masks keep the probability)
+    threshold: float = knob(0.5, fraction("a probability in [0, 1]"))
     binary: bool = False  # true: write binary masks; false: probabilities
     train: UnetTrainConfig = field(default_factory=UnetTrainConfig)
 
@@ -94,12 +112,12 @@ class GroundedSamSegmentConfig(SegmentConfig):
     dino: str = ""  # a local Grounding DINO checkpoint folder (transformers format)
     sam: str = ""  # a local SAM checkpoint folder (transformers format)
     prompt: Optional[str] = None  # null: the fruit preset's prompt (a singular noun, e.g. "apple")
-    box_threshold: float = 0.3
-    text_threshold: float = 0.25
+    box_threshold: float = knob(0.3, fraction("a score in [0, 1]"))
+    text_threshold: float = knob(0.25, fraction("a score in [0, 1]"))
     drop_large: bool = True  # the paper's filter: drop masks covering more than max_area_fraction of the image
-    max_area_fraction: float = 0.2
-    max_boxes: int = 300  # most boxes per image passed to SAM
-    device: str = "auto"
+    max_area_fraction: float = knob(0.2, fraction("a share of the image in [0, 1]"))
+    max_boxes: int = knob(300, at_least(1))  # most boxes per image passed to SAM
+    device: str = knob("auto", device_name)
 
 
 SEGMENTERS = {"gt": GtSegmentConfig, "files": FilesSegmentConfig, "color": ColorSegmentConfig,

@@ -9,6 +9,7 @@ import numpy as np
 
 from fruitsplat.capture import Cameras
 from fruitsplat.frames import look_at_c2w
+from fruitsplat.io.images import FULL_FRAME_WIDTH_MM
 from fruitsplat.synth.config import CameraParams, Placement
 
 AIM_JITTER = 0.1  # look-at points scatter by this fraction of the crown radius, so views are not all centred
@@ -17,13 +18,13 @@ WALK_YAW_JITTER_DEG = 8.0  # ... and turns away from square-on by up to this muc
 
 
 def focal_px(p: CameraParams) -> float:
-    """Focal length in pixels of a `focal_mm` lens on a `sensor_mm`-wide sensor."""
-    return p.focal_mm / p.sensor_mm * p.resolution
+    """Focal length in pixels of a `focal_mm` lens on a full-frame (36 mm wide) sensor."""
+    return p.focal_mm / FULL_FRAME_WIDTH_MM * p.resolution
 
 
 def auto_distance(p: CameraParams, crown_radii: np.ndarray) -> float:
     """Distance from the crown centre at which the crown's width fills `fill` of the image width."""
-    half_fov = np.arctan(0.5 * p.sensor_mm / p.focal_mm)
+    half_fov = np.arctan(0.5 * FULL_FRAME_WIDTH_MM / p.focal_mm)
     return float(crown_radii[:2].max() / (p.fill * np.tan(half_fov)))
 
 
@@ -60,7 +61,7 @@ def place_cameras(p: CameraParams, crown_centre: np.ndarray, crown_radii: np.nda
 
 def walk_distance(p: CameraParams, top: float) -> float:
     """Distance from the row's line at which the row, ground to `top`, fills `fill` of the image height."""
-    half_vfov = np.arctan(0.5 * p.sensor_mm / p.aspect / p.focal_mm)
+    half_vfov = np.arctan(0.5 * FULL_FRAME_WIDTH_MM / p.aspect / p.focal_mm)
     return float(top / 2 / (p.fill * np.tan(half_vfov)))
 
 

@@ -6,7 +6,11 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import List
 
+from fruitsplat.domains import at_least, between, fraction, knob, non_negative, open_fraction, positive, random_seed
 from fruitsplat.synth.photo import PhotoParams
+
+HSV = fraction("HSV components in [0, 1]")
+HSV_SPREAD = fraction("HSV spreads in [0, 1]")
 
 
 class FruitShape(str, Enum):
@@ -19,56 +23,54 @@ class FruitShape(str, Enum):
 class FruitParams:
     name: str = "apple"
     shape: FruitShape = FruitShape.sphere
-    radius: float = 0.04  # nominal semi-axis along the fruit's long axis (z before tilting)
-    radius_spread: float = 0.1  # relative standard deviation of the per-fruit size
-    axes: List[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])  # semi-axes relative to radius
-    count: int = 283  # fruit on the tree
-    cluster_fraction: float = 0.3  # share of fruit grown in touching pairs and small clusters
-    max_cluster: int = 4  # fruit per cluster at most
-    inner_radius: float = 0.35  # fruit centres lie between this fraction of the crown and its surface
-    colour_hsv: List[float] = field(default_factory=lambda: [0.0, 0.8, 0.75])  # hue in [0, 1)
-    colour_spread: List[float] = field(default_factory=lambda: [0.03, 0.1, 0.1])  # per-fruit std of h, s, v
-    max_tilt_deg: float = 30.0  # fruit hang roughly vertically
+    radius: float = knob(0.04, positive("a length > 0 in metres"))  # semi-axis along the fruit's long axis
+    radius_spread: float = knob(0.1, fraction)  # relative standard deviation of the per-fruit size
+    axes: List[float] = knob(factory=lambda: [1.0, 1.0, 1.0], items=positive("relative semi-axes > 0"))  # x radius
+    count: int = knob(283, at_least(0))  # fruit on the tree
+    cluster_fraction: float = knob(0.3, fraction)  # share of fruit grown in touching pairs and small clusters
+    max_cluster: int = knob(4, at_least(1))  # fruit per cluster at most
+    colour_hsv: List[float] = knob(factory=lambda: [0.0, 0.8, 0.75], items=HSV)  # hue in [0, 1)
+    colour_spread: List[float] = knob(factory=lambda: [0.03, 0.1, 0.1], items=HSV_SPREAD)  # per-fruit std of h, s, v
 
 
 @dataclass
 class TreeParams:
-    trunk_height: float = 0.9  # ground to the crown's lower edge
-    trunk_radius: float = 0.07
-    crown_radii: List[float] = field(default_factory=lambda: [1.3, 1.3, 1.0])  # ellipsoid semi-axes
-    crown_centre_height: float = 1.9  # z of the crown's centre
-    branches: int = 7
-    branch_radius: float = 0.035
-    sub_branches: int = 2  # per main branch
+    trunk_height: float = knob(0.9, positive("a length > 0 in metres"))  # ground to the crown's lower edge
+    trunk_radius: float = knob(0.07, positive("a length > 0 in metres"))
+    # ellipsoid semi-axes
+    crown_radii: List[float] = knob(factory=lambda: [1.3, 1.3, 1.0], items=positive("lengths > 0 in metres"))
+    crown_centre_height: float = knob(1.9, positive("a height > 0 in metres"))  # z of the crown's centre
+    branches: int = knob(7, at_least(0))
+    branch_radius: float = knob(0.035, positive("a length > 0 in metres"))
 
 
 @dataclass
 class LeafParams:
-    count: int = 9000  # the occlusion knob: light ~3000, heavy ~20000 for the default crown
-    size: float = 0.07  # leaf length
-    size_spread: float = 0.25
-    inner_radius: float = 0.55  # foliage is densest in the outer shell of the crown
-    colour_hsv: List[float] = field(default_factory=lambda: [0.28, 0.65, 0.45])
-    colour_spread: List[float] = field(default_factory=lambda: [0.04, 0.12, 0.15])
+    count: int = knob(9000, at_least(0))  # the occlusion knob: light ~3000, heavy ~20000 for the default crown
+    size: float = knob(0.07, positive("a length > 0 in metres"))  # leaf length
+    colour_hsv: List[float] = knob(factory=lambda: [0.28, 0.65, 0.45], items=HSV)
+    colour_spread: List[float] = knob(factory=lambda: [0.04, 0.12, 0.15], items=HSV_SPREAD)
 
 
 @dataclass
 class DistractorParams:
-    fallen_fraction: float = 0.06  # fallen fruit on the ground, as a share of `fruit.count`
-    fallen_spread: float = 1.3  # scatter radius of fallen fruit, relative to the crown's radius
+    fallen_fraction: float = knob(0.06, fraction)  # fallen fruit on the ground, as a share of `fruit.count`
     neighbour: bool = True  # a second tree with fruit, outside the region of interest
-    neighbour_fruit_fraction: float = 0.3
-    neighbour_distance: float = 5.0  # between trunks, in crown radii (horizontal)
+    neighbour_fruit_fraction: float = knob(0.3, fraction)
 
 
 @dataclass
 class RowParams:
     """A hedgerow along x: `trees` trees whose crowns touch, instead of one free-standing tree."""
 
-    trees: int = 0  # trees in the row (0: one free-standing tree); fruit.count is the mean per tree
-    spacing: float = 1.6  # metres between neighbouring trunks; below the crown's width the crowns interleave
-    jitter: float = 0.1  # trunk positions (share of the spacing), crown sizes and fruit counts vary this much
-    neighbour_rows: float = 4.5  # metres to the rows on either side, seen behind the row (0: none)
+    # trees in the row (0: one free-standing tree); fruit.count is the mean per tree
+    trees: int = knob(0, at_least(0)("an integer >= 0 (0: one free-standing tree)"))
+    # metres between neighbouring trunks; below the crown's width the crowns interleave
+    spacing: float = knob(1.6, positive("metres > 0"))
+    # trunk positions (share of the spacing), crown sizes and fruit counts vary this much
+    jitter: float = knob(0.1, fraction)
+    # metres to the rows on either side, seen behind the row (0: none)
+    neighbour_rows: float = knob(4.5, non_negative("metres >= 0 (0: none)"))
     posts: bool = True  # a post at each end of the row and a wire along it
 
 
@@ -76,14 +78,12 @@ class RowParams:
 class SceneParams:
     """One fruit preset: the tree (or a row of them), its fruit, the foliage and the distractors."""
 
-    seed: int = 0
+    seed: int = knob(0, random_seed)
     fruit: FruitParams = field(default_factory=FruitParams)
     tree: TreeParams = field(default_factory=TreeParams)
     leaves: LeafParams = field(default_factory=LeafParams)
     distractors: DistractorParams = field(default_factory=DistractorParams)
     row: RowParams = field(default_factory=RowParams)
-    roi_margin: float = 0.1  # metres added around the crown for the region of interest
-    ground_size: float = 80.0  # side of the square ground
 
 
 class Placement(str, Enum):
@@ -94,36 +94,31 @@ class Placement(str, Enum):
 
 @dataclass
 class CameraParams:
-    n_views: int = 100
+    n_views: int = knob(100, at_least(1))
     placement: Placement = Placement.hemisphere
-    resolution: int = 256  # image width in pixels
-    aspect: float = 1.0  # width / height
-    focal_mm: float = 35.0
-    sensor_mm: float = 36.0  # sensor width
-    distance: float = 0.0  # metres from the crown centre (row_walk: from the row's line); 0 = frame the crown (fill)
-    fill: float = 0.8  # with distance=0: the crown's width (row_walk: the tree's height) covers this share of the image
-    min_elevation_deg: float = 5.0
-    max_elevation_deg: float = 60.0
-    rings: int = 3  # for placement=rings
-    height: float = 1.6  # placement=row_walk: camera height above the ground, metres (handheld 1.6, vehicle 2+)
-    stride: float = 0.0  # placement=row_walk: metres walked between frames, so a longer row gets more (0: n_views)
-    seed: int = 0
+    resolution: int = knob(256, at_least(16)("pixels >= 16"))  # image width in pixels
+    aspect: float = knob(1.0, positive("width / height > 0"))
+    focal_mm: float = knob(35.0, positive("millimetres > 0"))  # on a full-frame sensor, 36 mm wide (SENSOR_MM)
+    # metres from the crown centre (row_walk: from the row's line); 0 = frame the crown (fill)
+    distance: float = knob(0.0, non_negative("a distance >= 0 (0: fit the crown)"))
+    # with distance=0: the crown's width (row_walk: the tree's height) covers this share of the image
+    fill: float = knob(0.8, open_fraction)
+    min_elevation_deg: float = knob(5.0, between(-90, 90)("degrees in [-90, 90]"))
+    max_elevation_deg: float = knob(60.0, between(-90, 90)("degrees in [-90, 90]"))
+    rings: int = knob(3, at_least(1))  # for placement=rings
+    # placement=row_walk: camera height above the ground, metres (handheld 1.6, vehicle 2+)
+    height: float = knob(1.6, positive("metres > 0"))
+    # placement=row_walk: metres walked between frames, so a longer row gets more (0: n_views)
+    stride: float = knob(0.0, non_negative("metres >= 0 (0: cameras.n_views frames)"))
+    seed: int = knob(0, random_seed)
 
 
 @dataclass
 class RenderParams:
-    supersample: int = 2  # rays per pixel side for RGB (masks, ids and depth use the pixel centre)
+    """How the scene is rendered; the light and sky are constants of synth/render.py."""
+
+    supersample: int = knob(2, at_least(1))  # rays per pixel side for RGB (masks, ids and depth use the pixel centre)
     shadows: bool = True
-    sun_azimuth_deg: float = 35.0
-    sun_elevation_deg: float = 55.0
-    ambient: float = 0.35
-    diffuse: float = 0.75
-    min_visible_pixels: int = 4  # a fruit counts as seen in a view with at least this many pixels
-    sky_horizon: List[float] = field(default_factory=lambda: [0.85, 0.9, 0.95])
-    sky_zenith: List[float] = field(default_factory=lambda: [0.35, 0.55, 0.85])
-    contact_sheet_views: int = 4
-    sparse_points: int = 20000  # simulated SfM cloud written as sparse_pc.ply (0: none)
-    sparse_noise_px: float = 0.5  # its reprojection error, pixels
-    sparse_min_views: int = 2  # a point is kept when this many depth maps see it
-    sparse_depth_tolerance: float = 0.01  # relative depth agreement that counts as "seen"
+    min_visible_pixels: int = knob(4, at_least(1))  # a fruit counts as seen in a view with at least this many pixels
+    sparse_points: int = knob(20000, at_least(0))  # simulated SfM cloud written as sparse_pc.ply (0: none)
     photo: PhotoParams = field(default_factory=PhotoParams)  # render=photo: JPEG photos for the SfM path

@@ -40,6 +40,11 @@ TRUE_CAMERAS = "cameras_true.json"  # render=photo: the truth a loader must not 
 TRUE_SCENE = "scene_true.json"
 TRUE_ROW = "row_true.json"  # a row's trunks and true cells: the truth a loader must not see
 SPARSE = "sparse_pc.ply"
+CONTACT_SHEET_VIEWS = 4  # views shown in contact_sheet.png
+# the simulated SfM cloud: surface points seen by several depth maps, with a feature matcher's reprojection error
+SPARSE_NOISE_PX = 0.5
+SPARSE_MIN_VIEWS = 2  # a point needs two views to be triangulated
+SPARSE_DEPTH_TOLERANCE = 0.01  # relative depth agreement that counts as "seen"
 
 
 def params_dict(scene: SceneParams, cameras: CameraParams, render: RenderParams) -> dict:
@@ -123,8 +128,8 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
     frame_extras = [{"depth_file_path": f"depths/{nm}", "instance_path": f"instances/{nm}"} for nm in names]
     extra = {"depth_unit_scale_factor": DEPTH_SCALE}
     if render_p.sparse_points > 0:
-        points = simulated_sfm(cams, depths, render_p.sparse_points, render_p.sparse_noise_px, render_p.sparse_min_views,
-                               render_p.sparse_depth_tolerance, np.random.default_rng(scene_p.seed))
+        points = simulated_sfm(cams, depths, render_p.sparse_points, SPARSE_NOISE_PX, SPARSE_MIN_VIEWS,
+                               SPARSE_DEPTH_TOLERANCE, np.random.default_rng(scene_p.seed))
         save_points(tmp / SPARSE, points, np.full((len(points), 3), 0.5, np.float32))
         extra["ply_file_path"] = SPARSE
     write_nerfstudio(capture, tmp, extra=extra, frame_extras=frame_extras)
@@ -132,7 +137,7 @@ def generate(scene_p: SceneParams, camera_p: CameraParams, render_p: RenderParam
     write_json(tmp / SCENE, scene_record(scene, scene_p, camera_p, render_p))
     if scene.trunks is not None:
         write_json(tmp / TRUE_ROW, row_record(scene))
-    write_image(tmp / CONTACT_SHEET, contact_sheet(images, masks, render_p.contact_sheet_views))
+    write_image(tmp / CONTACT_SHEET, contact_sheet(images, masks, CONTACT_SHEET_VIEWS))
     _move_into_place(tmp, out)
     return _report(scene, in_roi, n_views, pixels, out, render_seconds)
 
@@ -259,7 +264,7 @@ def _generate_photos(scene: Scene, cams, renderer: Renderer, scene_p: SceneParam
         write_mask(tmp / "semantics" / f"{names[i]}.png", mask)
         frames.append({"file_path": f"images/{names[i]}.jpg", "exif_orientation": orientation,
                        "transform_matrix": opencv_to_opengl_c2w(cams.c2w[i]).tolist()})
-        if i < render_p.contact_sheet_views:
+        if i < CONTACT_SHEET_VIEWS:
             size = (256, round(256 * cams.height / cams.width))
             small.append(cv2.resize(view.rgb, size, interpolation=cv2.INTER_AREA))
             small_masks.append(cv2.resize(view.mask, size, interpolation=cv2.INTER_AREA))

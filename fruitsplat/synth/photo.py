@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from fruitsplat.capture import Cameras
+from fruitsplat.domains import at_least, between, fraction, int_between, knob, non_negative, random_seed
 from fruitsplat.io.images import (EXIF_FOCAL_35MM, EXIF_FOCAL_MM, EXIF_GPS_IFD, EXIF_IFD, EXIF_ORIENTATION,
                                   FULL_FRAME_WIDTH_MM, METRES_PER_DEGREE)
 
@@ -30,16 +31,19 @@ class PhotoParams:
     """Mirrors `render.photo` (conf/render/photo.yaml): how renders are turned into photos."""
 
     enabled: bool = False
-    width: int = 2048  # photo size in pixels; replaces cameras.resolution / cameras.aspect
-    height: int = 1536
-    jpeg_quality: int = 92
-    exposure_jitter: float = 0.2  # std of the per-shot exposure, in stops
-    white_balance_jitter: float = 0.05  # std of the per-shot red and blue gains relative to green
-    motion_blur_px: float = 2.0  # shake: a line kernel of up to this length (at 2048 px wide), random direction
-    k1: float = -0.04  # radial distortion of the lens (OpenCV k1, normalised coordinates)
-    rotated_fraction: float = 0.2  # shots stored in sensor orientation with EXIF orientation 6 or 8
-    gps_noise_m: float = 3.0  # EXIF GPS of each shot (x east, y north), off by this std in metres, as a phone's (0: none)
-    seed: int = 0
+    width: int = knob(2048, at_least(16)("pixels >= 16"))  # photo size; replaces cameras.resolution / cameras.aspect
+    height: int = knob(1536, at_least(16)("pixels >= 16"))
+    jpeg_quality: int = knob(92, int_between(1, 100))
+    exposure_jitter: float = knob(0.2, fraction)  # std of the per-shot exposure, in stops
+    white_balance_jitter: float = knob(0.05, fraction)  # std of the per-shot red and blue gains relative to green
+    # shake: a line kernel of up to this length (at 2048 px wide), random direction
+    motion_blur_px: float = knob(2.0, non_negative("pixels >= 0"))
+    # radial distortion of the lens (OpenCV k1, normalised coordinates)
+    k1: float = knob(-0.04, between(-0.5, 0.5)("a radial distortion in [-0.5, 0.5]"))
+    rotated_fraction: float = knob(0.2, fraction)  # shots stored in sensor orientation with EXIF orientation 6 or 8
+    # EXIF GPS of each shot (x east, y north), off by this std in metres, as a phone's (0: none)
+    gps_noise_m: float = knob(3.0, non_negative("metres >= 0 (0: no GPS)"))
+    seed: int = knob(0, random_seed)
 
 
 def distortion_maps(cams: Cameras, k1: float) -> tuple[np.ndarray, np.ndarray]:

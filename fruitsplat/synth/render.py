@@ -22,6 +22,13 @@ from fruitsplat.synth.texture import ValueNoise
 SHADOW_EPS = 1e-3  # metres: shadow rays start this far off the surface
 GROUND_CELLS = (0.5, 0.12, 0.03)  # metres: soil/grass patches down to tufts
 GROUND_WEIGHTS = (0.4, 0.35, 0.25)
+# one sun, from the side and above, so every crown has a lit and a shadowed half (as a sunny orchard)
+SUN_AZIMUTH_DEG = 35.0
+SUN_ELEVATION_DEG = 55.0
+AMBIENT = 0.35  # sky light: shadowed leaves stay visible
+DIFFUSE = 0.75  # sunlight at normal incidence
+SKY_HORIZON = (0.85, 0.9, 0.95)  # RGB, blended to the zenith's with the view ray's elevation
+SKY_ZENITH = (0.35, 0.55, 0.85)
 GROUND_CONTRAST = 3.0  # gain on the noise that mixes dark and light ground: SfM needs strong texture
 
 
@@ -46,7 +53,7 @@ class Renderer:
         mesh.triangle.indices = o3d.core.Tensor(scene.mesh.triangles.astype(np.int32))
         self.rc = o3d.t.geometry.RaycastingScene()
         self.rc.add_triangles(mesh)
-        az, el = np.radians(params.sun_azimuth_deg), np.radians(params.sun_elevation_deg)
+        az, el = np.radians(SUN_AZIMUTH_DEG), np.radians(SUN_ELEVATION_DEG)
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         dark, light = hsv_to_rgb(np.array([[0.2, 0.55, 0.28], [0.14, 0.45, 0.55]]))
         self.ground_dark, self.ground_light = dark, light
@@ -67,7 +74,7 @@ class Renderer:
         hit = np.isfinite(t)
         rgb = np.empty((len(t), 3), np.float32)
         up = np.clip(dirs[~hit, 2], 0, 1)[:, None] ** 0.5
-        rgb[~hit] = (1 - up) * np.asarray(self.p.sky_horizon) + up * np.asarray(self.p.sky_zenith)
+        rgb[~hit] = (1 - up) * np.asarray(SKY_HORIZON) + up * np.asarray(SKY_ZENITH)
         prim = hits["primitive_ids"][hit].astype(np.int64)
         points = origins[hit] + dirs[hit] * t[hit, None]
         normals = hits["primitive_normals"][hit]
@@ -90,7 +97,7 @@ class Renderer:
             rays = self._o3d.core.Tensor(np.hstack([start, np.broadcast_to(self.sun, start.shape)]).astype(np.float32, copy=False))
             occluded = self.rc.test_occlusions(rays).numpy().astype(bool)
             lambert[lit_idx[occluded]] = 0.0
-        light = self.p.ambient + self.p.diffuse * lambert
+        light = AMBIENT + DIFFUSE * lambert
         rgb[hit] = np.clip(albedo * light[:, None], 0, 1)
         return rgb
 

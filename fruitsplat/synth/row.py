@@ -13,7 +13,7 @@ import numpy as np
 
 from fruitsplat.capture import ROI
 from fruitsplat.synth.config import FruitShape, SceneParams
-from fruitsplat.synth.scene import (STREAM_COLOUR, STREAM_FALLEN, STREAM_FRUIT, STREAM_LEAVES, STREAM_WOOD,
+from fruitsplat.synth.scene import (GROUND_SIZE, MAX_TILT_DEG, ROI_MARGIN, STREAM_COLOUR, STREAM_FALLEN, STREAM_FRUIT, STREAM_LEAVES, STREAM_WOOD,
                                     WOOD, Fruit, Mesh, Scene, _fruit_mesh, _grow_wood, _hanging_rotations,
                                     _jitter, _leaf_mesh, _place_fallen, _wood_mesh, _place_on_tree, _random_colours, _streams,
                                     ground_mesh, hsv_to_rgb, tapered_cylinder)
@@ -96,7 +96,7 @@ def build_row(p: SceneParams) -> Scene:
     for tree_id, base, centre, radii, n_fruit, _, s in trees:
         c, size = _place_on_tree(s[STREAM_FRUIT], p, int(n_fruit), centre, radii, all_segs, all_seg_r,
                                  taken=(taken_c, taken_b))
-        rot = _hanging_rotations(s[STREAM_FRUIT], len(c), p.fruit.max_tilt_deg)
+        rot = _hanging_rotations(s[STREAM_FRUIT], len(c), MAX_TILT_DEG)
         taken_c, taken_b = np.vstack([taken_c, c]), np.r_[taken_b, size.max(1)]
         parts.append((c, size, rot, np.ones(len(c), bool), np.full(len(c), tree_id)))
         if tree_id != NEIGHBOUR:
@@ -112,13 +112,13 @@ def build_row(p: SceneParams) -> Scene:
                   np.concatenate([q[3] for q in parts]), np.concatenate([q[4] for q in parts]),
                   _random_colours(colour_rng, p.fruit.colour_hsv, p.fruit.colour_spread, len(centres)))
     meshes.append(_fruit_mesh(fruit, FruitShape(p.fruit.shape), colour_rng))
-    meshes.append(ground_mesh(p.ground_size))
+    meshes.append(ground_mesh(GROUND_SIZE))
 
     row_crowns = heights[:, None] + np.array([-1, 1])[:, None] * crown_radii[:, None]  # (T, 2, 3)
-    lo, hi = row_crowns[:, 0].min(0) - p.roi_margin, row_crowns[:, 1].max(0) + p.roi_margin
+    lo, hi = row_crowns[:, 0].min(0) - ROI_MARGIN, row_crowns[:, 1].max(0) + ROI_MARGIN
     roi = ROI(tuple(lo), tuple(hi))
     mid = np.r_[((lo + hi) / 2)[:2], p.tree.crown_centre_height]
-    half = (hi - lo) / 2 - p.roi_margin
+    half = (hi - lo) / 2 - ROI_MARGIN
     wood_segs = np.concatenate([w[0] for w in wood[: len(trunks)]])
     wood_r = np.concatenate([np.maximum(w[1], w[2]) for w in wood[: len(trunks)]])
     return Scene(Mesh.concat(meshes), fruit, roi, mid, half, wood_segs, wood_r, p, trunks=trunks)

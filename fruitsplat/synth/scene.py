@@ -22,6 +22,15 @@ MAIN_TREE, NEIGHBOUR_TREE = 0, 1
 STREAM_WOOD, STREAM_FRUIT, STREAM_LEAVES, STREAM_FALLEN, STREAM_NEIGHBOUR, STREAM_COLOUR = range(6)
 FRUIT_LAT, FRUIT_LON = 9, 14  # fruit mesh resolution
 WOOD_SIDES = 8
+FRUIT_INNER_RADIUS = 0.35  # fruit centres lie between this share of the crown radius and its surface
+LEAF_INNER_RADIUS = 0.55  # foliage is densest in the outer shell of the crown
+LEAF_SIZE_SPREAD = 0.25  # relative standard deviation of the leaf length
+MAX_TILT_DEG = 30.0  # fruit hang roughly vertically: the long axis leans at most this far from straight down
+ROI_MARGIN = 0.1  # metres added around the crown for the region of interest written to scene.json
+SUB_BRANCHES = 2  # side branches per main branch: enough wood for occlusion, few enough to keep the mesh small
+FALLEN_SPREAD = 1.3  # fallen fruit scatter within this many crown radii of the trunk
+NEIGHBOUR_DISTANCE = 5.0  # the neighbouring tree stands this many crown radii away: outside the ROI, in the views
+GROUND_SIZE = 80.0  # metres, the ground square's side: it reaches far beyond the trees into every view
 
 
 @dataclass
@@ -175,7 +184,7 @@ def _grow_wood(rng: np.random.Generator, p: SceneParams, base: np.ndarray, crown
         segs.append((start, end))
         r0s.append(t.branch_radius)
         r1s.append(t.branch_radius * 0.35)
-        for _ in range(t.sub_branches):
+        for _ in range(SUB_BRANCHES):
             f = rng.uniform(0.35, 0.75)
             s0 = start + f * (end - start)
             d2 = direction + rng.normal(0, 0.6, 3)
@@ -244,7 +253,7 @@ def _place_on_tree(rng, p: SceneParams, n: int, crown_centre, crown_radii, segs,
     k, attempts = 0, 0
     while k < n and attempts < 200 * n:
         attempts += 1
-        c = _in_crown_shell(rng, 1, crown_centre, crown_radii, fp.inner_radius)[0]
+        c = _in_crown_shell(rng, 1, crown_centre, crown_radii, FRUIT_INNER_RADIUS)[0]
         if not fits(c, bound[k]):
             continue
         centres = np.vstack([centres, c])
@@ -288,7 +297,7 @@ def _place_fallen(rng, p: SceneParams, n: int, trunk_xy: np.ndarray, crown_radiu
             rot = _frame_from_axis(rng.normal(size=3))  # lying in any direction
             # lift so the lowest point of the fruit's bounding ellipsoid touches the ground
             h = np.sqrt(((sizes[k] * rot[2]) ** 2).sum())
-            r = p.distractors.fallen_spread * crown_radius * np.sqrt(rng.random())
+            r = FALLEN_SPREAD * crown_radius * np.sqrt(rng.random())
             a = rng.uniform(0, 2 * np.pi)
             c = np.array([trunk_xy[0] + r * np.cos(a), trunk_xy[1] + r * np.sin(a), h])
             if np.hypot(*(c[:2] - trunk_xy)) < p.tree.trunk_radius + bound[k]:
@@ -317,8 +326,8 @@ def _leaf_mesh(rng, p: SceneParams, n: int, crown_centre, crown_radii, fruit_cen
     from scipy.spatial import cKDTree
 
     lp = p.leaves
-    centres = _in_crown_shell(rng, int(n * 1.3) + 10, crown_centre, crown_radii * 1.05, lp.inner_radius)
-    sizes = lp.size * np.clip(1 + lp.size_spread * rng.normal(size=len(centres)), 0.4, 2.0)
+    centres = _in_crown_shell(rng, int(n * 1.3) + 10, crown_centre, crown_radii * 1.05, LEAF_INNER_RADIUS)
+    sizes = lp.size * np.clip(1 + LEAF_SIZE_SPREAD * rng.normal(size=len(centres)), 0.4, 2.0)
     if len(fruit_centres):
         dist, idx = cKDTree(fruit_centres).query(centres)
         keep = dist > fruit_bound[idx] + 0.5 * sizes
@@ -347,7 +356,7 @@ def _tree(p: SceneParams, rngs: dict, origin: np.ndarray, n_fruit: int, n_leaves
     segs, r0s, r1s = _grow_wood(rngs[STREAM_WOOD], p, origin, crown_centre, crown_radii)
     wood = _wood_mesh(rngs[STREAM_WOOD], segs, r0s, r1s)
     centres, sizes = _place_on_tree(rngs[STREAM_FRUIT], p, n_fruit, crown_centre, crown_radii, segs, np.maximum(r0s, r1s))
-    rots = _hanging_rotations(rngs[STREAM_FRUIT], len(centres), p.fruit.max_tilt_deg)
+    rots = _hanging_rotations(rngs[STREAM_FRUIT], len(centres), MAX_TILT_DEG)
     leaves = _leaf_mesh(rngs[STREAM_LEAVES], p, n_leaves, crown_centre, crown_radii, centres, sizes.max(1))
     return wood, leaves, centres, sizes, rots, crown_centre, crown_radii, segs, np.maximum(r0s, r1s)
 
@@ -379,7 +388,7 @@ def build_scene(p: SceneParams) -> Scene:
     if p.distractors.neighbour:
         nb = _streams(p.seed, NEIGHBOUR_TREE)
         az = nb[STREAM_NEIGHBOUR].uniform(0, 2 * np.pi)
-        origin = p.distractors.neighbour_distance * float(crown_r[:2].max()) * np.array([np.cos(az), np.sin(az), 0.0])
+        origin = NEIGHBOUR_DISTANCE * float(crown_r[:2].max()) * np.array([np.cos(az), np.sin(az), 0.0])
         n_nb = int(round(p.distractors.neighbour_fruit_fraction * p.fruit.count))
         nb_wood, nb_leaves, nb_c, nb_s, nb_r, *_ = _tree(p, nb, origin, n_nb, int(p.leaves.count * 0.6))
         meshes += [nb_wood, nb_leaves]
@@ -391,8 +400,8 @@ def build_scene(p: SceneParams) -> Scene:
     fruit = Fruit(all_c, np.concatenate(parts_s), np.concatenate(parts_r), np.concatenate(on_tree),
                   np.concatenate(tree), colours)
     meshes.append(_fruit_mesh(fruit, FruitShape(p.fruit.shape), main[STREAM_COLOUR]))
-    meshes.append(ground_mesh(p.ground_size))
+    meshes.append(ground_mesh(GROUND_SIZE))
 
-    m = p.roi_margin
+    m = ROI_MARGIN
     roi = ROI(tuple(crown_c - crown_r - m), tuple(crown_c + crown_r + m))
     return Scene(Mesh.concat(meshes), fruit, roi, crown_c, crown_r, segs, seg_r, p)

@@ -28,6 +28,13 @@ from fruitsplat.cloud import Fill
 # relative slack on a cell's density bound: float32 rounding in the lookups is orders of magnitude smaller, and a
 # cell kept by the slack alone costs only its queries
 BOUND_SLACK = 1e-3
+# the heads are small: colour is mostly the grid's, the fruit head separates fruit from leaf by colour and place
+COLOR_CHANNELS = 12  # view-dependent feature grid channels (view_dependent only)
+COLOR_HIDDEN = 64  # colour MLP width (view_dependent only)
+FRUIT_CHANNELS = 4  # fruit feature grid channels
+FRUIT_HIDDEN = 32  # fruit MLP width
+OUTER_FAR = 200.0  # the farthest outer sample, in model units (ROI half-extents): far enough for the horizon
+BACKGROUND_LOGIT = -8.0  # the fruit logit of what lies beyond every sample: the world outside is never fruit
 
 
 def sample_offsets(rays: int, k: int, randomise: bool, generator: torch.Generator | None,
@@ -57,26 +64,26 @@ class NerfField(nn.Module, Field):
         self.cell = float((box_hi - box_lo).max()) / cfg.density_res
         sigma0 = -math.log(1 - cfg.init_alpha) / self.sample_step
         self.density_shift = math.log(math.expm1(sigma0 * self.cell))
-        self.density = DenseGrid(cfg.density_res, 1, kernel=cfg.grid_kernel)
-        self.base_rgb = DenseGrid(cfg.color_res, 3, kernel=cfg.grid_kernel)  # colour logits, view-independent
+        self.density = DenseGrid(cfg.density_res, 1, kernel=cfg.kernel.value)
+        self.base_rgb = DenseGrid(cfg.color_res, 3, kernel=cfg.kernel.value)  # colour logits, view-independent
         # optional view-dependent residual: a feature grid + MLP (off on CPU: the MLP dominates a step's cost
         # and diffuse scenes such as trees gain little from it)
-        self.feat_channels = cfg.color_channels if cfg.view_dependent else 0
+        self.feat_channels = COLOR_CHANNELS if cfg.view_dependent else 0
         if cfg.view_dependent:
-            self.color = DenseGrid(cfg.color_res, cfg.color_channels, kernel=cfg.grid_kernel)
-            self.color_mlp = nn.Sequential(nn.Linear(cfg.color_channels + 3, cfg.hidden), nn.ReLU(),
-                                           nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 3))
-        self.fruit = DenseGrid(cfg.fruit_res, cfg.fruit_channels, kernel=cfg.grid_kernel)
-        self.fruit_mlp = nn.Sequential(nn.Linear(cfg.fruit_channels + 3 + self.feat_channels, cfg.fruit_hidden), nn.ReLU(),
-                                       nn.Linear(cfg.fruit_hidden, 1))
+            self.color = DenseGrid(cfg.color_res, COLOR_CHANNELS, kernel=cfg.kernel.value)
+            self.color_mlp = nn.Sequential(nn.Linear(COLOR_CHANNELS + 3, COLOR_HIDDEN), nn.ReLU(),
+                                           nn.Linear(COLOR_HIDDEN, COLOR_HIDDEN), nn.ReLU(), nn.Linear(COLOR_HIDDEN, 3))
+        self.fruit = DenseGrid(cfg.fruit_res, FRUIT_CHANNELS, kernel=cfg.kernel.value)
+        self.fruit_mlp = nn.Sequential(nn.Linear(FRUIT_CHANNELS + 3 + self.feat_channels, FRUIT_HIDDEN), nn.ReLU(),
+                                       nn.Linear(FRUIT_HIDDEN, 1))
         # The world outside the box (ground, neighbouring trees) lives on coarse grids over a contracted
         # space: box coordinates x in [-1, 1]³ stay, farther points map into the shell 1 < |c|∞ < 2
         # (c = (2 - 1/|x|∞) x/|x|∞), so the whole ground fits in outer_res³ cells. Its density is per
         # contracted length, so every outer cell starts equally transparent.
         self.outer_cell = 4.0 / cfg.outer_res if cfg.outer_res else 0.0
         if cfg.outer_res:
-            self.outer_density = DenseGrid(cfg.outer_res, 1, kernel=cfg.grid_kernel)
-            self.outer_rgb = DenseGrid(cfg.outer_res, 3, kernel=cfg.grid_kernel)
+            self.outer_density = DenseGrid(cfg.outer_res, 1, kernel=cfg.kernel.value)
+            self.outer_rgb = DenseGrid(cfg.outer_res, 3, kernel=cfg.kernel.value)
             self.outer_shift = math.log(math.expm1(-math.log(1 - cfg.init_alpha)))
         # What is left (the sky) is a colour per view direction. A small MLP: with enough capacity it could
         # paint a blurred tree onto the sky from 100 viewpoints instead of growing density.
@@ -222,14 +229,14 @@ class NerfField(nn.Module, Field):
     def outer_samples(self, origins: torch.Tensor, dirs: torch.Tensor, far: torch.Tensor, hit: torch.Tensor,
                       randomise: bool, generator: torch.Generator | None) -> tuple[torch.Tensor, ...]:
         """cfg.outer_samples stratified samples per ray (R rays) beyond the box exit, or from the camera where
-        the ray misses the box, out to cfg.outer_far. Spaced evenly in u = t (t < 1) and 2 - 1/t (t >= 1),
+        the ray misses the box, out to OUTER_FAR. Spaced evenly in u = t (t < 1) and 2 - 1/t (t >= 1),
         t in box half-extents, i.e. linearly near the camera and in disparity far away, so the contracted
         space is sampled about evenly. -> contracted points (R, K, 3), contracted lengths (R, K), distances (R, K)."""
         k = self.cfg.outer_samples
         half = float((self.box_hi - self.box_lo).max()) / 2
         t0 = torch.where(hit, far, torch.zeros_like(far)) / half
         u0 = torch.where(t0 < 1, t0, 2 - 1 / t0.clamp_min(1))
-        u1 = torch.full_like(u0, 2 - half / self.cfg.outer_far).maximum(u0 + 1e-6)
+        u1 = torch.full_like(u0, 2 - half / OUTER_FAR).maximum(u0 + 1e-6)
         edges = u0[:, None] + (u1 - u0)[:, None] * torch.linspace(0, 1, k + 1, device=origins.device)[None]
         offsets = sample_offsets(len(origins), k, randomise, generator, origins.device)
         u = edges[:, :-1] + (edges[:, 1:] - edges[:, :-1]) * offsets
@@ -310,7 +317,7 @@ class NerfField(nn.Module, Field):
         rgb = rgb + (1 - acc_all)[:, None] * background
         w_d, acc_d = weights.detach(), acc.detach()
         # everything outside the box (outer shell and sky) is never fruit
-        fruit_logit = (w_d * logit_pts).sum(1) + (1 - acc_d) * cfg.background_logit
+        fruit_logit = (w_d * logit_pts).sum(1) + (1 - acc_d) * BACKGROUND_LOGIT
         fruit_prob = (w_d * torch.sigmoid(logit_pts)).sum(1)  # empty space renders "no fruit"
         # O(N) distortion loss (Mip-NeRF 360) on normalised ray positions
         mid = frac

@@ -44,7 +44,7 @@ class _KernelLookup(torch.autograd.Function):
 
 class DenseGrid(nn.Module):
     def __init__(self, res: int, channels: int, init: float = 0.0, kernel: str = "auto"):
-        """kernel (backend.grid_kernel): "auto" = the compiled lookup on float32 CPU tensors where a compiler builds
+        """kernel (backend.kernel): "auto" = the compiled lookup on float32 CPU tensors where a compiler builds
         it, "torch" = always the gather below (the reference), "c" = the compiled lookup or an error."""
         super().__init__()
         self.res, self.channels, self.kernel = res, channels, kernel
@@ -53,7 +53,7 @@ class DenseGrid(nn.Module):
     def _lib(self, points: torch.Tensor):
         usable = (self.table.device.type == "cpu" and self.table.dtype == torch.float32
                   and points.dtype == torch.float32 and not points.requires_grad)
-        return kernels.pick(self.kernel, usable, "grid", GRID_SIGNATURES, "backend.grid_kernel")
+        return kernels.pick(self.kernel, usable, "grid", GRID_SIGNATURES, "backend.kernel")
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """points (M, 3) in [-1, 1] (grid corners at ±1) -> (M, C)."""

@@ -29,6 +29,11 @@ from fruitsplat.frames import Similarity
 
 log = logging.getLogger(__name__)
 
+SFM_INIT_DILATE = 1  # grid vertices within this many cells of an SfM point start solid with it: a point is on a surface
+# when the fog condenses, vertices under this multiple of the fog's start alpha are emptied: they never grew
+FOG_CONDENSE_RATIO = 2.0
+TV_EVERY = 4  # steps between total-variation terms: the density grid's TV costs a pass over the whole grid
+
 
 def fog_start_reason(capture: Capture) -> str:
     """Why the NeRF starts from fog, in words: how many of the capture's SfM points lie in its ROI."""
@@ -81,7 +86,7 @@ class NerfBackend(Backend):
         self._new_field(capture.roi.transformed(to_model))
         if seeded:
             pts = torch.from_numpy(to_model.apply_points(capture.points)).float()
-            self.nerf.seed_density(pts, cfg.sfm_init_alpha, cfg.sfm_init_dilate)
+            self.nerf.seed_density(pts, cfg.sfm_init_alpha, SFM_INIT_DILATE)
         if cfg.mask_init_share > 0 and cfg.sfm_init_alpha > 0 and capture.masks is not None:
             model_cap = capture.transformed(to_model)
             self.nerf.seed_density(self._fruit_vertices(model_cap), cfg.sfm_init_alpha, cfg.mask_init_dilate,
@@ -138,7 +143,7 @@ class NerfBackend(Backend):
         cfg, f = self.cfg, self.nerf
         fog = self.fog_empty_alpha is not None and cfg.fog_condense_at > 0
         if fog and step == int(cfg.fog_condense_at * cfg.steps):
-            kept = f.condense_fog(cfg.fog_condense_ratio * cfg.init_alpha, self.fog_empty_alpha)
+            kept = f.condense_fog(FOG_CONDENSE_RATIO * cfg.init_alpha, self.fog_empty_alpha)
             log.info("nerf: the fog start condensed at step %d: %.1f %% of the density vertices kept", step,
                      100 * kept / len(f.density.table))
         if step >= cfg.occupancy_warmup and (step - cfg.occupancy_warmup) % cfg.occupancy_every == 0:
@@ -157,7 +162,7 @@ class NerfBackend(Backend):
                 m = self.targets[idx].to(self.device)
                 loss = loss + cfg.fruit_weight * F.binary_cross_entropy_with_logits(out["fruit_logit"], m)
             loss = loss + cfg.distortion_weight * out["distortion"].mean()
-            if cfg.tv_weight > 0 and step % cfg.tv_every == 0:
+            if cfg.tv_weight > 0 and step % TV_EVERY == 0:
                 loss = loss + cfg.tv_weight * f.density.total_variation()
         t2 = time.perf_counter()
         with record_function("fs/backward"):

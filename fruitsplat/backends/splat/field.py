@@ -30,6 +30,9 @@ from fruitsplat.capture import ROI
 
 @dataclass
 class FieldSettings:
+    """How the field query finds and weighs a point's Gaussians: constants, not config, since the lookup grids
+    change only how fast a query runs, never its values (tests/test_review_holes.py); `kernel` is backend.kernel."""
+
     cutoff: float = 3.0  # standard deviations beyond which a Gaussian contributes nothing
     alpha_min: float = 1.0 / 255.0  # ... nor where o·exp(−½d²) is below this (the rasterizer's limit)
     alpha_max: float = 0.99
@@ -133,7 +136,7 @@ class SplatField(Field):
 
     def _lib(self):
         return kernels.pick(self.settings.kernel, self.means.device.type == "cpu", "field", FIELD_SIGNATURES,
-                            "backend.query_kernel")
+                            "backend.kernel")
 
     def _packed(self, name, levels: list["_Level"]) -> "_PackedLevels":
         """`levels` as the kernel reads them, built once per level list."""

@@ -103,6 +103,8 @@ class Gaussians:
         return state
 
 
+INIT_OPACITY = 0.1  # gsplat's starting opacity: faint enough for every Gaussian to get gradient from behind it
+INIT_SCALE_NEIGHBOURS = 3  # a new Gaussian's scale is its mean distance to this many nearest neighbours (gsplat's)
 LONE_SCALE = 0.01  # model units: the scale of a Gaussian that has no neighbour to take its spacing from
 FRUIT_LOGIT_START = -2.0  # sigmoid 0.12: every Gaussian starts as "probably not fruit", the masks say otherwise
 FRUIT_LOGIT_NOISE = 0.1  # ... give or take a little, so identical starts do not stay identical
@@ -114,7 +116,7 @@ def init_gaussians(points: np.ndarray, colours: np.ndarray, sh_degree: int, cfg:
                    generator: torch.Generator) -> Gaussians:
     """Isotropic Gaussians at points (N, 3) with colours (N, 3) in [0, 1]; scale from neighbour spacing."""
     n = len(points)
-    k = min(cfg.scale_neighbours, n - 1)
+    k = min(INIT_SCALE_NEIGHBOURS, n - 1)
     if k >= 1:
         dist, _ = cKDTree(points).query(points, k=k + 1)
         spacing = np.maximum(dist[:, 1:].mean(1), 1e-7)
@@ -122,7 +124,7 @@ def init_gaussians(points: np.ndarray, colours: np.ndarray, sh_degree: int, cfg:
         spacing = np.full(n, LONE_SCALE)
     quats = torch.zeros(n, 4)
     quats[:, 0] = 1
-    logit = math.log(cfg.opacity / (1 - cfg.opacity))
+    logit = math.log(INIT_OPACITY / (1 - INIT_OPACITY))
     return Gaussians({
         "means": torch.from_numpy(points).float(),
         "quats": quats,

@@ -45,7 +45,8 @@ class Camera:
 
 @dataclass
 class RasterSettings:
-    """Numerical limits of the rasterizer (conf/backend/splat*.yaml: backend.raster)."""
+    """Numerical limits of the rasterizer. They are constants, not config: no capture needs them changed, and the
+    compositing kernel's scratch is sized for these block sides; tests pass their own to reach edge cases."""
 
     block: int = 4  # pixels per block side
     low_pass: float = 0.3  # pixels², added to every 2D covariance (EWA anti-aliasing)
@@ -55,9 +56,8 @@ class RasterSettings:
     t_min: float = 1e-4  # a pixel stops compositing once its transmittance is below this
     fov_clamp: float = 1.3  # x/z, y/z are clamped to this multiple of the half field of view in the Jacobian
     depth_stage: int = 32  # pass 1 walks each block's rows in stages of this many, then doubling
-    # binning and compositing on CPU tensors: "auto" = the compiled kernel (kernels/composite.c) where a C compiler
-    # builds it, else the pure-torch path; "torch" = always the pure-torch path (the reference the kernel is tested
-    # against); "c" = the kernel or an error
+    # binning and compositing on CPU tensors (backend.kernel): "auto" = kernels/composite.c where a C compiler builds
+    # it, else the pure-torch path; "torch" = the pure-torch reference the kernel is tested against; "c" = the kernel
     kernel: str = "auto"
 
 
@@ -423,7 +423,7 @@ def composite_kernel():
 def _composite_kernel(settings: RasterSettings, features: torch.Tensor):
     """The compiled kernel when `settings.kernel` asks for it and the features are on the CPU, else None."""
     return kernels.pick(settings.kernel, features.device.type == "cpu", "composite", COMPOSITE_SIGNATURES,
-                        "backend.raster.kernel")
+                        "backend.kernel")
 
 
 def rasterize(proj: Projected, features: torch.Tensor, cam: Camera, settings: RasterSettings, n_geom: int,

@@ -27,7 +27,7 @@ from fruitsplat.backends.relevance import fruit_model_radius, fruit_relevance, f
 from fruitsplat.backends.splat.config import SplatConfig
 from fruitsplat.backends.splat.field import FieldSettings, SplatField
 from fruitsplat.backends.splat.gaussians import Densifier, Gaussians, init_gaussians, sphere_points
-from fruitsplat.backends.splat.rasterize import Camera, project, rasterize
+from fruitsplat.backends.splat.rasterize import Camera, RasterSettings, project, rasterize
 from fruitsplat.backends.splat.sh import sh_to_rgb
 from fruitsplat.capture import ROI, Cameras, Capture
 from fruitsplat.frames import Similarity
@@ -35,6 +35,9 @@ from fruitsplat.io.images import write_bytes_atomic
 
 
 SCENE_SCALE_MARGIN = 1.1  # gsplat's: the cameras' spread a little enlarged
+BACKGROUND_RADIUS = 3.0  # the sky sphere's radius, in multiples of the farthest camera's distance from the ROI centre
+SH_EVERY = 1000  # one more spherical-harmonics degree every this many steps, up to backend.sh_degree (3DGS's)
+SSIM_WINDOW = 11  # pixels: the standard SSIM window
 PROB_EPS = 1e-5  # rendered fruit probabilities are kept this far from 0 and 1, where BCE's gradient is infinite
 
 
@@ -103,7 +106,7 @@ class SplatBackend(Backend):
             inner = lo + rng.random((c.n_box, 3)) * (hi - lo)
         inner = np.concatenate([inner, self._fruit_seeds(cap, inner)])
         far = np.linalg.norm(cap.cameras.centres - cap.roi.centre, axis=1).max()
-        shell = sphere_points(c.n_background, cap.roi.centre, c.background_radius * far, rng) if c.n_background else np.zeros((0, 3))
+        shell = sphere_points(c.n_background, cap.roi.centre, BACKGROUND_RADIUS * far, rng) if c.n_background else np.zeros((0, 3))
         points = np.concatenate([inner, shell])
         g = init_gaussians(points, initial_colours(points, cap, c.colour_views, rng), self.cfg.sh_degree, c, generator)
         self.gaussians = self._to_device(g)
@@ -153,11 +156,16 @@ class SplatBackend(Backend):
         return Gaussians({k: v.detach().to(self.device) for k, v in g.params.items()})
 
     # --- rendering ---------------------------------------------------------------------------------
+    @property
+    def raster(self) -> RasterSettings:
+        """The rasterizer's limits (named constants) with this config's kernel switch."""
+        return RasterSettings(kernel=self.cfg.kernel.value)
+
     def _render(self, cam: Camera, sh_degree: int, background: torch.Tensor, with_depth: bool = True):
         """-> (rgb (H, W, 3), fruit (H, W), depth (H, W) model units or None, alpha (H, W), Projected)."""
         g = self.gaussians
         with record_function("fs/project"):
-            proj = project(g.means, g.params["quats"], g.scales, g.opacities, cam, self.cfg.raster)
+            proj = project(g.means, g.params["quats"], g.scales, g.opacities, cam, self.raster)
         centre = -cam.R.T @ cam.t
         sh = g.sh.index_select(0, proj.ids)
         dirs = None
@@ -168,12 +176,12 @@ class SplatBackend(Backend):
         parts = [rgb, fruit[:, None]] + ([proj.depths.detach()[:, None]] if with_depth else [])
         feats = torch.cat(parts, 1)
         bg = torch.cat([background, torch.zeros(feats.shape[1] - 3, device=self.device)])  # no fruit, no depth
-        img, alpha = rasterize(proj, feats, cam, self.cfg.raster, n_geom=3, background=bg)
+        img, alpha = rasterize(proj, feats, cam, self.raster, n_geom=3, background=bg)
         depth = img[..., 4] / alpha.detach().clamp_min(1e-6) if with_depth else None
         return img[..., :3], img[..., 3], depth, alpha, proj
 
     def _active_sh(self, step: int) -> int:
-        return min(self.cfg.sh_degree, step // max(self.cfg.sh_every, 1))
+        return min(self.cfg.sh_degree, step // SH_EVERY)
 
     @torch.no_grad()
     def render(self, cameras: Cameras, i: int, world: bool = True) -> dict[str, np.ndarray]:
@@ -203,7 +211,7 @@ class SplatBackend(Backend):
         proj.means2d.retain_grad()
         with record_function("fs/loss"):
             l1 = (rgb - target).abs().mean()
-            d_ssim = 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], cfg.ssim_window).mean()
+            d_ssim = 1 - ssim(rgb.permute(2, 0, 1)[None], target.permute(2, 0, 1)[None], SSIM_WINDOW).mean()
             loss = (1 - cfg.ssim_weight) * l1 + cfg.ssim_weight * d_ssim
             if masks is not None:
                 m = masks[i, y0 : y0 + h, x0 : x0 + w].to(self.device)
@@ -243,11 +251,7 @@ class SplatBackend(Backend):
         """The Gaussians as a Field over `bounds` (model frame)."""
         g = self.gaussians
         rgb = sh_to_rgb(g.sh.detach(), None, 0)
-        c = self.cfg
-        settings = FieldSettings(cutoff=c.query_cutoff, alpha_min=c.raster.alpha_min, alpha_max=c.raster.alpha_max,
-                                 chunk_pairs=c.query_chunk, max_cells=c.query_max_cells,
-                                 level_factor=c.query_level_factor, cell_scale=c.query_cell_scale,
-                                 kernel=c.query_kernel)
+        settings = FieldSettings(kernel=self.cfg.kernel.value)
         return SplatField(g.means.detach(), g.params["quats"].detach(), g.scales.detach(), g.opacities.detach(),
                           g.fruit_prob.detach(), rgb, bounds, settings)
 
