@@ -24,14 +24,14 @@ def summarize(capture: Capture) -> str:
     lo, hi = capture.roi.lo, capture.roi.hi
     coverage = capture.mask_coverage()
     lines = [
-        f"dataset      {capture.source.get('path')} ({capture.source.get('format')})",
+        f"dataset      {capture.source.path} ({capture.source.format})",
         f"views        {len(capture)} at {capture.width}x{capture.height} px",
         f"focal        {capture.cameras.fx.mean():.1f} px (mean fx)",
         "masks        " + ("none" if coverage is None else f"{100 * coverage:.2f}% fruit pixels (mean over views)"),
         f"roi          [{lo[0]:.3g}, {lo[1]:.3g}, {lo[2]:.3g}] .. [{hi[0]:.3g}, {hi[1]:.3g}, {hi[2]:.3g}]"
-        f" (from {capture.source.get('roi', 'estimate')})",
+        f" (from {capture.source.roi or 'estimate'})",
     ]
-    frame = capture.source.get("frame")
+    frame = capture.source.frame
     if frame is not None:
         angle = frame["ground_angle_deg"]
         lines.append(f"frame        canonical: z up from the {frame['up_from']}"

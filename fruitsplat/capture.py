@@ -192,6 +192,24 @@ class Truth:
 
 
 @dataclass
+class Source:
+    """Where a capture came from and what loading it found, for the stages after it and the run's records."""
+
+    path: str = ""  # the dataset folder
+    format: str = ""  # nerfstudio | colmap | synthetic
+    model: str | None = None  # colmap: the model folder read
+    # nerfstudio's (3, 4) transform from the original COLMAP frame to the input frame, and its scale
+    applied_transform: list | None = None
+    applied_scale: float | None = None
+    image_geometry: dict = field(default_factory=dict)  # per image name: the working size and intrinsics it was read at
+    roi: str | None = None  # where a given ROI came from: data.roi | scene.json | row.json (None: found from the views)
+    scene: dict | None = None  # scene.json, when the dataset has one
+    frame: dict | None = None  # the canonical frame found (orient.Orientation.summary() and roi_floor); None: input
+    roi_moved: dict = field(default_factory=dict)  # ROI faces moved out to counted fruit: face -> fruit at it
+    row: dict | None = None  # a tree's job of fruitsplat-row: {"layout": row.json, "tree": id}
+
+
+@dataclass
 class Capture:
     """Posed images with fruit masks: what every backend trains on."""
 
@@ -205,7 +223,7 @@ class Capture:
     points: np.ndarray | None = None  # (P, 3) sparse SfM points, if any
     # Maps this capture's world frame to the input's world frame (identity unless normalised).
     to_input: Similarity = field(default_factory=Similarity)
-    source: dict = field(default_factory=dict)  # where it came from: path, format, applied_transform, ...
+    source: Source = field(default_factory=Source)  # where it came from and what loading it found
 
     def __post_init__(self) -> None:
         n, h, w = self.images.shape[:3]

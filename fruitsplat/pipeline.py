@@ -290,10 +290,10 @@ def roi_to_fruit(capture: Capture, conf, backend, count: CountResult, size: Frui
     from fruitsplat.orient import grow_to_fruit
 
     frame = getattr(conf.data, "frame", None)
-    if "roi" in capture.source or frame is None or not frame.roi_follows_fruit or not len(count.centres):
+    if capture.source.roi is not None or frame is None or not frame.roi_follows_fruit or not len(count.centres):
         return capture
     room = backend.modelled_roi(capture.roi)
-    floor = (capture.source.get("frame") or {}).get("roi_floor")
+    floor = (capture.source.frame or {}).get("roi_floor")
     bottom = capture.roi.lo[2] if floor is None else min(capture.roi.lo[2], max(room.lo[2], floor))
     room = ROI((room.lo[0], room.lo[1], bottom), room.hi)
     roi, moved = grow_to_fruit(capture.roi, count.centres, size.radius, room)
@@ -303,7 +303,7 @@ def roi_to_fruit(capture: Capture, conf, backend, count: CountResult, size: Frui
     warnings.warn(f"roi: counted fruit press against faces of the ROI found from the views, so the crown goes on "
                   f"past them; moved them out to the box the fit modelled: {faces} (fruit pressing on each). "
                   "data.frame.roi_follows_fruit=false keeps the ROI as found", stacklevel=2)
-    return replace(capture, roi=roi, source={**capture.source, "roi_moved": moved})
+    return replace(capture, roi=roi, source=replace(capture.source, roi_moved=moved))
 
 
 def warn_fruit_at_moved_faces(capture: Capture, count: CountResult, size: FruitSize) -> None:
@@ -312,7 +312,7 @@ def warn_fruit_at_moved_faces(capture: Capture, count: CountResult, size: FruitS
     from fruitsplat.orient import pressed_faces
 
     still = {f: n for f, n in pressed_faces(capture.roi, count.centres, size.radius).items()
-             if f in capture.source.get("roi_moved", {})}
+             if f in capture.source.roi_moved}
     if still:
         faces = ", ".join(f"{face} ({n})" for face, n in still.items())
         warnings.warn(f"roi: counted fruit press against the faces of the box the fit modelled too: {faces}; the "
@@ -361,7 +361,7 @@ def instance_views(capture: Capture, count) -> InstanceViews | None:
     if labels is not None:
         return InstanceViews(capture.cameras, labels)
     if source == InstanceSource.files:
-        raise ConfigError(f"count.instances=files: {capture.source.get('path') or 'the dataset'} names no "
+        raise ConfigError(f"count.instances=files: {capture.source.path or 'the dataset'} names no "
                           "instance map (transforms.json frames' instance_path) for some view; expected one "
                           "16-bit PNG of fruit instance ids per image (0: no fruit), or count.instances=auto")
     if capture.masks is None:
@@ -517,8 +517,8 @@ def metrics_record(result: RunResult, conf) -> dict:
         "versions": versions(),
         "warnings": result.warnings,
         # metrics' lengths (gates, match distances) are in the working frame; `to_output` maps it to the files'
-        "frame": {"working": "canonical" if result.capture.source.get("frame") else "input",
-                  "orientation": result.capture.source.get("frame"),
+        "frame": {"working": "canonical" if result.capture.source.frame else "input",
+                  "orientation": result.capture.source.frame,
                   "units": "metres" if result.size and result.size.metres_per_unit else "input",
                   "to_output": output_frame(result.capture, result.size).matrix().tolist() if result.size else None,
                   "roi": result.capture.roi.to_list()},  # working frame, [xmin, ymin, zmin, xmax, ymax, zmax]

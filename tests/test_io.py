@@ -39,7 +39,7 @@ def in_input_frame(cap: Capture) -> Capture:
 def test_round_trip_is_lossless(dataset):
     cap, root = dataset
     loaded = read_nerfstudio(root)
-    assert loaded.source["frame"]["up_from"] in ("ground", "cameras")  # no ROI given: the canonical frame
+    assert loaded.source.frame["up_from"] in ("ground", "cameras")  # no ROI given: the canonical frame
     back = in_input_frame(loaded)
     assert back.names == cap.names
     np.testing.assert_allclose(back.cameras.c2w, cap.cameras.c2w, atol=1e-12)
@@ -55,8 +55,8 @@ def test_round_trip_per_frame_intrinsics_and_applied_transform(tmp_path):
     cap = quantised(small_capture(n_views=4))
     cap.cameras.fx = cap.cameras.fx * np.array([1.0, 1.1, 0.9, 1.05])
     applied = [[0.0, 1.0, 0.0, 0.5], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, -2.0]]
-    cap.source["applied_transform"] = applied
-    cap.source["applied_scale"] = 0.5
+    cap.source.applied_transform = applied
+    cap.source.applied_scale = 0.5
     write_nerfstudio(cap, tmp_path / "ds")
     meta = json.loads((tmp_path / "ds" / "transforms.json").read_text())
     assert "fl_x" in meta["frames"][0] and "fl_x" not in meta

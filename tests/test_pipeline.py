@@ -289,12 +289,13 @@ def test_an_roi_found_from_the_views_grows_where_fruit_press_on_it_but_a_given_o
     from types import SimpleNamespace
 
     from fruitsplat.backends.nerf import NerfBackend
+    from fruitsplat.capture import Source
     from fruitsplat.orient import FrameOptions
     from fruitsplat.pipeline import roi_to_fruit, warn_fruit_at_moved_faces
     from fruitsplat.size import FruitSize
     from scenes import small_capture
 
-    found = replace(small_capture(), source={"frame": {"roi_floor": -0.2}})  # ROI (-1, -1, 0) .. (1, 1, 1.5)
+    found = replace(small_capture(), source=Source(frame={"roi_floor": -0.2}))  # ROI (-1, -1, 0) .. (1, 1, 1.5)
     conf = SimpleNamespace(data=SimpleNamespace(frame=FrameOptions()))
     backend = NerfBackend()
     count = SimpleNamespace(centres=np.array([[0.0, 0.0, 1.45], [0.2, 0.0, 0.05], [0.0, 0.0, 0.7]]))
@@ -302,13 +303,13 @@ def test_an_roi_found_from_the_views_grows_where_fruit_press_on_it_but_a_given_o
     with pytest.warns(UserWarning, match=r"zmin \(1\), zmax \(1\)"):
         grown = roi_to_fruit(found, conf, backend, count, size)
     assert grown.roi.to_list() == pytest.approx([-1, -1, -0.2, 1, 1, 1.65])
-    assert grown.source["roi_moved"] == {"zmin": 1, "zmax": 1}
+    assert grown.source.roi_moved == {"zmin": 1, "zmax": 1}
     with pytest.warns(UserWarning, match=r"zmax \(1\).*set data.roi"):  # fruit at the modelled box's face too
         warn_fruit_at_moved_faces(grown, SimpleNamespace(centres=np.array([[0.0, 0.0, 1.6]])), size)
     with pytest.warns(UserWarning):
-        no_ground = roi_to_fruit(replace(found, source={"frame": {"roi_floor": None}}), conf, backend, count, size)
+        no_ground = roi_to_fruit(replace(found, source=Source(frame={"roi_floor": None})), conf, backend, count, size)
     assert no_ground.roi.to_list() == pytest.approx([-1, -1, 0, 1, 1, 1.65])
-    given = replace(found, source={"roi": "scene.json"})
+    given = replace(found, source=Source(roi="scene.json"))
     assert roi_to_fruit(given, conf, backend, count, size) is given
     off = SimpleNamespace(data=SimpleNamespace(frame=FrameOptions(roi_follows_fruit=False)))
     assert roi_to_fruit(found, off, backend, count, size) is found

@@ -703,7 +703,7 @@ def test_instance_maps_of_distorted_photos_are_undistorted_like_the_photos(tmp_p
     (root / "transforms.json").write_text(json.dumps(meta))
     loaded = read_nerfstudio(root)
     expected, _ = __import__("fruitsplat.io.images", fromlist=["undistort"]).undistort(
-        ids, np.asarray(loaded.source["image_geometry"][loaded.names[0]]["K"]), {"k1": -0.2}, "OPENCV",
+        ids, np.asarray(loaded.source.image_geometry[loaded.names[0]]["K"]), {"k1": -0.2}, "OPENCV",
         cv2.INTER_NEAREST)
     maps = read_instance_maps(loaded)
     assert (maps[0] != ids).any(), "the band did not move: the test's distortion is too weak"

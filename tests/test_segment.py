@@ -26,7 +26,7 @@ def synthetic(root, preset="apple", seed=0):
     conf = compose("synth", [f"scene={preset}", f"scene.seed={seed}", "out=unused", *SMALL])
     generate(conf.scene, conf.cameras, conf.render, root, progress=False)
     cap = read_nerfstudio(root)
-    cap.source["format"] = "synthetic"
+    cap.source.format = "synthetic"
     return cap
 
 
@@ -97,7 +97,7 @@ def test_files_reads_a_mask_folder_and_names_missing_masks(apple, tmp_path):
 
 def test_gt_needs_a_synthetic_scene(apple):
     assert segment_capture(apple, GtSegmentConfig()).masks is apple.masks
-    real = replace(apple, source={**apple.source, "format": "nerfstudio"})
+    real = replace(apple, source=replace(apple.source, format="nerfstudio"))
     with pytest.raises(ConfigError, match="segment=gt"):
         segment_capture(real, GtSegmentConfig())
 

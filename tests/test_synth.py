@@ -52,7 +52,7 @@ def test_dataset_loads_with_all_views_masks_and_truth(small):
     assert cap.images.shape[1:] == (96, 96, 3)
     assert cap.truth is not None and int((cap.truth.on_tree & cap.truth.in_roi).sum()) == 40 == report.n_fruit_truth
     assert cap.fruit.name == "apple" and cap.fruit.radius == pytest.approx(0.04)
-    assert cap.source["roi"] == "scene.json"
+    assert cap.source.roi == "scene.json"
     assert (root / "contact_sheet.png").is_file()
     assert not list(root.parent.glob(".apple.tmp-*"))
 

@@ -121,5 +121,5 @@ def _read_synthetic(data, scene, cameras, render, mask_dir, names=None) -> Captu
     if scene is None or cameras is None or render is None:
         raise DatasetError("data.kind=synthetic needs the scene, cameras and render configs")
     capture = read_nerfstudio(cached(scene, cameras, render, data.cache_dir), data, mask_dir=mask_dir, names=names)
-    capture.source["format"] = "synthetic"
+    capture.source.format = "synthetic"
     return capture

@@ -103,7 +103,7 @@ def read_colmap(folder: str | Path, options: LoadOptions | None = None, mask_dir
     points = sparse_points(rec)
     capture = read_nerfstudio(root, options, meta=transforms_from_reconstruction(rec, model_dir),
                               points=points if len(points) else None, mask_dir=mask_dir, names=names)
-    capture.source.update(format="colmap", model=str(model_dir))
+    capture.source.format, capture.source.model = "colmap", str(model_dir)
     return capture
 
 

@@ -12,14 +12,14 @@ import json
 import os
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, List, Optional, Sequence
 
 import cv2
 import numpy as np
 
-from fruitsplat.capture import (ROI, Cameras, Capture, FruitSpec, Truth, estimate_roi, nearest_point_to_axes,
+from fruitsplat.capture import (ROI, Cameras, Capture, FruitSpec, Source, Truth, estimate_roi, nearest_point_to_axes,
                                 resize_area)
 from fruitsplat.deps import open3d as _open3d
 from fruitsplat.domains import at_least, finite, knob, long_side, roi_box
@@ -150,7 +150,7 @@ def _downscaled_folder(root: Path, rel: str, factor: int) -> Path:
 def dataset_frames(capture: Capture) -> tuple[Path, dict[str, Any], dict[str, dict]]:
     """The capture's dataset folder, its transforms.json ({} where it has none) and that file's frames by image
     name (`Capture.names`): where per-view extras such as depth and instance maps are named."""
-    root = Path(capture.source.get("path") or "")
+    root = Path(capture.source.path)
     meta = load_json(root / TRANSFORMS) if (root / TRANSFORMS).is_file() else {}
     return root, meta, {frame_name(f["file_path"]): f for f in meta.get("frames", []) if "file_path" in f}
 
@@ -162,7 +162,7 @@ def read_instance_maps(capture: Capture) -> np.ndarray | None:
     root, _, frames = dataset_frames(capture)
     if any("instance_path" not in frames.get(name, {}) for name in capture.names):
         return None
-    geometries = capture.source.get("image_geometry") or {}
+    geometries = capture.source.image_geometry
     out = np.empty((len(capture), capture.height, capture.width), np.int32)
     for k, name in enumerate(capture.names):
         ids = _imread(dataset_file(root, frames[name]["instance_path"], f"{root / TRANSFORMS} ({name})",
@@ -376,13 +376,8 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         roi=ROI((0, 0, 0), (1, 1, 1)),  # placeholder, set below once points and scene files are read
         masks=masks,
         points=points if points is not None else _read_points(root, meta),
-        source={
-            "path": str(root),
-            "format": "nerfstudio",
-            "applied_transform": meta.get("applied_transform"),
-            "applied_scale": meta.get("applied_scale"),
-            "image_geometry": geometries,
-        },
+        source=Source(path=str(root), format="nerfstudio", applied_transform=meta.get("applied_transform"),
+                      applied_scale=meta.get("applied_scale"), image_geometry=geometries),
     )
     _attach_scene_files(capture, root)
     if opts.roi is not None:
@@ -390,8 +385,8 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
             capture.roi = ROI.from_list(list(opts.roi))
         except ValueError as e:
             raise DatasetError(f"data.roi: {e}") from None
-        capture.source["roi"] = "data.roi"
-    if capture.source.get("roi") is not None:
+        capture.source.roi = "data.roi"
+    if capture.source.roi is not None:
         warn_if_roi_misses_the_look_at(capture)
     return place_capture(capture, opts.frame)
 
@@ -431,7 +426,7 @@ def warn_if_roi_misses_the_look_at(capture: Capture) -> None:
     look = nearest_point_to_axes(capture.cameras)
     if np.all(np.isfinite(look)) and not capture.roi.contains(look[None])[0]:
         lo, hi = np.round(capture.roi.lo, 3).tolist(), np.round(capture.roi.hi, 3).tolist()
-        warnings.warn(f"the ROI ({capture.source['roi']}: {lo} .. {hi}) does not contain the point the cameras look "
+        warnings.warn(f"the ROI ({capture.source.roi}: {lo} .. {hi}) does not contain the point the cameras look "
                       f"at, {np.round(look, 3).tolist()}; is it in the cameras' frame and units?", stacklevel=2)
 
 
@@ -466,7 +461,7 @@ def _working_long_side(root: Path, frames: list, meta: dict, opts: LoadOptions, 
 def place_capture(capture: Capture, frame: FrameOptions) -> Capture:
     """The capture in its working frame with its ROI: the canonical frame (z up, the tree at the origin) unless the
     dataset gives an ROI (data.roi or scene.json: axis-aligned in the input frame) or data.frame.mode=input."""
-    given = "roi" in capture.source
+    given = capture.source.roi is not None
     try:
         mode = FrameMode(frame.mode)
     except ValueError:
@@ -478,13 +473,13 @@ def place_capture(capture: Capture, frame: FrameOptions) -> Capture:
     try:
         orientation, roi = place(capture.cameras, capture.points, frame)
     except ValueError as e:
-        raise DatasetError(f"{capture.source.get('path', 'dataset')}: data.frame: {e}") from None
+        raise DatasetError(f"{capture.source.path or 'dataset'}: data.frame: {e}") from None
     if given:  # a given ROI still bounds the tree; its box in the canonical frame holds it
         roi = capture.roi.transformed(orientation.to_canonical)
     placed = capture.transformed(orientation.to_canonical)
     placed.roi = roi
     floor = roi_floor(placed.cameras, orientation.ground_height, frame)  # how far down the ROI may grow to fruit
-    placed.source = {**capture.source, "frame": {**orientation.summary(), "roi_floor": floor}}
+    placed.source = replace(capture.source, frame={**orientation.summary(), "roi_floor": floor})
     return placed
 
 
@@ -513,12 +508,12 @@ def _attach_scene_files(capture: Capture, root: Path) -> None:
                 capture.roi = ROI.from_list(scene["roi"])
             except ValueError as e:
                 raise DatasetError(f"{scene_path}: key 'roi': {e}") from None
-            capture.source["roi"] = "scene.json"
+            capture.source.roi = "scene.json"
         if "fruit" in scene:
             f = scene["fruit"]
             capture.fruit = FruitSpec(f.get("name", "fruit"), f.get("shape", "sphere"), f.get("radius"),
                                       tuple(f.get("axes", (1.0, 1.0, 1.0))))
-        capture.source["scene"] = scene
+        capture.source.scene = scene
     if fruits_path.is_file():
         capture.truth = read_fruits(fruits_path)
 
@@ -544,9 +539,9 @@ def read_fruits(path: Path) -> Truth:
 def source_frame(capture: Capture) -> Similarity:
     """Similarity from the capture's input world frame back to the frame before nerfstudio's
     `applied_transform` / `applied_scale` (e.g. the original COLMAP world)."""
-    applied = capture.source.get("applied_transform")
+    applied = capture.source.applied_transform
     forward = Similarity() if applied is None else Similarity.from_matrix(np.vstack([np.asarray(applied), [0, 0, 0, 1]])[:4])
-    scale = capture.source.get("applied_scale")
+    scale = capture.source.applied_scale
     if scale is not None:
         forward = Similarity(float(scale)).compose(forward)
     return forward.inverse()
@@ -581,8 +576,8 @@ def write_nerfstudio(capture: Capture, folder: str | Path, downscales: Sequence[
     if is_shared:
         meta.update(fl_x=float(cams.fx[0]), fl_y=float(cams.fy[0]), cx=float(cams.cx[0]), cy=float(cams.cy[0]))
     for key in ("applied_transform", "applied_scale"):
-        if cap.source.get(key) is not None:
-            meta[key] = cap.source[key]
+        if getattr(cap.source, key) is not None:
+            meta[key] = getattr(cap.source, key)
     frames = []
     for i, stem in enumerate(stems):
         frame: dict[str, Any] = {
@@ -606,8 +601,8 @@ def write_nerfstudio(capture: Capture, folder: str | Path, downscales: Sequence[
              "on_tree": bool(t.on_tree[k]), "in_roi": bool(t.in_roi[k]), "n_views": int(t.n_views[k])}
             for k in range(len(t.ids))
         ]})
-    scene = dict(cap.source.get("scene") or {})
-    if cap.source.get("roi") or scene:
+    scene = dict(cap.source.scene or {})
+    if cap.source.roi or scene:
         scene["roi"] = cap.roi.to_list()
     if cap.fruit is not None:
         f = cap.fruit

@@ -95,7 +95,7 @@ def row_outputs(row_dir: Path, layout: RowLayout, merged: RowCount, runs, captur
     rows = [{"tree": t.id, "x": trunks_in[k, 0], "y": trunks_in[k, 1], "z": trunks_in[k, 2], "count": counts[k]}
             for k, t in enumerate(layout.trees)]
     write_csv(row_dir / "trees.csv", rows, ["tree", "x", "y", "z", "count"])
-    truth_dir = Path(capture.source.get("path", ""))
+    truth_dir = Path(capture.source.path)
     scored = None
     if (truth_dir / TRUE_ROW).is_file():
         from fruitsplat.align import score_row_folder

@@ -30,5 +30,5 @@ def tree_capture(conf, mask_dir=None) -> Capture:
     placed.roi = ROI.from_list(tree.roi)
     if placed.truth is not None:  # the job's own scores are against the fruit in its ROI
         placed.truth = replace(placed.truth, in_roi=placed.roi.contains(placed.truth.centres))
-    placed.source = {**capture.source, "roi": "row.json", "row": {"layout": str(conf.row.layout), "tree": tree.id}}
+    placed.source = replace(capture.source, roi="row.json", row={"layout": str(conf.row.layout), "tree": tree.id})
     return placed

@@ -127,7 +127,7 @@ def read_mask_folder(folder: Path, capture: Capture) -> np.ndarray:
         if found is None:
             missing.append(name)
             continue
-        geometry = capture.source.get("image_geometry", {}).get(name)
+        geometry = capture.source.image_geometry.get(name)
         mask, note = conform_mask(read_mask(found), geometry, (capture.height, capture.width), found)
         if note:
             warnings.warn(note, stacklevel=2)
@@ -141,7 +141,7 @@ def read_mask_folder(folder: Path, capture: Capture) -> np.ndarray:
 
 def cache_folder(capture: Capture, cfg: SegmentConfig, fruit) -> Path | None:
     """Where this segmenter's masks of these images live: next to the dataset, keyed by config and images."""
-    root = capture.source.get("path")
+    root = capture.source.path
     if not root:
         return None
     from fruitsplat.cache import code_version, digest
@@ -190,18 +190,18 @@ def segment_capture(capture: Capture, cfg: SegmentConfig, fruit=None, device: st
                     progress: bool = True) -> Capture:
     """The capture with masks (N, H, W) in [0, 1] from the configured segmenter."""
     if cfg.name == "gt":
-        if capture.source.get("format") != "synthetic" or capture.masks is None:
-            raise ConfigError(f"segment=gt takes a synthetic scene's exact masks, but {capture.source.get('path')} "
+        if capture.source.format != "synthetic" or capture.masks is None:
+            raise ConfigError(f"segment=gt takes a synthetic scene's exact masks, but {capture.source.path} "
                               "is not a synthetic dataset with masks; use segment=files|color|unet|grounded_sam")
         return capture
     if cfg.name == "files":
         if cfg.path is None:
             if capture.masks is None:
-                raise DatasetError(f"segment=files: the dataset at {capture.source.get('path')} has no masks "
+                raise DatasetError(f"segment=files: the dataset at {capture.source.path} has no masks "
                                    "(semantics/ folder or frames' semantic_path); give segment.path=FOLDER or "
                                    "compute masks with segment=color|unet|grounded_sam")
             return capture
-        folder = mask_folder(cfg.path, capture.source.get("path"))
+        folder = mask_folder(cfg.path, capture.source.path)
         return replace(capture, masks=read_mask_folder(folder, capture))
     folder = cache_folder(capture, cfg, fruit) if cfg.cache else None
     from fruitsplat.cache import entry_lock
