@@ -110,6 +110,19 @@ def _edit_transforms(root: Path, edit) -> None:
     path.write_text(json.dumps(meta))
 
 
+def test_the_generators_truth_is_not_read_for_poses_sfm_found(dataset):
+    """scene.json and fruits.json are in the frame of the poses they were written with; poses SfM found are in a
+    frame of its own, so a photo dataset's truth read beside them scored every fruit of a tree's job as missed."""
+    _, root = dataset
+    (root / "fruits.json").write_text(json.dumps({"fruits": [
+        {"id": 0, "centre": [0.0, 0.0, 0.5], "radii": [0.12] * 3, "on_tree": True, "in_roi": True, "n_views": 3}]}))
+    posed = read_nerfstudio(root)
+    assert posed.truth is not None and posed.source.scene is not None and posed.fruit is not None
+    _edit_transforms(root, lambda m: m.update(sfm={"n_images": 5, "n_registered": 5}))
+    found = read_nerfstudio(root)
+    assert found.truth is None and found.source.roi is None and found.source.scene is None and found.fruit is None
+
+
 def test_missing_and_empty_transforms(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(DatasetError, match="transforms.json: file not found"):

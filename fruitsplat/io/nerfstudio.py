@@ -379,7 +379,8 @@ def read_nerfstudio(folder: str | Path, options: LoadOptions | None = None, meta
         source=Source(path=str(root), format="nerfstudio", applied_transform=meta.get("applied_transform"),
                       applied_scale=meta.get("applied_scale"), image_geometry=geometries),
     )
-    _attach_scene_files(capture, root)
+    if "sfm" not in meta:  # SfM's poses are in a frame of their own: the generator's files describe another one
+        _attach_scene_files(capture, root)
     if opts.roi is not None:
         try:
             capture.roi = ROI.from_list(list(opts.roi))
@@ -499,7 +500,8 @@ def _read_points(root: Path, meta: dict) -> np.ndarray | None:
 
 
 def _attach_scene_files(capture: Capture, root: Path) -> None:
-    """Ground truth, fruit spec and ROI of synthetic scenes (scene.json, fruits.json), when present."""
+    """Ground truth, fruit spec and ROI of synthetic scenes (scene.json, fruits.json), when present: in the frame of
+    the dataset's poses, so never read for poses SfM found (`fruitsplat-evaluate` aligns those to the truth)."""
     scene_path, fruits_path = root / SCENE, root / FRUITS
     if scene_path.is_file():
         scene = load_json(scene_path)
