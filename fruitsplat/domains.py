@@ -54,7 +54,6 @@ positive = Domain(lambda v: _number(v) and v > 0, "a number > 0")
 non_negative = Domain(lambda v: _number(v) and v >= 0, "a number >= 0")
 fraction = Domain(lambda v: _number(v) and 0 <= v <= 1, "a fraction in [0, 1]")
 open_fraction = Domain(lambda v: _number(v) and 0 < v < 1, "a fraction in (0, 1)")
-percentile = Domain(lambda v: _number(v) and 0 <= v <= 100, "a percentile in [0, 100]")
 learning_rate = positive("a learning rate > 0")
 random_seed = Domain(lambda v: _integer(v) and v >= 0, "an integer >= 0")
 
@@ -71,16 +70,8 @@ def between(lo: float, hi: float) -> Domain:
     return Domain(lambda v: _number(v) and lo <= v <= hi, f"a number in [{lo}, {hi}]")
 
 
-def above(lo: float) -> Domain:
-    return Domain(lambda v: _number(v) and v > lo, f"a number > {lo}")
-
-
 def zero_or_at_least(n: int) -> Domain:
     return Domain(lambda v: _integer(v) and (v == 0 or v >= n), f"0 or an integer >= {n}")
-
-
-def odd_at_least(n: int) -> Domain:
-    return Domain(lambda v: _integer(v) and v >= n and v % 2 == 1, f"an odd integer >= {n}")
 
 
 def fraction_below_one(expected: str) -> Domain:
