@@ -111,7 +111,7 @@ def camera_up(cameras: Cameras) -> tuple[np.ndarray, float]:
     return mean / length, length
 
 
-def fit_ground(points: np.ndarray, up: np.ndarray, unit: float, opts: FrameOptions) -> Ground | None:
+def fit_ground(points: np.ndarray, up: np.ndarray, unit: float) -> Ground | None:
     """RANSAC plane among planes within `GROUND_MAX_ANGLE_DEG` of `up`, then a least-squares refit of its
     inliers; None when no such plane holds `GROUND_MIN_FRACTION` of the points. `unit`: a scene length."""
     if points is None or len(points) < 10:
@@ -154,7 +154,7 @@ def orient(cameras: Cameras, points: np.ndarray | None, opts: FrameOptions | Non
     unit = float(np.median(np.linalg.norm(cameras.centres - centre, axis=1)))
     if not np.isfinite(unit) or unit <= 0:
         raise ValueError("the cameras all sit at the point they look at; the capture has no scale")
-    ground = None if UpFrom(opts.up) is UpFrom.cameras else fit_ground(points, up_cams, unit, opts)
+    ground = None if UpFrom(opts.up) is UpFrom.cameras else fit_ground(points, up_cams, unit)
     angle = None if ground is None else float(np.degrees(np.arccos(np.clip(ground.normal @ up_cams, -1, 1))))
     if UpFrom(opts.up) is UpFrom.ground and ground is None:
         raise ValueError("data.frame.up=ground but no ground plane was found in the sparse points")

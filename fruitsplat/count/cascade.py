@@ -305,7 +305,7 @@ def split_margin(groups: list[Group], kept: np.ndarray, template: Template, cfg:
     gain = cfg.split_gain_solid if template.fill == Fill.solid else cfg.split_gain_surface
     singles = [g.idx for g in groups if g.test == SINGLE]
     picked = evenly_spaced(len(singles), SINGLE_SCORE_SAMPLE)
-    one_fruit = (float(np.median([single_score(kept[singles[i]], template, cfg, fruit) for i in picked]))
+    one_fruit = (float(np.median([single_score(kept[singles[i]], template, fruit) for i in picked]))
                  if gain > 0 and len(singles) >= SINGLE_SCORE_MIN else 0.0)
     return max(cfg.tie_voxels * v, gain * one_fruit), one_fruit
 

@@ -9,7 +9,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from fruitsplat.cloud import Fill
-from fruitsplat.count.config import CountConfig, FruitConfig, VolumeMeasure
+from fruitsplat.count.config import FruitConfig, VolumeMeasure
 from fruitsplat.count.templates import Template
 from fruitsplat.deps import open3d as _open3d
 
@@ -144,7 +144,7 @@ def radius_bounds(template: Template, fruit: FruitConfig) -> tuple[float, float]
     return template.semi_axes.min() * (1 - fruit.size_spread), template.semi_axes.max() * (1 + fruit.size_spread)
 
 
-def single_score(points: np.ndarray, template: Template, cfg: CountConfig, fruit: FruitConfig) -> float:
+def single_score(points: np.ndarray, template: Template, fruit: FruitConfig) -> float:
     """Robust Hausdorff distance (world units) between one fruit's points (M, 3) and its template's cap."""
     r_lo, r_hi = radius_bounds(template, fruit)
     centre = fruit_centre(points, template.fill, r_lo, r_hi)

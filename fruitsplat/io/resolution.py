@@ -59,7 +59,7 @@ def parse_resolution(value) -> Optional[int | str]:
     return long_side
 
 
-def fruit_radius_fraction(mask_files: Sequence[Path], opts: ResolutionOptions) -> tuple[float | None, int]:
+def fruit_radius_fraction(mask_files: Sequence[Path]) -> tuple[float | None, int]:
     """Mask files -> (a fruit's radius as a fraction of the masks' long side, blobs measured); (None, 0) without
     fruit blobs. A fraction, so masks stored at another size than their photos measure the same."""
     from fruitsplat.io.images import read_mask
@@ -84,7 +84,7 @@ def working_long_side(setting: int | str, full_long_side: int, mask_files: Seque
     """The long side to resize images of `full_long_side` pixels to; `setting` as `parse_resolution` returns it."""
     if setting != AUTO:
         return min(int(setting), full_long_side)
-    fraction, blobs = fruit_radius_fraction(mask_files, opts)
+    fraction, blobs = fruit_radius_fraction(mask_files)
     if fraction is None:
         long_side = min(opts.without_masks, full_long_side)
         log.info("data.resolution=auto: no fruit masks to measure; long side %d px (data.resolution_auto.without_masks)",

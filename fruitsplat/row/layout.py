@@ -22,7 +22,7 @@ import numpy as np
 from fruitsplat.capture import ROI, Cameras
 from fruitsplat.errors import DatasetError
 from fruitsplat.frames import Similarity
-from fruitsplat.orient import FrameOptions, camera_up, fit_ground
+from fruitsplat.orient import camera_up, fit_ground
 from fruitsplat.row.config import RowConfig
 
 LAYOUT = "row.json"
@@ -158,7 +158,7 @@ def _ground_height(points, up, y, y0, distance, fallback) -> float:
     if points is None or len(points) < 20:
         return float(fallback)
     near = points[np.abs(points @ y - y0) < BAND * distance]
-    ground = fit_ground(points, up, distance, FrameOptions())
+    ground = fit_ground(points, up, distance)
     if ground is not None:
         return float(ground.point @ up)
     return float(np.percentile((near if len(near) >= 20 else points) @ up, 2))

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from fruitsplat.backends.splat.config import DensifyConfig, InitConfig, LearningRates
+from fruitsplat.backends.splat.config import DensifyConfig, LearningRates
 from fruitsplat.backends.splat.rasterize import quat_to_rotmat
 from fruitsplat.backends.splat.sh import n_coeffs, rgb_to_sh0
 
@@ -112,7 +112,7 @@ SPLIT_SHRINK = 1.6  # a split Gaussian's two children are this much smaller (3DG
 
 
 # --- initialisation -------------------------------------------------------------------------------
-def init_gaussians(points: np.ndarray, colours: np.ndarray, sh_degree: int, cfg: InitConfig,
+def init_gaussians(points: np.ndarray, colours: np.ndarray, sh_degree: int,
                    generator: torch.Generator) -> Gaussians:
     """Isotropic Gaussians at points (N, 3) with colours (N, 3) in [0, 1]; scale from neighbour spacing."""
     n = len(points)

@@ -108,7 +108,7 @@ class SplatBackend(Backend):
         far = np.linalg.norm(cap.cameras.centres - cap.roi.centre, axis=1).max()
         shell = sphere_points(c.n_background, cap.roi.centre, BACKGROUND_RADIUS * far, rng) if c.n_background else np.zeros((0, 3))
         points = np.concatenate([inner, shell])
-        g = init_gaussians(points, initial_colours(points, cap, c.colour_views, rng), self.cfg.sh_degree, c, generator)
+        g = init_gaussians(points, initial_colours(points, cap, c.colour_views, rng), self.cfg.sh_degree, generator)
         self.gaussians = self._to_device(g)
         centres = cap.cameras.centres
         # gsplat's scene scale: the cameras' spread (with gsplat's 10 % margin), which sets the step size of the means
